@@ -1,0 +1,1 @@
+//! checkvla-control (skeleton; see the crate's issue).

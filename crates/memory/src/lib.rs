@@ -1,0 +1,1 @@
+//! checkvla-memory (skeleton; see the crate's issue).

@@ -1,0 +1,1 @@
+//! checkvla-nn (skeleton; see the crate's issue).

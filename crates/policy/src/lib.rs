@@ -1,0 +1,1 @@
+//! checkvla-policy (skeleton; see the crate's issue).

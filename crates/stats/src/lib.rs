@@ -1,0 +1,1 @@
+//! checkvla-stats (skeleton; see the crate's issue).

@@ -1,0 +1,1 @@
+//! checkvla-verifier (skeleton; see the crate's issue).
