@@ -1,0 +1,5 @@
+//! checkvla: execution-time verification and repair of chunked flow-matching policies in
+//! procedurally generated MuJoCo kitchens. This crate is the world: everything that touches
+//! MuJoCo, files or the terminal. Pure computation lives in the `crates/` workspace members.
+
+pub mod mujoco;

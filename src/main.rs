@@ -1,0 +1,3 @@
+fn main() {
+    println!("checkvla {}", env!("CARGO_PKG_VERSION"));
+}
