@@ -2,4 +2,5 @@
 //! procedurally generated MuJoCo kitchens. This crate is the world: everything that touches
 //! MuJoCo, files or the terminal. Pure computation lives in the `crates/` workspace members.
 
+pub mod bench;
 pub mod mujoco;
