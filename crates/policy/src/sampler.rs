@@ -1,0 +1,469 @@
+//! Euler integration of a flow-matching velocity field with reference guidance.
+//! Flow time u runs from 0 (noise) to 1 (data): y_u = u A + (1 − u) ε, target velocity A − ε
+//! (paper Eqs. S1–S2). Not the network: any [`VelocityField`] plugs in.
+//!
+//! Guidance (paper Eqs. 9–10): v = (1 − W) ⊙ v_θ + W ⊙ v_ref with
+//! v_ref = (A_ref − y) / max(1 − u, Δu) on rows with a reference (W = 0 elsewhere), and the hard
+//! prefix: rows h < prefix_len are overwritten with the reference after every step, so they
+//! equal it bit for bit. RTC inpainting (Black et al. 2025) uses the identity-Jacobian form
+//! that LeRobot runs: v ← v + min(β, (1 − u)/(u r²)) W ⊙ (A_ref − Â¹), Â¹ = y + (1 − u) v,
+//! r² = (1 − u)² / (u² + (1 − u)²).
+
+use serde::{Deserialize, Serialize};
+
+/// A velocity field v_θ(y, u) over a whole chunk, `(H, M)` row-major.
+pub trait VelocityField {
+    /// Write v_θ(y, u) into `v`. `y` and `v` are `(H, M)`.
+    fn velocity(&mut self, y: &[f32], u: f32, v: &mut [f32]);
+}
+
+impl<F: FnMut(&[f32], f32, &mut [f32])> VelocityField for F {
+    fn velocity(&mut self, y: &[f32], u: f32, v: &mut [f32]) {
+        self(y, u, v)
+    }
+}
+
+/// How the reference enters the flow.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GuidanceMode {
+    /// Paper: mix velocities with W (W = 0 is an unguided, possibly hard-prefixed rewrite).
+    VelocityMix,
+    /// RTC prefix-preserving inpainting with weight clip β (identity Jacobian).
+    RtcInpainting { beta_clip: f32 },
+}
+
+/// The reference a call is guided toward.
+#[derive(Clone, Debug)]
+pub struct Guidance<'a> {
+    /// reference rows `(reference_len, M)`; row h is the reference for candidate position h
+    pub reference: &'a [f32],
+    pub reference_len: usize,
+    /// rows h < prefix_len are clamped to the reference (must be ≤ reference_len)
+    pub prefix_len: usize,
+    /// weights W `(H, M)`; entries on rows ≥ reference_len are ignored (treated as 0)
+    pub weights: &'a [f32],
+    pub mode: GuidanceMode,
+}
+
+impl Guidance<'_> {
+    /// No reference: plain sampling.
+    pub fn none() -> Guidance<'static> {
+        Guidance {
+            reference: &[],
+            reference_len: 0,
+            prefix_len: 0,
+            weights: &[],
+            mode: GuidanceMode::VelocityMix,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SamplerConfig {
+    /// Euler steps (paper: 10, Δu = 0.1)
+    pub flow_steps: usize,
+}
+
+impl Default for SamplerConfig {
+    fn default() -> Self {
+        SamplerConfig { flow_steps: 10 }
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SamplerError {
+    #[error("noise has {got} entries, chunk needs H x M = {want}")]
+    NoiseShape { got: usize, want: usize },
+    #[error("reference has {got} entries, reference_len x M = {want}")]
+    ReferenceShape { got: usize, want: usize },
+    #[error("weights have {got} entries, H x M = {want}")]
+    WeightShape { got: usize, want: usize },
+    #[error("prefix_len {prefix} exceeds reference_len {reference}")]
+    PrefixTooLong { prefix: usize, reference: usize },
+    #[error("flow_steps must be at least 1")]
+    NoSteps,
+}
+
+/// Per-step record of the integration, for the policy-side detectors.
+#[derive(Clone, Debug, Default)]
+pub struct FlowPath {
+    /// the guided velocity used at each step, `(steps, H*M)`
+    pub velocities: Vec<Vec<f32>>,
+}
+
+/// Integrate from `noise` (`(H, M)`, the flow state at u = 0) to a chunk. Deterministic given
+/// its inputs: all randomness is in `noise`. When `path` is given, the velocities are recorded.
+pub fn integrate(
+    field: &mut dyn VelocityField,
+    noise: &[f32],
+    horizon: usize,
+    action_dim: usize,
+    guidance: &Guidance<'_>,
+    config: &SamplerConfig,
+    mut path: Option<&mut FlowPath>,
+) -> Result<Vec<f32>, SamplerError> {
+    let n = horizon * action_dim;
+    if noise.len() != n {
+        return Err(SamplerError::NoiseShape {
+            got: noise.len(),
+            want: n,
+        });
+    }
+    if config.flow_steps == 0 {
+        return Err(SamplerError::NoSteps);
+    }
+    let ref_len = guidance.reference_len.min(horizon);
+    if guidance.reference.len() != guidance.reference_len * action_dim {
+        return Err(SamplerError::ReferenceShape {
+            got: guidance.reference.len(),
+            want: guidance.reference_len * action_dim,
+        });
+    }
+    let guided = ref_len > 0;
+    if guided && guidance.weights.len() != n {
+        return Err(SamplerError::WeightShape {
+            got: guidance.weights.len(),
+            want: n,
+        });
+    }
+    if guidance.prefix_len > guidance.reference_len {
+        return Err(SamplerError::PrefixTooLong {
+            prefix: guidance.prefix_len,
+            reference: guidance.reference_len,
+        });
+    }
+    let prefix = guidance.prefix_len.min(horizon) * action_dim;
+    let with_ref = ref_len * action_dim;
+    let a_ref = &guidance.reference[..with_ref];
+
+    let mut y = noise.to_vec(); // (H, M)
+    let mut v = vec![0.0f32; n]; // (H, M)
+                                 // the hard prefix holds from the start, so the network always sees the executing prefix
+    y[..prefix].copy_from_slice(&a_ref[..prefix]);
+    let steps = config.flow_steps;
+    let du = 1.0 / steps as f32;
+    for k in 0..steps {
+        let u = k as f32 * du;
+        field.velocity(&y, u, &mut v);
+        match guidance.mode {
+            GuidanceMode::VelocityMix => {
+                // y_next = (1 − W)(y + Δu v_θ) + W (y + c (A_ref − y)),  c = Δu / max(1 − u, Δu).
+                // Written this way, c = 1 on the last step gives exactly A_ref where W = 1.
+                // 1 − u = (steps − k) Δu exactly, so c = 1 / (steps − k): 1 on the last step.
+                let c = 1.0 / (steps - k) as f32;
+                for i in 0..with_ref {
+                    let w = guidance.weights[i];
+                    if w == 0.0 {
+                        y[i] += du * v[i];
+                        continue;
+                    }
+                    let toward = if c >= 1.0 {
+                        a_ref[i]
+                    } else {
+                        y[i] + c * (a_ref[i] - y[i])
+                    };
+                    let free = y[i] + du * v[i];
+                    let next = if w == 1.0 {
+                        toward
+                    } else {
+                        (1.0 - w) * free + w * toward
+                    };
+                    v[i] = (next - y[i]) / du;
+                    y[i] = next;
+                }
+                for i in with_ref..n {
+                    y[i] += du * v[i];
+                }
+            }
+            GuidanceMode::RtcInpainting { beta_clip } => {
+                let one_m = 1.0 - u;
+                let r2 = one_m * one_m / (u * u + one_m * one_m);
+                let gain = if u <= 0.0 {
+                    beta_clip
+                } else {
+                    (one_m / (u * r2)).min(beta_clip)
+                };
+                for i in 0..with_ref {
+                    let a_hat = y[i] + one_m * v[i];
+                    v[i] += gain * guidance.weights[i] * (a_ref[i] - a_hat);
+                }
+                for i in 0..n {
+                    y[i] += du * v[i];
+                }
+            }
+        }
+        y[..prefix].copy_from_slice(&a_ref[..prefix]);
+        if let Some(p) = path.as_deref_mut() {
+            p.velocities.push(v.clone());
+        }
+    }
+    Ok(y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    fn noise(n: usize, seed: u64) -> Vec<f32> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| StandardNormal.sample(&mut rng)).collect()
+    }
+
+    /// The exact velocity field of a point-mass target: v = (A − y)/(1 − u) transports any y to A.
+    fn point_target(target: Vec<f32>) -> impl FnMut(&[f32], f32, &mut [f32]) {
+        move |y, u, v| {
+            for i in 0..y.len() {
+                v[i] = (target[i] - y[i]) / (1.0 - u).max(0.1);
+            }
+        }
+    }
+
+    #[test]
+    fn unguided_sampling_of_an_exact_field_reaches_its_target() {
+        let (h, m) = (50, 4);
+        let target: Vec<f32> = (0..h * m).map(|i| (i as f32 * 0.1).sin()).collect();
+        let mut f = point_target(target.clone());
+        let y = integrate(
+            &mut f,
+            &noise(h * m, 1),
+            h,
+            m,
+            &Guidance::none(),
+            &SamplerConfig::default(),
+            None,
+        )
+        .unwrap();
+        for (a, b) in y.iter().zip(&target) {
+            assert!((a - b).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn hard_prefix_equals_the_reference_bit_for_bit() {
+        let (h, m, d_lat) = (50, 5, 3);
+        let reference: Vec<f32> = (0..40 * m).map(|i| (i as f32 * 0.37).cos() * 0.9).collect();
+        let w = vec![0.0f32; h * m];
+        let g = Guidance {
+            reference: &reference,
+            reference_len: 40,
+            prefix_len: d_lat,
+            weights: &w,
+            mode: GuidanceMode::VelocityMix,
+        };
+        // a field that pulls everything elsewhere
+        let mut f = |_y: &[f32], _u: f32, v: &mut [f32]| v.fill(3.0);
+        for seed in 0..5 {
+            let y = integrate(
+                &mut f,
+                &noise(h * m, seed),
+                h,
+                m,
+                &g,
+                &SamplerConfig::default(),
+                None,
+            )
+            .unwrap();
+            for i in 0..d_lat * m {
+                assert_eq!(
+                    y[i].to_bits(),
+                    reference[i].to_bits(),
+                    "position {} channel {}",
+                    i / m,
+                    i % m
+                );
+            }
+            assert!(y[d_lat * m..].iter().all(|x| x.is_finite()));
+            assert_ne!(y[d_lat * m], reference[d_lat * m]);
+        }
+        let mut rtc = g.clone();
+        rtc.mode = GuidanceMode::RtcInpainting { beta_clip: 5.0 };
+        let y = integrate(
+            &mut f,
+            &noise(h * m, 9),
+            h,
+            m,
+            &rtc,
+            &SamplerConfig::default(),
+            None,
+        )
+        .unwrap();
+        assert_eq!(&y[..d_lat * m], &reference[..d_lat * m]);
+    }
+
+    #[test]
+    fn weight_one_everywhere_reproduces_the_reference_chunk() {
+        let (h, m) = (50, 6);
+        let reference: Vec<f32> = (0..h * m)
+            .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
+            .collect();
+        let w = vec![1.0f32; h * m];
+        let g = Guidance {
+            reference: &reference,
+            reference_len: h,
+            prefix_len: 0,
+            weights: &w,
+            mode: GuidanceMode::VelocityMix,
+        };
+        let mut f = |_y: &[f32], u: f32, v: &mut [f32]| v.fill(10.0 * (u - 0.3));
+        for seed in 0..5 {
+            let y = integrate(
+                &mut f,
+                &noise(h * m, seed),
+                h,
+                m,
+                &g,
+                &SamplerConfig::default(),
+                None,
+            )
+            .unwrap();
+            assert_eq!(y, reference, "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn weight_zero_beyond_the_reference_leaves_the_policy_free() {
+        let (h, m) = (10, 2);
+        let reference = vec![0.5f32; 4 * m];
+        let w = vec![1.0f32; h * m]; // rows ≥ reference_len must be ignored
+        let g = Guidance {
+            reference: &reference,
+            reference_len: 4,
+            prefix_len: 0,
+            weights: &w,
+            mode: GuidanceMode::VelocityMix,
+        };
+        let target = vec![-0.7f32; h * m];
+        let mut f = point_target(target);
+        let y = integrate(
+            &mut f,
+            &noise(h * m, 3),
+            h,
+            m,
+            &g,
+            &SamplerConfig::default(),
+            None,
+        )
+        .unwrap();
+        assert!(y[..4 * m].iter().all(|&x| x == 0.5));
+        assert!(y[4 * m..].iter().all(|&x| (x + 0.7).abs() < 1e-5));
+    }
+
+    #[test]
+    fn intermediate_weights_interpolate_between_policy_and_reference() {
+        let (h, m) = (8, 1);
+        let reference = vec![1.0f32; h];
+        let target = vec![-1.0f32; h];
+        let mut errs = Vec::new();
+        for w0 in [0.0f32, 0.3, 0.7, 1.0] {
+            let w = vec![w0; h];
+            let g = Guidance {
+                reference: &reference,
+                reference_len: h,
+                prefix_len: 0,
+                weights: &w,
+                mode: GuidanceMode::VelocityMix,
+            };
+            let mut f = point_target(target.clone());
+            let y = integrate(
+                &mut f,
+                &noise(h, 4),
+                h,
+                m,
+                &g,
+                &SamplerConfig::default(),
+                None,
+            )
+            .unwrap();
+            errs.push((y[0] - 1.0).abs());
+        }
+        assert!(
+            errs.windows(2).all(|p| p[1] <= p[0] + 1e-6),
+            "closer to the reference as W grows: {errs:?}"
+        );
+        assert!(errs[3] < 1e-6 && (errs[0] - 2.0).abs() < 1e-4);
+    }
+
+    #[test]
+    fn rtc_inpainting_pulls_the_guided_region_toward_the_reference() {
+        let (h, m) = (20, 1);
+        let reference = vec![1.0f32; 10];
+        let mut w = vec![0.0f32; h];
+        w[..10].fill(1.0);
+        let g = Guidance {
+            reference: &reference,
+            reference_len: 10,
+            prefix_len: 2,
+            weights: &w,
+            mode: GuidanceMode::RtcInpainting { beta_clip: 5.0 },
+        };
+        let mut f = point_target(vec![-1.0; h]);
+        let free = integrate(
+            &mut f,
+            &noise(h, 5),
+            h,
+            m,
+            &Guidance::none(),
+            &SamplerConfig::default(),
+            None,
+        )
+        .unwrap();
+        let mut f = point_target(vec![-1.0; h]);
+        let y = integrate(
+            &mut f,
+            &noise(h, 5),
+            h,
+            m,
+            &g,
+            &SamplerConfig::default(),
+            None,
+        )
+        .unwrap();
+        for i in 2..10 {
+            assert!(
+                (y[i] - 1.0).abs() < (free[i] - 1.0).abs(),
+                "row {i}: {} vs free {}",
+                y[i],
+                free[i]
+            );
+        }
+        for i in 10..h {
+            assert!((y[i] - free[i]).abs() < 1e-5, "unguided rows are untouched");
+        }
+    }
+
+    #[test]
+    fn bad_shapes_are_errors_not_panics() {
+        let mut f = |_y: &[f32], _u: f32, v: &mut [f32]| v.fill(0.0);
+        let cfg = SamplerConfig::default();
+        assert!(matches!(
+            integrate(&mut f, &[0.0; 3], 2, 2, &Guidance::none(), &cfg, None),
+            Err(SamplerError::NoiseShape { .. })
+        ));
+        let r = [0.0f32; 2];
+        let g = Guidance {
+            reference: &r,
+            reference_len: 1,
+            prefix_len: 2,
+            weights: &[0.0; 4],
+            mode: GuidanceMode::VelocityMix,
+        };
+        assert!(matches!(
+            integrate(&mut f, &[0.0; 4], 2, 2, &g, &cfg, None),
+            Err(SamplerError::PrefixTooLong { .. })
+        ));
+        assert!(integrate(
+            &mut f,
+            &[0.0; 4],
+            2,
+            2,
+            &Guidance::none(),
+            &SamplerConfig { flow_steps: 0 },
+            None
+        )
+        .is_err());
+    }
+}
