@@ -3,4 +3,5 @@
 //! MuJoCo, files or the terminal. Pure computation lives in the `crates/` workspace members.
 
 pub mod bench;
+pub mod config;
 pub mod mujoco;
