@@ -1,0 +1,180 @@
+//! checkvla-obs: the observation the robot's policy and monitor receive. It is plain data built
+//! by the kitchen from what the robot can sense (proprioception, objects and fixture parts its
+//! cameras can see, the instruction): it has no path to privileged simulator state.
+//! Frames: `*_in_base` is the robot base frame (x forward, y left, z up; origin on the floor
+//! under the base centre). Units: metres, radians, seconds.
+
+use serde::{Deserialize, Serialize};
+
+/// Which camera saw an entity.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Seen {
+    Head,
+    Wrist,
+    Both,
+}
+
+/// What an entity is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EntityKind {
+    /// a movable object (fruit, cup, ...)
+    Object,
+    /// a part of a fixture (drawer handle, door handle, button, knob, region marker)
+    FixturePart,
+}
+
+/// One visible thing.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Entity {
+    pub kind: EntityKind,
+    /// category name, e.g. "apple", "cup", "drawer handle", "microwave button"
+    pub category: String,
+    pub seen: Seen,
+    pub p_in_base: [f32; 3],
+    /// heading about base z, rad
+    pub yaw_in_base: f32,
+    /// bounding half-extents, m
+    pub half_size: [f32; 3],
+    /// normalised articulation state in [0, 1] for fixture parts (0 closed, 1 open), else 0
+    pub state: f32,
+    /// the entity is held between the gripper fingers (from touch sensing of the fingers)
+    pub in_gripper: bool,
+}
+
+/// Proprioception: what the robot knows about its own body.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Proprio {
+    /// base velocity in the base frame: vx, vy (m/s), yaw rate (rad/s)
+    pub base_vel: [f32; 3],
+    /// base pose from odometry in the episode's start frame: x, y (m), yaw (rad)
+    pub base_odom: [f32; 3],
+    /// torso lift height, m
+    pub torso_m: f32,
+    /// arm joint positions, rad
+    pub arm_q: Vec<f32>,
+    /// gripper opening, 0 closed .. 1 open
+    pub gripper: f32,
+    /// end-effector position in the base frame, m
+    pub ee_in_base: [f32; 3],
+    /// end-effector yaw in the base frame, rad
+    pub ee_yaw_in_base: f32,
+    /// finger contact force magnitude, N (touch sensing)
+    pub grip_force_n: f32,
+}
+
+impl Proprio {
+    /// Flat vector in a fixed layout: base_vel(3), base_odom(3, yaw as sin, cos: 4), torso(1),
+    /// arm_q(n), gripper(1), ee_in_base(3), ee_yaw as sin, cos (2), grip force (1).
+    pub fn to_vec(&self) -> Vec<f32> {
+        let mut v = Vec::with_capacity(16 + self.arm_q.len());
+        v.extend_from_slice(&self.base_vel);
+        v.extend_from_slice(&[self.base_odom[0], self.base_odom[1], self.base_odom[2].sin(), self.base_odom[2].cos()]);
+        v.push(self.torso_m);
+        v.extend_from_slice(&self.arm_q);
+        v.push(self.gripper);
+        v.extend_from_slice(&self.ee_in_base);
+        v.extend_from_slice(&[self.ee_yaw_in_base.sin(), self.ee_yaw_in_base.cos()]);
+        v.push(self.grip_force_n / 15.0);
+        v
+    }
+}
+
+/// One observation at a control tick.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    /// control tick (100 ms each) since the episode started
+    pub tick: u64,
+    pub proprio: Proprio,
+    /// everything the head and wrist cameras see, in a deterministic order
+    pub entities: Vec<Entity>,
+    /// the full task instruction
+    pub instruction: String,
+    /// the prompt of the current subtask (the policy's language input for composite tasks)
+    pub subtask: String,
+    /// optional low-resolution z-depth images (row-major), m
+    pub head_depth: Option<Vec<f32>>,
+    pub wrist_depth: Option<Vec<f32>>,
+}
+
+/// The action space: M = 9 channels, each normalised to [−1, 1]. Channels 0..3 form the
+/// mobility group, 3..9 the manipulation group (the rewriter's λ_m uses the grouping).
+///
+/// | ch | meaning                         | scale at ±1                       |
+/// |----|---------------------------------|-----------------------------------|
+/// | 0  | base forward velocity (base x)  | `BASE_LIN_MPS` m/s                |
+/// | 1  | base lateral velocity (base y)  | `BASE_LIN_MPS` m/s                |
+/// | 2  | base yaw rate                   | `BASE_YAW_RADPS` rad/s            |
+/// | 3  | end-effector dx (base frame)    | `EE_STEP_M` m per tick            |
+/// | 4  | end-effector dy (base frame)    | `EE_STEP_M` m per tick            |
+/// | 5  | end-effector dz (base frame)    | `EE_STEP_M` m per tick            |
+/// | 6  | end-effector dyaw               | `EE_YAW_STEP_RAD` rad per tick    |
+/// | 7  | gripper: −1 close, +1 open      | target opening (a + 1) / 2        |
+/// | 8  | torso lift dz                   | `TORSO_STEP_M` m per tick         |
+pub mod action {
+    pub const DIM: usize = 9;
+    pub const MOBILITY: std::ops::Range<usize> = 0..3;
+    pub const MANIPULATION: std::ops::Range<usize> = 3..9;
+    pub const BASE_LIN_MPS: f32 = 0.5;
+    pub const BASE_YAW_RADPS: f32 = 1.0;
+    pub const EE_STEP_M: f32 = 0.04;
+    pub const EE_YAW_STEP_RAD: f32 = 0.2;
+    pub const TORSO_STEP_M: f32 = 0.03;
+    /// control period, s
+    pub const DT_S: f32 = 0.1;
+
+    /// Is channel `c` a mobility channel?
+    pub fn is_mobility(c: usize) -> bool {
+        MOBILITY.contains(&c)
+    }
+}
+
+/// The nominal proprioceptive rollout ŝ_{t+1} = f(ŝ_t, a_t): a deterministic integrator of the
+/// commanded action assuming every command is tracked exactly (no contact, no limits except the
+/// gripper's [0, 1]). The world model conditions on it; it is not a simulator.
+pub fn nominal_step(s: &Proprio, a: &[f32]) -> Proprio {
+    use action::*;
+    let a = |i: usize| a.get(i).copied().unwrap_or(0.0).clamp(-1.0, 1.0);
+    let mut n = s.clone();
+    let (vx, vy, wz) = (a(0) * BASE_LIN_MPS, a(1) * BASE_LIN_MPS, a(2) * BASE_YAW_RADPS);
+    let yaw = s.base_odom[2];
+    n.base_vel = [vx, vy, wz];
+    n.base_odom[0] += (yaw.cos() * vx - yaw.sin() * vy) * DT_S;
+    n.base_odom[1] += (yaw.sin() * vx + yaw.cos() * vy) * DT_S;
+    n.base_odom[2] += wz * DT_S;
+    for i in 0..3 {
+        n.ee_in_base[i] += a(3 + i) * EE_STEP_M;
+    }
+    n.ee_yaw_in_base += a(6) * EE_YAW_STEP_RAD;
+    n.gripper = 0.5 * (a(7) + 1.0);
+    n.torso_m += a(8) * TORSO_STEP_M;
+    n.ee_in_base[2] += a(8) * TORSO_STEP_M;
+    n
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nominal_rollout_integrates_base_and_end_effector_commands() {
+        let s = Proprio { arm_q: vec![0.0; 5], ..Default::default() };
+        let mut a = vec![0.0; action::DIM];
+        a[0] = 1.0;
+        a[5] = 0.5;
+        a[7] = -1.0;
+        let n = nominal_step(&s, &a);
+        assert!((n.base_odom[0] - 0.05).abs() < 1e-6);
+        assert!((n.ee_in_base[2] - 0.02).abs() < 1e-6);
+        assert_eq!(n.gripper, 0.0);
+        assert_eq!(n.proprio_dim_check(), n.to_vec().len());
+    }
+}
+
+impl Proprio {
+    /// Length of [`Proprio::to_vec`] for this arm.
+    pub fn proprio_dim_check(&self) -> usize {
+        15 + self.arm_q.len()
+    }
+}
