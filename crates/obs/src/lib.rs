@@ -178,3 +178,45 @@ impl Proprio {
         15 + self.arm_q.len()
     }
 }
+
+impl Observation {
+    /// Joint-space configuration for the keyframe write filter's displacement signal:
+    /// torso height, arm joints, gripper opening.
+    pub fn joint_positions(&self) -> Vec<f32> {
+        let mut q = Vec::with_capacity(self.proprio.arm_q.len() + 2);
+        q.push(self.proprio.torso_m);
+        q.extend_from_slice(&self.proprio.arm_q);
+        q.push(self.proprio.gripper);
+        q
+    }
+}
+
+/// What kind of trajectory a recorded episode is (the risk head's training classes).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "class", rename_all = "snake_case")]
+pub enum TrajectoryLabel {
+    /// unperturbed execution that succeeded
+    Nominal,
+    /// unperturbed execution that failed; `onset_tick` from the automatic onset rule
+    NaturalFailure { onset_tick: Option<u64> },
+    /// a physics-level perturbation with annotated onset; `benign` shifts should not matter
+    Perturbed { family: String, severity: String, onset_tick: u64, benign: bool },
+}
+
+/// A recorded episode: what the policy, encoder, world model and risk head train on.
+/// `observations[t]` is seen at tick t; `actions[t]` is executed from tick t to t + 1.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    pub task: String,
+    pub kitchen_seed: u64,
+    pub episode_seed: u64,
+    pub observations: Vec<Observation>,
+    /// executed actions, `(T, action::DIM)`
+    pub actions: Vec<Vec<f32>>,
+    /// ticks at which a new chunk started executing (0 first)
+    pub chunk_starts: Vec<u64>,
+    pub success: bool,
+    pub label: TrajectoryLabel,
+    /// tick at which the task became unrecoverable or the episode ended in failure, if it failed
+    pub failure_tick: Option<u64>,
+}
