@@ -6,3 +6,4 @@ pub mod bench;
 pub mod config;
 pub mod mujoco;
 pub mod log;
+pub mod kitchen;

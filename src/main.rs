@@ -20,6 +20,11 @@ enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
+    /// Print the event timeline of an MCAP episode log.
+    Replay {
+        /// the .mcap file written by `run --log`
+        path: PathBuf,
+    },
     /// Print versions of checkvla and the MuJoCo library it runs on.
     Version,
 }
@@ -50,6 +55,11 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Replay { path } => {
+            for line in checkvla::log::replay_timeline(&path)? {
+                println!("{line}");
+            }
+        }
         Command::Version => {
             println!(
                 "checkvla {} (MuJoCo library {}, header {})",

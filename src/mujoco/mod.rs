@@ -13,6 +13,11 @@ pub use data::{Contact, Data, Snapshot, StepReport, Warning};
 pub use error::MjError;
 pub use model::{ActuatorId, BodyId, GeomId, JointId, JointKind, Model, ObjKind, SiteId};
 
+/// Up to three names from `candidates` closest to `name` (for "did you mean" messages).
+pub fn closest_names<'a>(name: &str, candidates: impl Iterator<Item = &'a str>) -> Vec<String> {
+    error::closest(name, candidates)
+}
+
 /// MuJoCo's library version (e.g. 222 for 2.2.2).
 pub fn library_version() -> i32 {
     error::install_handlers();
