@@ -58,15 +58,18 @@ pub struct Proprio {
     pub gripper: f32,
     /// end-effector position in the base frame, m
     pub ee_in_base: [f32; 3],
-    /// end-effector yaw in the base frame, rad
-    pub ee_yaw_in_base: f32,
+    /// hand pitch, rad: 0 points the gripper forward (horizontal), −π/2 points it down
+    pub hand_pitch: f32,
+    /// wrist roll about the gripper's approach axis, rad
+    pub wrist_roll: f32,
     /// finger contact force magnitude, N (touch sensing)
     pub grip_force_n: f32,
 }
 
 impl Proprio {
     /// Flat vector in a fixed layout: base_vel(3), base_odom(3, yaw as sin, cos: 4), torso(1),
-    /// arm_q(n), gripper(1), ee_in_base(3), ee_yaw as sin, cos (2), grip force (1).
+    /// arm_q(n), gripper(1), ee_in_base(3), hand pitch (1), wrist roll as sin, cos (2),
+    /// grip force (1).
     pub fn to_vec(&self) -> Vec<f32> {
         let mut v = Vec::with_capacity(16 + self.arm_q.len());
         v.extend_from_slice(&self.base_vel);
@@ -75,7 +78,8 @@ impl Proprio {
         v.extend_from_slice(&self.arm_q);
         v.push(self.gripper);
         v.extend_from_slice(&self.ee_in_base);
-        v.extend_from_slice(&[self.ee_yaw_in_base.sin(), self.ee_yaw_in_base.cos()]);
+        v.push(self.hand_pitch);
+        v.extend_from_slice(&[self.wrist_roll.sin(), self.wrist_roll.cos()]);
         v.push(self.grip_force_n / 15.0);
         v
     }
@@ -98,29 +102,34 @@ pub struct Observation {
     pub wrist_depth: Option<Vec<f32>>,
 }
 
-/// The action space: M = 9 channels, each normalised to [−1, 1]. Channels 0..3 form the
-/// mobility group, 3..9 the manipulation group (the rewriter's λ_m uses the grouping).
+/// The action space: M = 10 channels, each normalised to [−1, 1]. Channels 0..3 form the
+/// mobility group, 3..10 the manipulation group (the rewriter's λ_m uses the grouping).
+/// The arm is a yaw–pitch–pitch–pitch–roll chain: the hand's heading follows the shoulder yaw,
+/// so the end effector is commanded by position, hand pitch and wrist roll.
 ///
-/// | ch | meaning                         | scale at ±1                       |
-/// |----|---------------------------------|-----------------------------------|
-/// | 0  | base forward velocity (base x)  | `BASE_LIN_MPS` m/s                |
-/// | 1  | base lateral velocity (base y)  | `BASE_LIN_MPS` m/s                |
-/// | 2  | base yaw rate                   | `BASE_YAW_RADPS` rad/s            |
-/// | 3  | end-effector dx (base frame)    | `EE_STEP_M` m per tick            |
-/// | 4  | end-effector dy (base frame)    | `EE_STEP_M` m per tick            |
-/// | 5  | end-effector dz (base frame)    | `EE_STEP_M` m per tick            |
-/// | 6  | end-effector dyaw               | `EE_YAW_STEP_RAD` rad per tick    |
-/// | 7  | gripper: −1 close, +1 open      | target opening (a + 1) / 2        |
-/// | 8  | torso lift dz                   | `TORSO_STEP_M` m per tick         |
+/// | ch | meaning                                  | scale at ±1                   |
+/// |----|------------------------------------------|-------------------------------|
+/// | 0  | base forward velocity (base x)           | `BASE_LIN_MPS` m/s            |
+/// | 1  | base lateral velocity (base y)           | `BASE_LIN_MPS` m/s            |
+/// | 2  | base yaw rate                            | `BASE_YAW_RADPS` rad/s        |
+/// | 3  | end-effector dx (base frame)             | `EE_STEP_M` m per tick        |
+/// | 4  | end-effector dy (base frame)             | `EE_STEP_M` m per tick        |
+/// | 5  | end-effector dz (base frame)             | `EE_STEP_M` m per tick        |
+/// | 6  | hand pitch change                        | `PITCH_STEP_RAD` rad per tick |
+/// | 7  | wrist roll change                        | `ROLL_STEP_RAD` rad per tick  |
+/// | 8  | gripper: −1 close, +1 open               | target opening (a + 1) / 2    |
+/// | 9  | torso lift dz                            | `TORSO_STEP_M` m per tick     |
 pub mod action {
-    pub const DIM: usize = 9;
+    pub const DIM: usize = 10;
     pub const MOBILITY: std::ops::Range<usize> = 0..3;
-    pub const MANIPULATION: std::ops::Range<usize> = 3..9;
+    pub const MANIPULATION: std::ops::Range<usize> = 3..10;
     pub const BASE_LIN_MPS: f32 = 0.5;
     pub const BASE_YAW_RADPS: f32 = 1.0;
     pub const EE_STEP_M: f32 = 0.04;
-    pub const EE_YAW_STEP_RAD: f32 = 0.2;
+    pub const PITCH_STEP_RAD: f32 = 0.2;
+    pub const ROLL_STEP_RAD: f32 = 0.3;
     pub const TORSO_STEP_M: f32 = 0.03;
+    pub const GRIPPER: usize = 8;
     /// control period, s
     pub const DT_S: f32 = 0.1;
 
@@ -146,10 +155,11 @@ pub fn nominal_step(s: &Proprio, a: &[f32]) -> Proprio {
     for i in 0..3 {
         n.ee_in_base[i] += a(3 + i) * EE_STEP_M;
     }
-    n.ee_yaw_in_base += a(6) * EE_YAW_STEP_RAD;
-    n.gripper = 0.5 * (a(7) + 1.0);
-    n.torso_m += a(8) * TORSO_STEP_M;
-    n.ee_in_base[2] += a(8) * TORSO_STEP_M;
+    n.hand_pitch += a(6) * PITCH_STEP_RAD;
+    n.wrist_roll += a(7) * ROLL_STEP_RAD;
+    n.gripper = 0.5 * (a(8) + 1.0);
+    n.torso_m += a(9) * TORSO_STEP_M;
+    n.ee_in_base[2] += a(9) * TORSO_STEP_M;
     n
 }
 
@@ -163,7 +173,7 @@ mod tests {
         let mut a = vec![0.0; action::DIM];
         a[0] = 1.0;
         a[5] = 0.5;
-        a[7] = -1.0;
+        a[8] = -1.0;
         let n = nominal_step(&s, &a);
         assert!((n.base_odom[0] - 0.05).abs() < 1e-6);
         assert!((n.ee_in_base[2] - 0.02).abs() < 1e-6);
@@ -175,7 +185,7 @@ mod tests {
 impl Proprio {
     /// Length of [`Proprio::to_vec`] for this arm.
     pub fn proprio_dim_check(&self) -> usize {
-        15 + self.arm_q.len()
+        16 + self.arm_q.len()
     }
 }
 
