@@ -35,7 +35,11 @@ pub fn physics(model: Arc<Model>, steps: usize) -> Result<PhysicsBench> {
     let mut data = Data::new(&model)?;
     let nu = model.nu();
     let ranges: Vec<(f64, f64)> = (0..nu)
-        .map(|a| model.actuator_ctrlrange(crate::mujoco::ActuatorId(a)).unwrap_or((-1.0, 1.0)))
+        .map(|a| {
+            model
+                .actuator_ctrlrange(crate::mujoco::ActuatorId(a))
+                .unwrap_or((-1.0, 1.0))
+        })
         .collect();
     // settle for one simulated second, not timed
     data.step_n((1.0 / model.timestep_s()) as usize)?;

@@ -31,34 +31,47 @@ pub fn parse_set(s: &str) -> Result<(Vec<String>, toml::Value)> {
 pub fn apply_set(root: &mut toml::Value, path: &[String], value: toml::Value) -> Result<()> {
     let mut cur = root;
     for (i, part) in path.iter().enumerate() {
-        let table = cur
-            .as_table_mut()
-            .ok_or_else(|| anyhow!("--set {}: `{}` is not a table", path.join("."), path[..i].join(".")))?;
+        let table = cur.as_table_mut().ok_or_else(|| {
+            anyhow!(
+                "--set {}: `{}` is not a table",
+                path.join("."),
+                path[..i].join(".")
+            )
+        })?;
         if i + 1 == path.len() {
             table.insert(part.clone(), value);
             return Ok(());
         }
-        cur = table.entry(part.clone()).or_insert_with(|| toml::Value::Table(Default::default()));
+        cur = table
+            .entry(part.clone())
+            .or_insert_with(|| toml::Value::Table(Default::default()));
     }
     unreachable!("path is non-empty")
 }
 
 /// Resolve a configuration: defaults, then the TOML file (if any), then the overrides.
 /// Only keys present in the file or overrides change; everything else keeps its default.
-pub fn resolve<T: DeserializeOwned + Serialize + Default>(file: Option<&Path>, sets: &[String]) -> Result<T> {
-    let mut tree = toml::Value::try_from(T::default()).context("serialising the default configuration")?;
+pub fn resolve<T: DeserializeOwned + Serialize + Default>(
+    file: Option<&Path>,
+    sets: &[String],
+) -> Result<T> {
+    let mut tree =
+        toml::Value::try_from(T::default()).context("serialising the default configuration")?;
     if let Some(path) = file {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
-        let user: toml::Table = text.parse().map_err(|e| {
-            anyhow!("config {} is not valid TOML: {e}", path.display())
-        })?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        let user: toml::Table = text
+            .parse()
+            .map_err(|e| anyhow!("config {} is not valid TOML: {e}", path.display()))?;
         merge(&mut tree, toml::Value::Table(user));
     }
     for s in sets {
         let (path, value) = parse_set(s)?;
         apply_set(&mut tree, &path, value)?;
     }
-    let source = file.map_or("defaults and --set".to_string(), |p| p.display().to_string());
+    let source = file.map_or("defaults and --set".to_string(), |p| {
+        p.display().to_string()
+    });
     T::deserialize(tree).map_err(|e| anyhow!("invalid configuration ({source}): {e}"))
 }
 
@@ -105,13 +118,27 @@ mod tests {
     #[test]
     fn overrides_change_only_the_named_keys() {
         let c: Outer = resolve(None, &["control.d_lat=5".into(), "name=kitchen".into()]).unwrap();
-        assert_eq!(c, Outer { control: Inner { d_lat: 5, beta: 0.0 }, name: "kitchen".into() });
+        assert_eq!(
+            c,
+            Outer {
+                control: Inner {
+                    d_lat: 5,
+                    beta: 0.0
+                },
+                name: "kitchen".into()
+            }
+        );
     }
 
     #[test]
     fn an_unknown_key_is_an_error_that_lists_the_valid_ones() {
-        let e = resolve::<Outer>(None, &["control.d_lta=5".into()]).unwrap_err().to_string();
-        assert!(e.contains("d_lta") && e.contains("d_lat") && e.contains("beta"), "{e}");
+        let e = resolve::<Outer>(None, &["control.d_lta=5".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("d_lta") && e.contains("d_lat") && e.contains("beta"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -121,9 +148,17 @@ mod tests {
         let p = dir.join("bad.toml");
         std::fs::write(&p, "[control\nd_lat = ").unwrap();
         let e = resolve::<Outer>(Some(&p), &[]).unwrap_err().to_string();
-        assert!(e.contains("not valid TOML") && e.contains("bad.toml"), "{e}");
-        assert!(resolve::<Outer>(None, &["nokey".into()]).unwrap_err().to_string().contains("key=value"));
-        let e = resolve::<Outer>(None, &["control.d_lat=abc".into()]).unwrap_err().to_string();
+        assert!(
+            e.contains("not valid TOML") && e.contains("bad.toml"),
+            "{e}"
+        );
+        assert!(resolve::<Outer>(None, &["nokey".into()])
+            .unwrap_err()
+            .to_string()
+            .contains("key=value"));
+        let e = resolve::<Outer>(None, &["control.d_lat=abc".into()])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("invalid"), "{e}");
     }
 }

@@ -4,6 +4,6 @@
 
 pub mod bench;
 pub mod config;
-pub mod mujoco;
-pub mod log;
 pub mod kitchen;
+pub mod log;
+pub mod mujoco;

@@ -7,7 +7,11 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "checkvla", version, about = "Execution-time verification and repair of chunked policies in MuJoCo kitchens")]
+#[command(
+    name = "checkvla",
+    version,
+    about = "Execution-time verification and repair of chunked policies in MuJoCo kitchens"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -68,7 +72,9 @@ fn run(cli: Cli) -> Result<()> {
                 checkvla::mujoco::HEADER_VERSION
             );
         }
-        Command::Bench { what: BenchCommand::Physics { mjcf, steps, json } } => {
+        Command::Bench {
+            what: BenchCommand::Physics { mjcf, steps, json },
+        } => {
             let model = checkvla::bench::load_bench_model(mjcf.as_deref())?;
             let r = checkvla::bench::physics(model, steps)?;
             if json {

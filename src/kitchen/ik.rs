@@ -36,13 +36,17 @@ pub fn dls_step(
         a[r][r] += damping * damping;
     }
     let y = solve4(a, [e[0], e[1], e[2], e[3]]);
-    (0..n).map(|c| (0..4).map(|r| j[r * n + c] * y[r]).sum()).collect()
+    (0..n)
+        .map(|c| (0..4).map(|r| j[r * n + c] * y[r]).sum())
+        .collect()
 }
 
 /// Gaussian elimination with partial pivoting for a 4x4 system.
 fn solve4(mut a: [[f64; 4]; 4], mut b: [f64; 4]) -> [f64; 4] {
     for col in 0..4 {
-        let piv = (col..4).max_by(|&i, &k| a[i][col].abs().total_cmp(&a[k][col].abs())).unwrap();
+        let piv = (col..4)
+            .max_by(|&i, &k| a[i][col].abs().total_cmp(&a[k][col].abs()))
+            .unwrap();
         a.swap(col, piv);
         b.swap(col, piv);
         let p = a[col][col];
@@ -60,7 +64,11 @@ fn solve4(mut a: [[f64; 4]; 4], mut b: [f64; 4]) -> [f64; 4] {
     let mut x = [0.0; 4];
     for r in (0..4).rev() {
         let s: f64 = (r + 1..4).map(|c| a[r][c] * x[c]).sum();
-        x[r] = if a[r][r].abs() < 1e-300 { 0.0 } else { (b[r] - s) / a[r][r] };
+        x[r] = if a[r][r].abs() < 1e-300 {
+            0.0
+        } else {
+            (b[r] - s) / a[r][r]
+        };
     }
     x
 }
@@ -106,7 +114,10 @@ mod tests {
             }
         }
         let (p, _, _) = planar(&q);
-        assert!((p[0] - target[0]).abs() < 1e-3 && (p[1] - target[1]).abs() < 1e-3, "{p:?}");
+        assert!(
+            (p[0] - target[0]).abs() < 1e-3 && (p[1] - target[1]).abs() < 1e-3,
+            "{p:?}"
+        );
     }
 
     #[test]
@@ -114,7 +125,15 @@ mod tests {
         // fully stretched arm, asked to move further out: the Jacobian loses rank
         let q = [0.0, 0.0, 0.0];
         let (_, jp, jr) = planar(&q);
-        let dq = dls_step(&jp, &jr, 3, &[0, 1, 2], [0.5, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 0.0], 0.05);
+        let dq = dls_step(
+            &jp,
+            &jr,
+            3,
+            &[0, 1, 2],
+            [0.5, 0.0, 0.0, 0.0],
+            [1.0, 1.0, 1.0, 0.0],
+            0.05,
+        );
         assert!(dq.iter().all(|x| x.is_finite() && x.abs() < 1.0), "{dq:?}");
     }
 
@@ -122,7 +141,15 @@ mod tests {
     fn yaw_row_rotates_the_site() {
         let q = [0.3, 0.4, -0.2];
         let (_, jp, jr) = planar(&q);
-        let dq = dls_step(&jp, &jr, 3, &[0, 1, 2], [0.0, 0.0, 0.0, 0.1], [1.0, 1.0, 1.0, 1.0], 0.01);
+        let dq = dls_step(
+            &jp,
+            &jr,
+            3,
+            &[0, 1, 2],
+            [0.0, 0.0, 0.0, 0.1],
+            [1.0, 1.0, 1.0, 1.0],
+            0.01,
+        );
         let dyaw: f64 = dq.iter().sum();
         assert!((dyaw - 0.1).abs() < 0.01, "{dyaw}");
     }

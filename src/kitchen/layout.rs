@@ -83,7 +83,10 @@ pub fn split_of(kitchen_seed: u64) -> Split {
 
 /// The first `count` kitchen seeds (scanning 0, 1, 2, ...) that fall in `split`.
 pub fn seeds_in_split(split: Split, count: usize) -> Vec<u64> {
-    (0u64..).filter(|&s| split_of(s) == split).take(count).collect()
+    (0u64..)
+        .filter(|&s| split_of(s) == split)
+        .take(count)
+        .collect()
 }
 
 /// The wall a station stands against. The room spans x in [0, size_x], y in [0, size_y].
@@ -150,7 +153,9 @@ impl Region {
     /// Whether a point (in the region's body frame) lies inside the box shrunk by `margin_m`
     /// on every side (a negative margin grows it).
     pub fn contains_in_body(&self, p_in_body: [f64; 3], margin_m: f64) -> bool {
-        (0..3).all(|i| (p_in_body[i] - self.center_in_body[i]).abs() <= self.half_size_m[i] - margin_m)
+        (0..3).all(|i| {
+            (p_in_body[i] - self.center_in_body[i]).abs() <= self.half_size_m[i] - margin_m
+        })
     }
 }
 
@@ -313,12 +318,22 @@ impl ObjectCategory {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Shape {
-    Sphere { radius_m: f64 },
+    Sphere {
+        radius_m: f64,
+    },
     /// upright cylinder (axis body z); three invisible support feet make it rest flat
-    Cylinder { radius_m: f64, half_height_m: f64 },
+    Cylinder {
+        radius_m: f64,
+        half_height_m: f64,
+    },
     /// capsule lying along body x
-    Capsule { radius_m: f64, half_length_m: f64 },
-    Box { half_size_m: [f64; 3] },
+    Capsule {
+        radius_m: f64,
+        half_length_m: f64,
+    },
+    Box {
+        half_size_m: [f64; 3],
+    },
 }
 
 impl Shape {
@@ -498,7 +513,10 @@ pub fn generate_spec(seed: u64) -> KitchenSpec {
             StationKind::Dining => uniform(&mut rng, 1.0, 1.3),
         })
         .collect();
-    let gaps: Vec<f64> = kinds.iter().map(|_| uniform(&mut rng, 0.05, 0.25)).collect();
+    let gaps: Vec<f64> = kinds
+        .iter()
+        .map(|_| uniform(&mut rng, 0.05, 0.25))
+        .collect();
 
     // Room: pick a size, grow x until the stations fit on the west, north and east walls.
     let size_y_m = uniform(&mut rng, 3.8, 4.6);
@@ -599,8 +617,16 @@ pub fn generate_spec(seed: u64) -> KitchenSpec {
     // Robot starts in the middle of the free area, facing a random direction.
     let margin = 0.9;
     let base_pose = Pose2 {
-        x_m: uniform(&mut rng, free_area_in_world[0] + margin, free_area_in_world[2] - margin),
-        y_m: uniform(&mut rng, free_area_in_world[1] + margin, free_area_in_world[3] - margin),
+        x_m: uniform(
+            &mut rng,
+            free_area_in_world[0] + margin,
+            free_area_in_world[2] - margin,
+        ),
+        y_m: uniform(
+            &mut rng,
+            free_area_in_world[1] + margin,
+            free_area_in_world[3] - margin,
+        ),
         yaw_rad: uniform(&mut rng, -std::f64::consts::PI, std::f64::consts::PI),
     };
     let robot = robot::robot_spec(base_pose);
@@ -686,11 +712,13 @@ fn fill_station_parts(st: &mut Station, rng: &mut ChaCha8Rng) {
     let w = st.width_m;
     match st.kind {
         StationKind::Counter => {
-            st.regions.push(top_region(st, RegionKind::CounterTop, format!("{n}_top")));
+            st.regions
+                .push(top_region(st, RegionKind::CounterTop, format!("{n}_top")));
         }
         StationKind::Dining => {
             st.geometry = StationGeometry::Dining;
-            st.regions.push(top_region(st, RegionKind::DiningTop, format!("{n}_top")));
+            st.regions
+                .push(top_region(st, RegionKind::DiningTop, format!("{n}_top")));
         }
         StationKind::Sink => {
             let basin_width_m = uniform(rng, 0.45, (w - 0.25).min(0.6));
@@ -723,7 +751,8 @@ fn fill_station_parts(st: &mut Station, rng: &mut ChaCha8Rng) {
                 plinth_height_m,
                 travel_m,
             };
-            st.regions.push(top_region(st, RegionKind::CounterTop, format!("{n}_top")));
+            st.regions
+                .push(top_region(st, RegionKind::CounterTop, format!("{n}_top")));
             // Drawers fill [plinth, h - top slab] top to bottom, index 0 at the top.
             let slot_h = (h - SLAB_M - plinth_height_m) / n_drawers as f64;
             let tray_depth = q4(d - 0.06);
@@ -754,8 +783,16 @@ fn fill_station_parts(st: &mut Station, rng: &mut ChaCha8Rng) {
                     name: format!("{name}_interior"),
                     kind: RegionKind::DrawerInterior,
                     body: name.clone(),
-                    center_in_body: [q4(-0.02 - tray_depth / 2.0), 0.0, q4(-front_h / 2.0 + 0.012 + inner_h / 2.0)],
-                    half_size_m: [q4(tray_depth / 2.0 - 0.015), q4(tray_width / 2.0 - 0.012), q4(inner_h / 2.0)],
+                    center_in_body: [
+                        q4(-0.02 - tray_depth / 2.0),
+                        0.0,
+                        q4(-front_h / 2.0 + 0.012 + inner_h / 2.0),
+                    ],
+                    half_size_m: [
+                        q4(tray_depth / 2.0 - 0.015),
+                        q4(tray_width / 2.0 - 0.012),
+                        q4(inner_h / 2.0),
+                    ],
                 });
             }
         }
@@ -770,7 +807,8 @@ fn fill_station_parts(st: &mut Station, rng: &mut ChaCha8Rng) {
                 depth_m,
                 shelf_z_m,
             };
-            st.regions.push(top_region(st, RegionKind::CounterTop, format!("{n}_top")));
+            st.regions
+                .push(top_region(st, RegionKind::CounterTop, format!("{n}_top")));
             let front_x = q4(-d + depth_m);
             let inner_w = w - 2.0 * PANEL_M;
             // the lower compartment, between the bottom panel and the shelf
@@ -804,7 +842,11 @@ fn fill_station_parts(st: &mut Station, rng: &mut ChaCha8Rng) {
                 handle_site: format!("{name}_handle_site"),
                 range: [0.0, 1.75],
                 pos_in_station: [front_x, q4(hinge_side * w / 2.0), z_c],
-                handle_in_body: [0.04, q4(-hinge_side * (door_w - 0.06)), q4(-door_h / 2.0 + 0.12)],
+                handle_in_body: [
+                    0.04,
+                    q4(-hinge_side * (door_w - 0.06)),
+                    q4(-door_h / 2.0 + 0.12),
+                ],
                 size_m: [DOOR_M, door_w, door_h],
                 hinge_side,
                 region: Some(format!("{n}_interior")),
@@ -857,7 +899,11 @@ fn fill_station_parts(st: &mut Station, rng: &mut ChaCha8Rng) {
                 handle_geom: format!("{name}_handle"),
                 handle_site: format!("{name}_handle_site"),
                 range: [0.0, 1.9],
-                pos_in_station: [q4(front_x), q4(offset_y_m - box_width_m / 2.0), q4(h + box_height_m / 2.0)],
+                pos_in_station: [
+                    q4(front_x),
+                    q4(offset_y_m - box_width_m / 2.0),
+                    q4(h + box_height_m / 2.0),
+                ],
                 handle_in_body: [0.04, q4(door_w - 0.04), 0.0],
                 size_m: [DOOR_M, door_w, door_h],
                 hinge_side: -1.0,
@@ -884,7 +930,8 @@ fn fill_station_parts(st: &mut Station, rng: &mut ChaCha8Rng) {
         StationKind::Stove => {
             let burner_radius_m = uniform(rng, 0.08, 0.1);
             st.geometry = StationGeometry::Stove { burner_radius_m };
-            st.regions.push(top_region(st, RegionKind::StoveTop, format!("{n}_top")));
+            st.regions
+                .push(top_region(st, RegionKind::StoveTop, format!("{n}_top")));
             let n_knobs = rng.gen_range(2..=4);
             let knob_r = uniform(rng, 0.02, 0.024);
             let z = q4(h - 0.07);
@@ -921,7 +968,15 @@ fn draw_object(cat: ObjectCategory, rng: &mut ChaCha8Rng) -> (Shape, f64, [f32; 
                 radius_m: uniform(rng, 0.032, 0.042),
             },
             uniform(rng, 0.12, 0.2),
-            pick(rng, &[[0.8, 0.1, 0.1, 1.0], [0.95, 0.55, 0.1, 1.0], [0.5, 0.8, 0.2, 1.0], [0.95, 0.9, 0.2, 1.0]]),
+            pick(
+                rng,
+                &[
+                    [0.8, 0.1, 0.1, 1.0],
+                    [0.95, 0.55, 0.1, 1.0],
+                    [0.5, 0.8, 0.2, 1.0],
+                    [0.95, 0.9, 0.2, 1.0],
+                ],
+            ),
             0.8,
         ),
         ObjectCategory::Cup => (
@@ -930,7 +985,14 @@ fn draw_object(cat: ObjectCategory, rng: &mut ChaCha8Rng) -> (Shape, f64, [f32; 
                 half_height_m: uniform(rng, 0.045, 0.055),
             },
             uniform(rng, 0.1, 0.2),
-            pick(rng, &[[0.95, 0.95, 0.95, 1.0], [0.2, 0.4, 0.8, 1.0], [0.8, 0.2, 0.2, 1.0]]),
+            pick(
+                rng,
+                &[
+                    [0.95, 0.95, 0.95, 1.0],
+                    [0.2, 0.4, 0.8, 1.0],
+                    [0.8, 0.2, 0.2, 1.0],
+                ],
+            ),
             0.7,
         ),
         ObjectCategory::Bowl => (
@@ -939,12 +1001,23 @@ fn draw_object(cat: ObjectCategory, rng: &mut ChaCha8Rng) -> (Shape, f64, [f32; 
                 half_height_m: uniform(rng, 0.025, 0.035),
             },
             uniform(rng, 0.15, 0.25),
-            pick(rng, &[[0.96, 0.94, 0.88, 1.0], [0.6, 0.75, 0.6, 1.0], [0.9, 0.8, 0.5, 1.0]]),
+            pick(
+                rng,
+                &[
+                    [0.96, 0.94, 0.88, 1.0],
+                    [0.6, 0.75, 0.6, 1.0],
+                    [0.9, 0.8, 0.5, 1.0],
+                ],
+            ),
             0.7,
         ),
         ObjectCategory::Bread => (
             Shape::Box {
-                half_size_m: [uniform(rng, 0.06, 0.08), uniform(rng, 0.035, 0.042), uniform(rng, 0.03, 0.04)],
+                half_size_m: [
+                    uniform(rng, 0.06, 0.08),
+                    uniform(rng, 0.035, 0.042),
+                    uniform(rng, 0.03, 0.04),
+                ],
             },
             uniform(rng, 0.1, 0.2),
             pick(rng, &[[0.72, 0.5, 0.25, 1.0], [0.6, 0.38, 0.18, 1.0]]),
@@ -956,7 +1029,14 @@ fn draw_object(cat: ObjectCategory, rng: &mut ChaCha8Rng) -> (Shape, f64, [f32; 
                 half_height_m: uniform(rng, 0.09, 0.12),
             },
             uniform(rng, 0.3, 0.45),
-            pick(rng, &[[0.1, 0.5, 0.2, 1.0], [0.4, 0.6, 0.85, 1.0], [0.45, 0.25, 0.1, 1.0]]),
+            pick(
+                rng,
+                &[
+                    [0.1, 0.5, 0.2, 1.0],
+                    [0.4, 0.6, 0.85, 1.0],
+                    [0.45, 0.25, 0.1, 1.0],
+                ],
+            ),
             0.7,
         ),
         ObjectCategory::Can => (
@@ -965,7 +1045,14 @@ fn draw_object(cat: ObjectCategory, rng: &mut ChaCha8Rng) -> (Shape, f64, [f32; 
                 half_height_m: uniform(rng, 0.055, 0.062),
             },
             uniform(rng, 0.2, 0.35),
-            pick(rng, &[[0.85, 0.1, 0.1, 1.0], [0.75, 0.75, 0.78, 1.0], [0.1, 0.3, 0.75, 1.0]]),
+            pick(
+                rng,
+                &[
+                    [0.85, 0.1, 0.1, 1.0],
+                    [0.75, 0.75, 0.78, 1.0],
+                    [0.1, 0.3, 0.75, 1.0],
+                ],
+            ),
             0.6,
         ),
         ObjectCategory::Plate => (
@@ -983,15 +1070,34 @@ fn draw_object(cat: ObjectCategory, rng: &mut ChaCha8Rng) -> (Shape, f64, [f32; 
                 half_length_m: uniform(rng, 0.08, 0.1),
             },
             uniform(rng, 0.005, 0.01),
-            pick(rng, &[[0.95, 0.3, 0.6, 1.0], [0.2, 0.8, 0.9, 1.0], [0.95, 0.95, 0.3, 1.0]]),
+            pick(
+                rng,
+                &[
+                    [0.95, 0.3, 0.6, 1.0],
+                    [0.2, 0.8, 0.9, 1.0],
+                    [0.95, 0.95, 0.3, 1.0],
+                ],
+            ),
             0.8,
         ),
         ObjectCategory::Box => (
             Shape::Box {
-                half_size_m: [uniform(rng, 0.03, 0.045), uniform(rng, 0.025, 0.04), uniform(rng, 0.035, 0.06)],
+                half_size_m: [
+                    uniform(rng, 0.03, 0.045),
+                    uniform(rng, 0.025, 0.04),
+                    uniform(rng, 0.035, 0.06),
+                ],
             },
             uniform(rng, 0.1, 0.25),
-            pick(rng, &[[0.7, 0.55, 0.35, 1.0], [0.9, 0.3, 0.2, 1.0], [0.2, 0.6, 0.3, 1.0], [0.95, 0.8, 0.2, 1.0]]),
+            pick(
+                rng,
+                &[
+                    [0.7, 0.55, 0.35, 1.0],
+                    [0.9, 0.3, 0.2, 1.0],
+                    [0.2, 0.6, 0.3, 1.0],
+                    [0.95, 0.8, 0.2, 1.0],
+                ],
+            ),
             0.8,
         ),
     }
@@ -1005,7 +1111,10 @@ fn place_objects(stations: &[Station], rng: &mut ChaCha8Rng) -> Vec<ObjectSpec> 
         .filter(|s| {
             matches!(
                 s.kind,
-                StationKind::Counter | StationKind::Dining | StationKind::DrawerStack | StationKind::Cabinet
+                StationKind::Counter
+                    | StationKind::Dining
+                    | StationKind::DrawerStack
+                    | StationKind::Cabinet
             )
         })
         .collect();
@@ -1044,7 +1153,10 @@ fn place_objects(stations: &[Station], rng: &mut ChaCha8Rng) -> Vec<ObjectSpec> 
         let st = supports[si];
         let z = q4(st.height_m + shape.half_height_m() + 0.0005);
         let p_in_world = st.world_from_station.apply([x, y, z]);
-        let yaw_rad = wrap_angle(st.world_from_station.yaw_rad + rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI));
+        let yaw_rad = wrap_angle(
+            st.world_from_station.yaw_rad
+                + rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI),
+        );
         let name = format!("{}_{k}", cat.as_str());
         let region = st
             .regions

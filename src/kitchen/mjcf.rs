@@ -22,8 +22,8 @@
 use std::fmt::Write;
 
 use super::layout::{
-    Articulation, ArticulationKind, KitchenSpec, ObjectSpec, Shape, Station, StationGeometry, DOOR_M, FOOT_DROP_M,
-    FOOT_RADIUS_M, PANEL_M, SLAB_M,
+    Articulation, ArticulationKind, KitchenSpec, ObjectSpec, Shape, Station, StationGeometry,
+    DOOR_M, FOOT_DROP_M, FOOT_RADIUS_M, PANEL_M, SLAB_M,
 };
 use super::robot;
 
@@ -53,6 +53,9 @@ pub enum Integrator {
 pub struct MjcfOptions {
     pub integrator: Integrator,
     pub timestep_s: f64,
+    /// MuJoCo's no-slip post-pass. 3 iterations halve the creep of a friction grasp (0.35 kg
+    /// can: 2.1 → 1.2 cm over a 4 s lift and swing) for ~10-20 % of step throughput.
+    pub noslip_iterations: u32,
 }
 
 impl Default for MjcfOptions {
@@ -60,6 +63,7 @@ impl Default for MjcfOptions {
         MjcfOptions {
             integrator: Integrator::Euler,
             timestep_s: TIMESTEP_S,
+            noslip_iterations: 3,
         }
     }
 }
@@ -90,9 +94,25 @@ fn yaw_quat(yaw: f64) -> String {
 }
 
 /// A box geom spanning [lo, hi] on each axis.
-fn box_span(out: &mut String, name: Option<&str>, class: &str, lo: [f64; 3], hi: [f64; 3], color: [f32; 4], extra: &str) {
-    let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0];
-    let h = [(hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0, (hi[2] - lo[2]) / 2.0];
+fn box_span(
+    out: &mut String,
+    name: Option<&str>,
+    class: &str,
+    lo: [f64; 3],
+    hi: [f64; 3],
+    color: [f32; 4],
+    extra: &str,
+) {
+    let c = [
+        (lo[0] + hi[0]) / 2.0,
+        (lo[1] + hi[1]) / 2.0,
+        (lo[2] + hi[2]) / 2.0,
+    ];
+    let h = [
+        (hi[0] - lo[0]) / 2.0,
+        (hi[1] - lo[1]) / 2.0,
+        (hi[2] - lo[2]) / 2.0,
+    ];
     let name = name.map(|n| format!(r#"name="{n}" "#)).unwrap_or_default();
     let _ = writeln!(
         out,
@@ -145,7 +165,7 @@ pub fn kitchen_mjcf_with(spec: &KitchenSpec, opts: &MjcfOptions) -> String {
     let _ = writeln!(
         out,
         r#"<compiler autolimits="true" angle="radian" inertiafromgeom="true"/>
-<option timestep="{}" integrator="{integrator}" cone="pyramidal" solver="Newton" iterations="50" tolerance="1e-8"/>
+<option timestep="{}" integrator="{integrator}" cone="pyramidal" solver="Newton" iterations="50" tolerance="1e-8" noslip_iterations="{}"/>
 <size njmax="{NJMAX}" nconmax="{NCONMAX}"/>
 <visual><global offwidth="1280" offheight="960"/></visual>
 <default>
@@ -160,7 +180,8 @@ pub fn kitchen_mjcf_with(spec: &KitchenSpec, opts: &MjcfOptions) -> String {
 <default class="visual"><geom contype="0" conaffinity="0" group="4" density="0"/></default>
 </default>
 <worldbody>"#,
-        f(opts.timestep_s)
+        f(opts.timestep_s),
+        opts.noslip_iterations
     );
     let (cx, cy) = (room.size_x_m / 2.0, room.size_y_m / 2.0);
     let _ = writeln!(
@@ -240,14 +261,62 @@ fn write_station(out: &mut String, st: &Station) {
         } => {
             let z0 = h - bd;
             let n = &st.name;
-            box_span(out, Some(&format!("{n}_carcass")), "static", [-d, -w / 2.0, 0.0], [0.0, w / 2.0, z0], st.carcass_rgba, "");
+            box_span(
+                out,
+                Some(&format!("{n}_carcass")),
+                "static",
+                [-d, -w / 2.0, 0.0],
+                [0.0, w / 2.0, z0],
+                st.carcass_rgba,
+                "",
+            );
             let (x_front, x_back) = (bx + bl / 2.0, bx - bl / 2.0);
-            box_span(out, Some(&format!("{n}_rim_front")), "static", [x_front, -w / 2.0, z0], [0.0, w / 2.0, h], st.top_rgba, "");
-            box_span(out, Some(&format!("{n}_rim_back")), "static", [-d, -w / 2.0, z0], [x_back, w / 2.0, h], st.top_rgba, "");
-            box_span(out, Some(&format!("{n}_rim_left")), "static", [x_back, bw / 2.0, z0], [x_front, w / 2.0, h], st.top_rgba, "");
-            box_span(out, Some(&format!("{n}_rim_right")), "static", [x_back, -w / 2.0, z0], [x_front, -bw / 2.0, h], st.top_rgba, "");
+            box_span(
+                out,
+                Some(&format!("{n}_rim_front")),
+                "static",
+                [x_front, -w / 2.0, z0],
+                [0.0, w / 2.0, h],
+                st.top_rgba,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_rim_back")),
+                "static",
+                [-d, -w / 2.0, z0],
+                [x_back, w / 2.0, h],
+                st.top_rgba,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_rim_left")),
+                "static",
+                [x_back, bw / 2.0, z0],
+                [x_front, w / 2.0, h],
+                st.top_rgba,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_rim_right")),
+                "static",
+                [x_back, -w / 2.0, z0],
+                [x_front, -bw / 2.0, h],
+                st.top_rgba,
+                "",
+            );
             // basin liner and faucet: visual only
-            box_span(out, None, "visual", [x_back, -bw / 2.0, z0], [x_front, bw / 2.0, z0 + 0.002], STEEL, "");
+            box_span(
+                out,
+                None,
+                "visual",
+                [x_back, -bw / 2.0, z0],
+                [x_front, bw / 2.0, z0 + 0.002],
+                STEEL,
+                "",
+            );
             let fx = (x_back - d) / 2.0;
             let _ = writeln!(
                 out,
@@ -268,12 +337,38 @@ fn write_station(out: &mut String, st: &Station) {
                 rgba(STEEL)
             );
         }
-        StationGeometry::DrawerStack { plinth_height_m, .. } => {
+        StationGeometry::DrawerStack {
+            plinth_height_m, ..
+        } => {
             let n = &st.name;
             let top = h - SLAB_M;
-            box_span(out, Some(&format!("{n}_plinth")), "static", [-d, -w / 2.0, 0.0], [0.0, w / 2.0, *plinth_height_m], st.carcass_rgba, "");
-            box_span(out, Some(&format!("{n}_side_l")), "static", [-d, w / 2.0 - PANEL_M, *plinth_height_m], [0.0, w / 2.0, top], st.carcass_rgba, "");
-            box_span(out, Some(&format!("{n}_side_r")), "static", [-d, -w / 2.0, *plinth_height_m], [0.0, -w / 2.0 + PANEL_M, top], st.carcass_rgba, "");
+            box_span(
+                out,
+                Some(&format!("{n}_plinth")),
+                "static",
+                [-d, -w / 2.0, 0.0],
+                [0.0, w / 2.0, *plinth_height_m],
+                st.carcass_rgba,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_side_l")),
+                "static",
+                [-d, w / 2.0 - PANEL_M, *plinth_height_m],
+                [0.0, w / 2.0, top],
+                st.carcass_rgba,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_side_r")),
+                "static",
+                [-d, -w / 2.0, *plinth_height_m],
+                [0.0, -w / 2.0 + PANEL_M, top],
+                st.carcass_rgba,
+                "",
+            );
             box_span(
                 out,
                 Some(&format!("{n}_back")),
@@ -283,7 +378,15 @@ fn write_station(out: &mut String, st: &Station) {
                 st.carcass_rgba,
                 "",
             );
-            box_span(out, Some(&format!("{n}_slab")), "static", [-d, -w / 2.0, top], [0.0, w / 2.0, h], st.top_rgba, "");
+            box_span(
+                out,
+                Some(&format!("{n}_slab")),
+                "static",
+                [-d, -w / 2.0, top],
+                [0.0, w / 2.0, h],
+                st.top_rgba,
+                "",
+            );
         }
         StationGeometry::Cabinet {
             bottom_z_m: bz,
@@ -296,10 +399,42 @@ fn write_station(out: &mut String, st: &Station) {
             let (x0, x1) = (-d, -d + cd);
             let (z0, z1) = (bz - PANEL_M, bz - PANEL_M + ch);
             let c = st.carcass_rgba;
-            box_span(out, Some(&format!("{n}_upper_bottom")), "static", [x0, -w / 2.0, z0], [x1, w / 2.0, *bz], c, "");
-            box_span(out, Some(&format!("{n}_upper_top")), "static", [x0, -w / 2.0, z1 - PANEL_M], [x1, w / 2.0, z1], c, "");
-            box_span(out, Some(&format!("{n}_upper_side_l")), "static", [x0, w / 2.0 - PANEL_M, *bz], [x1, w / 2.0, z1 - PANEL_M], c, "");
-            box_span(out, Some(&format!("{n}_upper_side_r")), "static", [x0, -w / 2.0, *bz], [x1, -w / 2.0 + PANEL_M, z1 - PANEL_M], c, "");
+            box_span(
+                out,
+                Some(&format!("{n}_upper_bottom")),
+                "static",
+                [x0, -w / 2.0, z0],
+                [x1, w / 2.0, *bz],
+                c,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_upper_top")),
+                "static",
+                [x0, -w / 2.0, z1 - PANEL_M],
+                [x1, w / 2.0, z1],
+                c,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_upper_side_l")),
+                "static",
+                [x0, w / 2.0 - PANEL_M, *bz],
+                [x1, w / 2.0, z1 - PANEL_M],
+                c,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_upper_side_r")),
+                "static",
+                [x0, -w / 2.0, *bz],
+                [x1, -w / 2.0 + PANEL_M, z1 - PANEL_M],
+                c,
+                "",
+            );
             box_span(
                 out,
                 Some(&format!("{n}_upper_back")),
@@ -333,11 +468,51 @@ fn write_station(out: &mut String, st: &Station) {
             let (x0, y0, y1, z0, z1) = (fx - bd, oy - bw / 2.0, oy + bw / 2.0, h, h + bh);
             let wl = PANEL_M;
             let c = [0.2, 0.2, 0.22, 1.0];
-            box_span(out, Some(&format!("{n}_box_bottom")), "static", [x0, y0, z0], [fx, y1, z0 + wl], c, "");
-            box_span(out, Some(&format!("{n}_box_top")), "static", [x0, y0, z1 - wl], [fx, y1, z1], c, "");
-            box_span(out, Some(&format!("{n}_box_side")), "static", [x0, y0, z0 + wl], [fx, y0 + wl, z1 - wl], c, "");
-            box_span(out, Some(&format!("{n}_box_back")), "static", [x0, y0 + wl, z0 + wl], [x0 + wl, y1 - pw, z1 - wl], c, "");
-            box_span(out, Some(&format!("{n}_panel")), "static", [x0, y1 - pw, z0 + wl], [fx, y1, z1 - wl], DARK, "");
+            box_span(
+                out,
+                Some(&format!("{n}_box_bottom")),
+                "static",
+                [x0, y0, z0],
+                [fx, y1, z0 + wl],
+                c,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_box_top")),
+                "static",
+                [x0, y0, z1 - wl],
+                [fx, y1, z1],
+                c,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_box_side")),
+                "static",
+                [x0, y0, z0 + wl],
+                [fx, y0 + wl, z1 - wl],
+                c,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_box_back")),
+                "static",
+                [x0, y0 + wl, z0 + wl],
+                [x0 + wl, y1 - pw, z1 - wl],
+                c,
+                "",
+            );
+            box_span(
+                out,
+                Some(&format!("{n}_panel")),
+                "static",
+                [x0, y1 - pw, z0 + wl],
+                [fx, y1, z1 - wl],
+                DARK,
+                "",
+            );
         }
         StationGeometry::Stove { burner_radius_m } => {
             counter_block(out, st, 0.0);
@@ -360,7 +535,12 @@ fn write_station(out: &mut String, st: &Station) {
 }
 
 fn write_articulation(out: &mut String, a: &Articulation, st: &Station) {
-    let _ = writeln!(out, r#"<body name="{}" pos="{}">"#, a.body, v3(a.pos_in_station));
+    let _ = writeln!(
+        out,
+        r#"<body name="{}" pos="{}">"#,
+        a.body,
+        v3(a.pos_in_station)
+    );
     let hs = a.handle_in_body;
     match a.kind {
         ArticulationKind::Drawer => {
@@ -376,11 +556,51 @@ fn write_articulation(out: &mut String, a: &Articulation, st: &Station) {
             let (x_b, x_f) = (-0.02 - depth, -0.02);
             let (zb, zt) = (-fh / 2.0, fh / 2.0 - 0.02);
             let m = r#" mass="0.15""#;
-            box_span(out, Some(&format!("{}_front", a.name)), "moving", [-0.02, -width / 2.0 - 0.004, -fh / 2.0], [0.0, width / 2.0 + 0.004, fh / 2.0], st.carcass_rgba, r#" mass="0.8""#);
-            box_span(out, Some(&format!("{}_bottom", a.name)), "moving", [x_b, -width / 2.0, zb], [x_f, width / 2.0, zb + bt], STEEL, m);
-            box_span(out, None, "moving", [x_b, -width / 2.0, zb + bt], [x_b + wt, width / 2.0, zt], STEEL, m);
-            box_span(out, None, "moving", [x_b + wt, width / 2.0 - wt, zb + bt], [x_f, width / 2.0, zt], STEEL, m);
-            box_span(out, None, "moving", [x_b + wt, -width / 2.0, zb + bt], [x_f, -width / 2.0 + wt, zt], STEEL, m);
+            box_span(
+                out,
+                Some(&format!("{}_front", a.name)),
+                "moving",
+                [-0.02, -width / 2.0 - 0.004, -fh / 2.0],
+                [0.0, width / 2.0 + 0.004, fh / 2.0],
+                st.carcass_rgba,
+                r#" mass="0.8""#,
+            );
+            box_span(
+                out,
+                Some(&format!("{}_bottom", a.name)),
+                "moving",
+                [x_b, -width / 2.0, zb],
+                [x_f, width / 2.0, zb + bt],
+                STEEL,
+                m,
+            );
+            box_span(
+                out,
+                None,
+                "moving",
+                [x_b, -width / 2.0, zb + bt],
+                [x_b + wt, width / 2.0, zt],
+                STEEL,
+                m,
+            );
+            box_span(
+                out,
+                None,
+                "moving",
+                [x_b + wt, width / 2.0 - wt, zb + bt],
+                [x_f, width / 2.0, zt],
+                STEEL,
+                m,
+            );
+            box_span(
+                out,
+                None,
+                "moving",
+                [x_b + wt, -width / 2.0, zb + bt],
+                [x_f, -width / 2.0 + wt, zt],
+                STEEL,
+                m,
+            );
             let half_len = (width * 0.3).min(0.1);
             let _ = writeln!(
                 out,
@@ -419,11 +639,31 @@ fn write_articulation(out: &mut String, a: &Articulation, st: &Station) {
             let s = -a.hinge_side; // the door extends from the hinge toward s*y
             let (ya, yb) = if s > 0.0 { (0.0, width) } else { (-width, 0.0) };
             let is_mw = st.kind == super::layout::StationKind::Microwave;
-            let color = if is_mw { [0.2, 0.2, 0.22, 1.0] } else { st.carcass_rgba };
-            box_span(out, Some(&format!("{}_panel", a.name)), "moving", [0.0, ya, -dh / 2.0], [t, yb, dh / 2.0], color, r#" mass="1.2""#);
+            let color = if is_mw {
+                [0.2, 0.2, 0.22, 1.0]
+            } else {
+                st.carcass_rgba
+            };
+            box_span(
+                out,
+                Some(&format!("{}_panel", a.name)),
+                "moving",
+                [0.0, ya, -dh / 2.0],
+                [t, yb, dh / 2.0],
+                color,
+                r#" mass="1.2""#,
+            );
             if is_mw {
                 // window, visual only
-                box_span(out, None, "visual", [t, ya + s * 0.03, -dh / 2.0 + 0.04], [t + 0.001, yb - s * 0.08, dh / 2.0 - 0.04], DARK, "");
+                box_span(
+                    out,
+                    None,
+                    "visual",
+                    [t, ya + s * 0.03, -dh / 2.0 + 0.04],
+                    [t + 0.001, yb - s * 0.08, dh / 2.0 - 0.04],
+                    DARK,
+                    "",
+                );
             }
             let half_len = if is_mw { 0.08 } else { 0.06 };
             let _ = writeln!(
@@ -462,7 +702,15 @@ fn write_articulation(out: &mut String, a: &Articulation, st: &Station) {
                 f(a.range[0]),
                 f(a.range[1])
             );
-            box_span(out, Some(&a.handle_geom), "moving", [0.0, -hw, -hh], [2.0 * depth, hw, hh], [0.85, 0.85, 0.3, 1.0], r#" mass="0.02""#);
+            box_span(
+                out,
+                Some(&a.handle_geom),
+                "moving",
+                [0.0, -hw, -hh],
+                [2.0 * depth, hw, hh],
+                [0.85, 0.85, 0.3, 1.0],
+                r#" mass="0.02""#,
+            );
         }
         ArticulationKind::Knob => {
             let [depth, r, _] = a.size_m;
@@ -481,7 +729,15 @@ fn write_articulation(out: &mut String, a: &Articulation, st: &Station) {
                 f(r)
             );
             // pointer fin, visual only: shows the knob angle to cameras
-            box_span(out, None, "visual", [depth, -0.003, 0.0], [depth + 0.004, 0.003, r * 0.9], [0.9, 0.9, 0.9, 1.0], "");
+            box_span(
+                out,
+                None,
+                "visual",
+                [depth, -0.003, 0.0],
+                [depth + 0.004, 0.003, r * 0.9],
+                [0.9, 0.9, 0.9, 1.0],
+                "",
+            );
         }
     }
     let _ = writeln!(
@@ -503,18 +759,28 @@ fn write_object(out: &mut String, o: &ObjectSpec) {
         yaw_quat(o.yaw_rad),
         o.joint
     );
-    let common = format!(
-        r#"class="object" mass="{}" friction="{} 0.005 0.0001" rgba="{}""#,
+    let physics = format!(
+        r#"class="object" mass="{}" friction="{} 0.005 0.0001""#,
         f(o.mass_kg),
-        f(o.friction),
-        rgba(o.rgba)
+        f(o.friction)
     );
+    let common = format!(r#"{physics} rgba="{}""#, rgba(o.rgba));
     match o.shape {
         Shape::Sphere { radius_m } => {
-            let _ = writeln!(out, r#"<geom name="{}" type="sphere" size="{}" {common}/>"#, o.geom, f(radius_m));
+            let _ = writeln!(
+                out,
+                r#"<geom name="{}" type="sphere" size="{}" {common}/>"#,
+                o.geom,
+                f(radius_m)
+            );
         }
         Shape::Box { half_size_m } => {
-            let _ = writeln!(out, r#"<geom name="{}" type="box" size="{}" {common}/>"#, o.geom, v3(half_size_m));
+            let _ = writeln!(
+                out,
+                r#"<geom name="{}" type="box" size="{}" {common}/>"#,
+                o.geom,
+                v3(half_size_m)
+            );
         }
         Shape::Capsule {
             radius_m,
@@ -533,7 +799,34 @@ fn write_object(out: &mut String, o: &ObjectSpec) {
             radius_m,
             half_height_m,
         } => {
-            let _ = writeln!(out, r#"<geom name="{}" type="cylinder" size="{} {}" {common}/>"#, o.geom, f(radius_m), f(half_height_m));
+            if half_height_m > radius_m {
+                // tall cylinders collide as a capsule (analytic two-point contacts with the
+                // box finger pads; 2.2.2's cylinder-box contact is a single, wandering MPR
+                // point and lets grasped cans twist out) and are seen as a cylinder
+                let _ = writeln!(
+                    out,
+                    r#"<geom name="{}" type="capsule" size="{} {}" {physics} group="3" rgba="0 0 0 0"/>"#,
+                    o.geom,
+                    f(radius_m),
+                    f(half_height_m - radius_m)
+                );
+                let _ = writeln!(
+                    out,
+                    r#"<geom name="{}_shell" class="visual" type="cylinder" size="{} {}" group="1" rgba="{}"/>"#,
+                    o.name,
+                    f(radius_m),
+                    f(half_height_m),
+                    rgba(o.rgba)
+                );
+            } else {
+                let _ = writeln!(
+                    out,
+                    r#"<geom name="{}" type="cylinder" size="{} {}" {common}/>"#,
+                    o.geom,
+                    f(radius_m),
+                    f(half_height_m)
+                );
+            }
             // three support feet (see layout::FOOT_DROP_M)
             let z = -half_height_m - FOOT_DROP_M + FOOT_RADIUS_M;
             for k in 0..3 {

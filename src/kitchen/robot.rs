@@ -116,7 +116,9 @@ impl RobotSpec {
             .iter()
             .map(|a| match a.kind {
                 ActuatorKind::Velocity { .. } => 0.0,
-                ActuatorKind::Position { .. } => self.joint(&a.joint).map(|j| j.home_q).unwrap_or(0.0),
+                ActuatorKind::Position { .. } => {
+                    self.joint(&a.joint).map(|j| j.home_q).unwrap_or(0.0)
+                }
             })
             .collect()
     }
@@ -139,7 +141,15 @@ pub fn lifted_mass_kg() -> f64 {
     M_TORSO + M_SHOULDER + M_UPPER + M_FORE + M_WRIST + M_HAND + 2.0 * M_FINGER
 }
 
-fn joint(name: &str, body: &str, kind: JointType, range: Option<[f64; 2]>, home_q: f64, armature: f64, damping: f64) -> RobotJoint {
+fn joint(
+    name: &str,
+    body: &str,
+    kind: JointType,
+    range: Option<[f64; 2]>,
+    home_q: f64,
+    armature: f64,
+    damping: f64,
+) -> RobotJoint {
     RobotJoint {
         name: name.into(),
         body: body.into(),
@@ -151,7 +161,14 @@ fn joint(name: &str, body: &str, kind: JointType, range: Option<[f64; 2]>, home_
     }
 }
 
-fn servo(name: &str, kp: f64, bias_n: f64, ctrl: [f64; 2], force: f64, group: ActionGroup) -> RobotActuator {
+fn servo(
+    name: &str,
+    kp: f64,
+    bias_n: f64,
+    ctrl: [f64; 2],
+    force: f64,
+    group: ActionGroup,
+) -> RobotActuator {
     RobotActuator {
         name: name.into(),
         joint: name.into(),
@@ -172,14 +189,78 @@ pub fn robot_spec(base_pose_in_world: Pose2) -> RobotSpec {
         joint("base_y", BASE_BODY, Slide, None, p.y_m, 0.0, 0.0),
         joint("base_yaw", BASE_BODY, Hinge, None, p.yaw_rad, 0.0, 0.0),
         // damping = the servo's kv (N s/m or N m s/rad)
-        joint("torso_lift", "torso", Slide, Some([0.0, 0.6]), 0.40, 1.0, 400.0),
-        joint("shoulder_yaw", "shoulder", Hinge, Some([-2.0, 2.0]), 0.0, 0.2, 40.0),
-        joint("shoulder_pitch", "upper_arm", Hinge, Some([-1.3, 1.6]), 1.3, 0.2, 60.0),
-        joint("elbow", "forearm", Hinge, Some([-2.6, 2.6]), -2.5, 0.1, 40.0),
-        joint("wrist_pitch", "wrist", Hinge, Some([-2.0, 2.0]), -0.37, 0.05, 10.0),
-        joint("wrist_roll", HAND_BODY, Hinge, Some([-3.0, 3.0]), 0.0, 0.02, 5.0),
-        joint("finger_l", FINGER_L_BODY, Slide, Some([0.0, FINGER_MAX_M]), FINGER_MAX_M, 0.005, 5.0),
-        joint("finger_r", FINGER_R_BODY, Slide, Some([0.0, FINGER_MAX_M]), FINGER_MAX_M, 0.005, 5.0),
+        joint(
+            "torso_lift",
+            "torso",
+            Slide,
+            Some([0.0, 0.6]),
+            0.40,
+            1.0,
+            400.0,
+        ),
+        joint(
+            "shoulder_yaw",
+            "shoulder",
+            Hinge,
+            Some([-2.0, 2.0]),
+            0.0,
+            0.2,
+            40.0,
+        ),
+        joint(
+            "shoulder_pitch",
+            "upper_arm",
+            Hinge,
+            Some([-1.3, 1.6]),
+            1.3,
+            0.2,
+            60.0,
+        ),
+        joint(
+            "elbow",
+            "forearm",
+            Hinge,
+            Some([-2.6, 2.6]),
+            -2.5,
+            0.1,
+            40.0,
+        ),
+        joint(
+            "wrist_pitch",
+            "wrist",
+            Hinge,
+            Some([-2.0, 2.0]),
+            -0.37,
+            0.05,
+            10.0,
+        ),
+        joint(
+            "wrist_roll",
+            HAND_BODY,
+            Hinge,
+            Some([-3.0, 3.0]),
+            0.0,
+            0.02,
+            5.0,
+        ),
+        joint(
+            "finger_l",
+            FINGER_L_BODY,
+            Slide,
+            Some([0.0, FINGER_MAX_M]),
+            FINGER_MAX_M,
+            0.005,
+            5.0,
+        ),
+        joint(
+            "finger_r",
+            FINGER_R_BODY,
+            Slide,
+            Some([0.0, FINGER_MAX_M]),
+            FINGER_MAX_M,
+            0.005,
+            5.0,
+        ),
     ];
     let vel = |name: &str, kv: f64, ctrl: f64, force: f64| RobotActuator {
         name: format!("{name}_vel"),
@@ -193,15 +274,43 @@ pub fn robot_spec(base_pose_in_world: Pose2) -> RobotSpec {
         vel("base_x", 800.0, 1.0, 400.0),
         vel("base_y", 800.0, 1.0, 400.0),
         vel("base_yaw", 60.0, 1.5, 60.0),
-        servo("torso_lift", 4000.0, lifted_mass_kg() * GRAVITY, [0.0, 0.6], 300.0, Manipulation),
+        servo(
+            "torso_lift",
+            4000.0,
+            lifted_mass_kg() * GRAVITY,
+            [0.0, 0.6],
+            300.0,
+            Manipulation,
+        ),
         servo("shoulder_yaw", 400.0, 0.0, [-2.0, 2.0], 150.0, Manipulation),
-        servo("shoulder_pitch", 800.0, 0.0, [-1.3, 1.6], 200.0, Manipulation),
+        servo(
+            "shoulder_pitch",
+            800.0,
+            0.0,
+            [-1.3, 1.6],
+            200.0,
+            Manipulation,
+        ),
         servo("elbow", 500.0, 0.0, [-2.6, 2.6], 120.0, Manipulation),
         servo("wrist_pitch", 150.0, 0.0, [-2.0, 2.0], 40.0, Manipulation),
         servo("wrist_roll", 60.0, 0.0, [-3.0, 3.0], 20.0, Manipulation),
         // closing targets below 0 keep a pinch force on thin objects (joint limit at 0)
-        servo("finger_l", 300.0, 0.0, [-0.02, FINGER_MAX_M], 15.0, Manipulation),
-        servo("finger_r", 300.0, 0.0, [-0.02, FINGER_MAX_M], 15.0, Manipulation),
+        servo(
+            "finger_l",
+            300.0,
+            0.0,
+            [-0.02, FINGER_MAX_M],
+            15.0,
+            Manipulation,
+        ),
+        servo(
+            "finger_r",
+            300.0,
+            0.0,
+            [-0.02, FINGER_MAX_M],
+            15.0,
+            Manipulation,
+        ),
     ];
     RobotSpec {
         base_pose_in_world,
@@ -232,7 +341,13 @@ fn joint_xml(out: &mut String, j: &RobotJoint, axis: [f64; 3]) {
         JointType::Slide => "slide",
         JointType::Hinge => "hinge",
     };
-    let _ = write!(out, r#"<joint name="{}" type="{kind}" axis="{}" ref="{}""#, j.name, v3(axis), f(j.home_q));
+    let _ = write!(
+        out,
+        r#"<joint name="{}" type="{kind}" axis="{}" ref="{}""#,
+        j.name,
+        v3(axis),
+        f(j.home_q)
+    );
     if let Some(r) = j.range {
         let _ = write!(out, r#" range="{} {}""#, f(r[0]), f(r[1]));
     }
@@ -282,7 +397,11 @@ pub fn write_body(out: &mut String, spec: &RobotSpec) {
     );
     // torso: slides on the mast; the shoulder sits at SHOULDER_X_M, SHOULDER_Z0_M + lift
     let lift = j("torso_lift").home_q;
-    let _ = writeln!(out, r#"<body name="torso" pos="-0.06 0 {}">"#, f(SHOULDER_Z0_M - 0.08 + lift));
+    let _ = writeln!(
+        out,
+        r#"<body name="torso" pos="-0.06 0 {}">"#,
+        f(SHOULDER_Z0_M - 0.08 + lift)
+    );
     joint_xml(out, j("torso_lift"), [0.0, 0.0, 1.0]);
     let _ = writeln!(
         out,
@@ -300,7 +419,11 @@ pub fn write_body(out: &mut String, spec: &RobotSpec) {
     // pitch axes are -y so that positive angles lift the arm
     let pitch_axis = [0.0, -1.0, 0.0];
     let hq = |name: &str| quat_str(axis_angle_quat(pitch_axis, j(name).home_q));
-    let _ = writeln!(out, r#"<body name="upper_arm" quat="{}">"#, hq("shoulder_pitch"));
+    let _ = writeln!(
+        out,
+        r#"<body name="upper_arm" quat="{}">"#,
+        hq("shoulder_pitch")
+    );
     joint_xml(out, j("shoulder_pitch"), pitch_axis);
     let _ = writeln!(
         out,
@@ -308,7 +431,12 @@ pub fn write_body(out: &mut String, spec: &RobotSpec) {
         f(UPPER_ARM_M - 0.04),
         f(M_UPPER)
     );
-    let _ = writeln!(out, r#"<body name="forearm" pos="{} 0 0" quat="{}">"#, f(UPPER_ARM_M), hq("elbow"));
+    let _ = writeln!(
+        out,
+        r#"<body name="forearm" pos="{} 0 0" quat="{}">"#,
+        f(UPPER_ARM_M),
+        hq("elbow")
+    );
     joint_xml(out, j("elbow"), pitch_axis);
     let _ = writeln!(
         out,
@@ -316,7 +444,12 @@ pub fn write_body(out: &mut String, spec: &RobotSpec) {
         f(FOREARM_M - 0.04),
         f(M_FORE)
     );
-    let _ = writeln!(out, r#"<body name="wrist" pos="{} 0 0" quat="{}">"#, f(FOREARM_M), hq("wrist_pitch"));
+    let _ = writeln!(
+        out,
+        r#"<body name="wrist" pos="{} 0 0" quat="{}">"#,
+        f(FOREARM_M),
+        hq("wrist_pitch")
+    );
     joint_xml(out, j("wrist_pitch"), pitch_axis);
     let _ = writeln!(
         out,
@@ -339,7 +472,10 @@ pub fn write_body(out: &mut String, spec: &RobotSpec) {
         r#"<site name="{EE_SITE}" pos="{} 0 0" size="0.01" rgba="1 0 0 1" group="4"/>"#,
         f(WRIST_TO_EE_M - 0.04)
     );
-    for (body, pad, sign) in [(FINGER_L_BODY, FINGER_L_PAD, 1.0), (FINGER_R_BODY, FINGER_R_PAD, -1.0)] {
+    for (body, pad, sign) in [
+        (FINGER_L_BODY, FINGER_L_PAD, 1.0),
+        (FINGER_R_BODY, FINGER_R_PAD, -1.0),
+    ] {
         let q = j(body).home_q;
         let _ = writeln!(out, r#"<body name="{body}" pos="0.04 {} 0">"#, f(sign * q));
         let mut jj = j(body).clone();
@@ -347,7 +483,7 @@ pub fn write_body(out: &mut String, spec: &RobotSpec) {
         joint_xml(out, &jj, [0.0, sign, 0.0]);
         let _ = writeln!(
             out,
-            r#"<geom name="{pad}" class="robot_arm" type="box" size="0.03 0.006 0.015" pos="0.035 {} 0" mass="{}" friction="1.2 0.005 0.0001" rgba="0.1 0.1 0.1 1"/>"#,
+            r#"<geom name="{pad}" class="robot_arm" type="box" size="0.03 0.006 0.015" pos="0.035 {} 0" mass="{}" friction="1.2 0.005 0.0001" solimp="0.95 0.99 0.001" solref="0.01 1" rgba="0.1 0.1 0.1 1"/>"#,
             f(sign * 0.006),
             f(M_FINGER)
         );
@@ -369,7 +505,13 @@ pub fn write_actuators(out: &mut String, spec: &RobotSpec) {
         );
         match a.kind {
             ActuatorKind::Velocity { kv } => {
-                let _ = writeln!(out, r#"<velocity name="{}" joint="{}" kv="{}" {range}/>"#, a.name, a.joint, f(kv));
+                let _ = writeln!(
+                    out,
+                    r#"<velocity name="{}" joint="{}" kv="{}" {range}/>"#,
+                    a.name,
+                    a.joint,
+                    f(kv)
+                );
             }
             ActuatorKind::Position { kp, bias_n } => {
                 let _ = writeln!(

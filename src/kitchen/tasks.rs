@@ -4,7 +4,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::layout::{ArticulationKind, KitchenSpec, ObjectCategory, Pose2, RegionKind, StationKind};
+use super::layout::{
+    ArticulationKind, KitchenSpec, ObjectCategory, Pose2, RegionKind, StationKind,
+};
 
 /// Read-only privileged state that predicates evaluate on (implemented by the kitchen env).
 pub trait WorldView {
@@ -162,28 +164,40 @@ impl Step {
     pub fn station_kind(self) -> StationKind {
         match self {
             Step::PickPlace { to, .. } => to.station_kind(),
-            Step::Articulate { fixture, .. } | Step::Press { fixture } | Step::TurnOn { fixture } => {
-                fixture.station_kind()
-            }
+            Step::Articulate { fixture, .. }
+            | Step::Press { fixture }
+            | Step::TurnOn { fixture } => fixture.station_kind(),
             Step::Navigate { to } => to.station_kind(),
         }
     }
 
     pub fn prompt(self, object: &str) -> String {
         match self {
-            Step::PickPlace { from, to } => format!("pick the {object} {} and place it {}", from.from_phrase(), to.phrase()),
-            Step::Articulate { fixture, open } => format!("{} {}", if open { "open" } else { "close" }, fixture.noun()),
+            Step::PickPlace { from, to } => format!(
+                "pick the {object} {} and place it {}",
+                from.from_phrase(),
+                to.phrase()
+            ),
+            Step::Articulate { fixture, open } => {
+                format!("{} {}", if open { "open" } else { "close" }, fixture.noun())
+            }
             Step::Press { fixture } => format!("press {}", fixture.noun()),
-            Step::TurnOn { fixture } => format!("turn on {}", fixture.noun().replace("the stove knob", "the stove")),
-            Step::Navigate { to } => format!("go to the {}", match to {
-                Place::Counter => "counter",
-                Place::Sink => "sink",
-                Place::Cabinet => "cabinet",
-                Place::Drawers => "drawers",
-                Place::Microwave => "microwave",
-                Place::Dining => "dining counter",
-                Place::Stove => "stove",
-            }),
+            Step::TurnOn { fixture } => format!(
+                "turn on {}",
+                fixture.noun().replace("the stove knob", "the stove")
+            ),
+            Step::Navigate { to } => format!(
+                "go to the {}",
+                match to {
+                    Place::Counter => "counter",
+                    Place::Sink => "sink",
+                    Place::Cabinet => "cabinet",
+                    Place::Drawers => "drawers",
+                    Place::Microwave => "microwave",
+                    Place::Dining => "dining counter",
+                    Place::Stove => "stove",
+                }
+            ),
         }
     }
 }
@@ -230,7 +244,9 @@ impl TaskDef {
         per_step + 60
     }
     pub fn needs_object(&self) -> bool {
-        self.steps.iter().any(|s| matches!(s, Step::PickPlace { .. }))
+        self.steps
+            .iter()
+            .any(|s| matches!(s, Step::PickPlace { .. }))
     }
     /// does the task require driving the base between stations
     pub fn needs_base_motion(&self) -> bool {
@@ -249,7 +265,11 @@ impl TaskDef {
                 stations.push(from.station_kind());
             }
         }
-        stations.windows(2).any(|w| w[0] != w[1]) || self.steps.iter().any(|s| matches!(s, Step::Navigate { .. }))
+        stations.windows(2).any(|w| w[0] != w[1])
+            || self
+                .steps
+                .iter()
+                .any(|s| matches!(s, Step::Navigate { .. }))
     }
 }
 
@@ -265,7 +285,12 @@ pub const GRASPABLE: [ObjectCategory; 7] = [
 ];
 
 /// Small enough for the drawer, cabinet and microwave.
-pub const COMPACT: [ObjectCategory; 4] = [ObjectCategory::Fruit, ObjectCategory::Can, ObjectCategory::Box, ObjectCategory::Cup];
+pub const COMPACT: [ObjectCategory; 4] = [
+    ObjectCategory::Fruit,
+    ObjectCategory::Can,
+    ObjectCategory::Box,
+    ObjectCategory::Cup,
+];
 
 /// Every task checkvla knows.
 pub fn registry() -> Vec<TaskDef> {
@@ -274,7 +299,12 @@ pub fn registry() -> Vec<TaskDef> {
     use Place::*;
     use Step::*;
     use TaskKind::*;
-    let t = |name, kind, instruction, steps: Vec<Step>, init: Vec<InitOp>, objects: &[ObjectCategory]| TaskDef {
+    let t = |name,
+             kind,
+             instruction,
+             steps: Vec<Step>,
+             init: Vec<InitOp>,
+             objects: &[ObjectCategory]| TaskDef {
         name,
         kind,
         instruction,
@@ -354,7 +384,11 @@ pub fn task(name: &str) -> anyhow::Result<TaskDef> {
     let close = crate::mujoco::closest_names(name, names.iter().copied());
     anyhow::bail!(
         "unknown task `{name}`{}; valid tasks: {}",
-        if close.is_empty() { String::new() } else { format!(" (did you mean {}?)", close.join(", ")) },
+        if close.is_empty() {
+            String::new()
+        } else {
+            format!(" (did you mean {}?)", close.join(", "))
+        },
         names.join(", ")
     )
 }
@@ -366,27 +400,54 @@ pub fn task(name: &str) -> anyhow::Result<TaskDef> {
 #[serde(tag = "pred", rename_all = "snake_case")]
 pub enum Predicate {
     /// object inside a region (with margin) and the gripper released it and moved away
-    ObjectInRegion { object: String, region: String, margin_m: f64, gripper_far_m: f64 },
+    ObjectInRegion {
+        object: String,
+        region: String,
+        margin_m: f64,
+        gripper_far_m: f64,
+    },
     /// normalised articulation ≥ at_least (or ≤ at_most)
-    Articulation { name: String, at_least: Option<f64>, at_most: Option<f64> },
+    Articulation {
+        name: String,
+        at_least: Option<f64>,
+        at_most: Option<f64>,
+    },
     /// the base within `tol_m` (and `tol_yaw_rad`) of a navigation pose
-    BaseAt { pose: Pose2, tol_m: f64, tol_yaw_rad: f64 },
+    BaseAt {
+        pose: Pose2,
+        tol_m: f64,
+        tol_yaw_rad: f64,
+    },
 }
 
 impl Predicate {
     pub fn holds(&self, w: &dyn WorldView) -> bool {
         match self {
-            Predicate::ObjectInRegion { object, region, margin_m, gripper_far_m } => {
+            Predicate::ObjectInRegion {
+                object,
+                region,
+                margin_m,
+                gripper_far_m,
+            } => {
                 let p = w.object_pos(object);
                 let e = w.ee_pos();
-                let far = (0..3).map(|i| (p[i] - e[i]).powi(2)).sum::<f64>().sqrt() > *gripper_far_m;
+                let far =
+                    (0..3).map(|i| (p[i] - e[i]).powi(2)).sum::<f64>().sqrt() > *gripper_far_m;
                 w.in_region(region, p, *margin_m) && far && !w.grasped(object)
             }
-            Predicate::Articulation { name, at_least, at_most } => {
+            Predicate::Articulation {
+                name,
+                at_least,
+                at_most,
+            } => {
                 let q = w.articulation(name);
                 at_least.is_none_or(|lo| q >= lo) && at_most.is_none_or(|hi| q <= hi)
             }
-            Predicate::BaseAt { pose, tol_m, tol_yaw_rad } => {
+            Predicate::BaseAt {
+                pose,
+                tol_m,
+                tol_yaw_rad,
+            } => {
                 let b = w.base_pose();
                 let d = (b.x_m - pose.x_m).hypot(b.y_m - pose.y_m);
                 let dyaw = wrap(b.yaw_rad - pose.yaw_rad).abs();
@@ -441,22 +502,47 @@ pub const CLOSED_AT_MOST: f64 = 0.05;
 pub const REGION_MARGIN_M: f64 = 0.005;
 pub const GRIPPER_FAR_M: f64 = 0.10;
 
-fn articulation_for<'a>(spec: &'a KitchenSpec, fixture: Fixture) -> anyhow::Result<&'a super::layout::Articulation> {
+fn articulation_for<'a>(
+    spec: &'a KitchenSpec,
+    fixture: Fixture,
+) -> anyhow::Result<&'a super::layout::Articulation> {
     let st = spec
         .station_of_kind(fixture.station_kind())
-        .ok_or_else(|| anyhow::anyhow!("kitchen {} has no {:?} station", spec.seed, fixture.station_kind()))?;
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "kitchen {} has no {:?} station",
+                spec.seed,
+                fixture.station_kind()
+            )
+        })?;
     st.articulations
         .iter()
         .find(|a| a.kind == fixture.articulation_kind())
-        .ok_or_else(|| anyhow::anyhow!("kitchen {} station {} has no {:?}", spec.seed, st.name, fixture.articulation_kind()))
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "kitchen {} station {} has no {:?}",
+                spec.seed,
+                st.name,
+                fixture.articulation_kind()
+            )
+        })
 }
 
 /// The region of `place` in `spec` (the first one of its kind; drawers: the top drawer).
 pub fn region_for(spec: &KitchenSpec, place: Place) -> anyhow::Result<String> {
     spec.regions()
-        .find(|r| r.kind == place.region_kind() && (place != Place::Counter || r.name.starts_with("counter")))
+        .find(|r| {
+            r.kind == place.region_kind()
+                && (place != Place::Counter || r.name.starts_with("counter"))
+        })
         .map(|r| r.name.clone())
-        .ok_or_else(|| anyhow::anyhow!("kitchen {} has no {:?} region", spec.seed, place.region_kind()))
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "kitchen {} has no {:?} region",
+                spec.seed,
+                place.region_kind()
+            )
+        })
 }
 
 pub fn station_for(spec: &KitchenSpec, place: Place) -> anyhow::Result<&super::layout::Station> {
@@ -469,20 +555,31 @@ pub fn station_for(spec: &KitchenSpec, place: Place) -> anyhow::Result<&super::l
 
 impl TaskDef {
     /// Bind to a kitchen with a chosen task object (None for tasks without one).
-    pub fn bind(&self, spec: &KitchenSpec, object: Option<(&str, ObjectCategory)>) -> anyhow::Result<BoundTask> {
+    pub fn bind(
+        &self,
+        spec: &KitchenSpec,
+        object: Option<(&str, ObjectCategory)>,
+    ) -> anyhow::Result<BoundTask> {
         let obj_name = object.map(|(n, _)| n.to_string());
         let cat = object.map(|(_, c)| c.as_str().to_string());
         let mut subgoals = Vec::new();
         for &step in &self.steps {
-            let station = spec
-                .station_of_kind(step.station_kind())
-                .ok_or_else(|| anyhow::anyhow!("kitchen {} lacks a {:?}", spec.seed, step.station_kind()))?;
+            let station = spec.station_of_kind(step.station_kind()).ok_or_else(|| {
+                anyhow::anyhow!("kitchen {} lacks a {:?}", spec.seed, step.station_kind())
+            })?;
             let (predicate, latching, articulation, region) = match step {
                 Step::PickPlace { to, .. } => {
                     let region = region_for(spec, to)?;
-                    let object = obj_name.clone().ok_or_else(|| anyhow::anyhow!("task {} needs an object", self.name))?;
+                    let object = obj_name
+                        .clone()
+                        .ok_or_else(|| anyhow::anyhow!("task {} needs an object", self.name))?;
                     (
-                        Predicate::ObjectInRegion { object, region: region.clone(), margin_m: REGION_MARGIN_M, gripper_far_m: GRIPPER_FAR_M },
+                        Predicate::ObjectInRegion {
+                            object,
+                            region: region.clone(),
+                            margin_m: REGION_MARGIN_M,
+                            gripper_far_m: GRIPPER_FAR_M,
+                        },
                         false,
                         None,
                         Some(region),
@@ -491,16 +588,28 @@ impl TaskDef {
                 Step::Articulate { fixture, open } => {
                     let a = articulation_for(spec, fixture)?;
                     let p = if open {
-                        Predicate::Articulation { name: a.name.clone(), at_least: Some(OPEN_AT_LEAST), at_most: None }
+                        Predicate::Articulation {
+                            name: a.name.clone(),
+                            at_least: Some(OPEN_AT_LEAST),
+                            at_most: None,
+                        }
                     } else {
-                        Predicate::Articulation { name: a.name.clone(), at_least: None, at_most: Some(CLOSED_AT_MOST) }
+                        Predicate::Articulation {
+                            name: a.name.clone(),
+                            at_least: None,
+                            at_most: Some(CLOSED_AT_MOST),
+                        }
                     };
                     (p, false, Some(a.name.clone()), None)
                 }
                 Step::Press { fixture } | Step::TurnOn { fixture } => {
                     let a = articulation_for(spec, fixture)?;
                     (
-                        Predicate::Articulation { name: a.name.clone(), at_least: Some(OPEN_AT_LEAST), at_most: None },
+                        Predicate::Articulation {
+                            name: a.name.clone(),
+                            at_least: Some(OPEN_AT_LEAST),
+                            at_most: None,
+                        },
                         true,
                         Some(a.name.clone()),
                         None,
@@ -508,7 +617,16 @@ impl TaskDef {
                 }
                 Step::Navigate { to } => {
                     let st = station_for(spec, to)?;
-                    (Predicate::BaseAt { pose: st.nav_pose_in_world, tol_m: 0.15, tol_yaw_rad: 0.3 }, true, None, None)
+                    (
+                        Predicate::BaseAt {
+                            pose: st.nav_pose_in_world,
+                            tol_m: 0.15,
+                            tol_yaw_rad: 0.3,
+                        },
+                        true,
+                        None,
+                        None,
+                    )
                 }
             };
             subgoals.push(Subgoal {
@@ -524,7 +642,9 @@ impl TaskDef {
         Ok(BoundTask {
             name: self.name.to_string(),
             kind: self.kind,
-            instruction: self.instruction.replace("{object}", cat.as_deref().unwrap_or("object")),
+            instruction: self
+                .instruction
+                .replace("{object}", cat.as_deref().unwrap_or("object")),
             object: obj_name,
             object_category: cat,
             subgoals,
@@ -563,7 +683,12 @@ pub struct TaskState {
 
 impl TaskState {
     pub fn new(task: &BoundTask) -> TaskState {
-        TaskState { done: vec![false; task.subgoals.len()], regressions: 0, last_grasp_tick: None, grasp_lost_ticks: Vec::new() }
+        TaskState {
+            done: vec![false; task.subgoals.len()],
+            regressions: 0,
+            last_grasp_tick: None,
+            grasp_lost_ticks: Vec::new(),
+        }
     }
 
     /// index of the first subgoal not done yet
@@ -604,12 +729,17 @@ impl TaskState {
     /// every subgoal done and every non-latching one still holding
     pub fn success(&self, task: &BoundTask, w: &dyn WorldView) -> bool {
         self.done.iter().all(|d| *d)
-            && task.subgoals.iter().all(|sg| sg.latching || sg.predicate.holds(w))
+            && task
+                .subgoals
+                .iter()
+                .all(|sg| sg.latching || sg.predicate.holds(w))
     }
 
     /// The phase of the current tick from the current subgoal and privileged state.
     pub fn phase(&self, task: &BoundTask, spec: &KitchenSpec, w: &dyn WorldView) -> Phase {
-        let Some(i) = self.current() else { return Phase::Done };
+        let Some(i) = self.current() else {
+            return Phase::Done;
+        };
         let sg = &task.subgoals[i];
         if let Step::Navigate { .. } = sg.step {
             return Phase::Navigation;
@@ -619,7 +749,11 @@ impl TaskState {
             (Step::PickPlace { .. }, Some(obj)) if !w.grasped(obj) => spec
                 .stations
                 .iter()
-                .find(|s| s.regions.iter().any(|r| w.in_region(&r.name, w.object_pos(obj), -0.05)))
+                .find(|s| {
+                    s.regions
+                        .iter()
+                        .any(|r| w.in_region(&r.name, w.object_pos(obj), -0.05))
+                })
                 .map(|s| s.name.clone())
                 .unwrap_or_else(|| sg.station.clone()),
             _ => sg.station.clone(),
@@ -672,21 +806,31 @@ mod tests {
             self.grasped.as_deref() == Some(o)
         }
         fn base_pose(&self) -> Pose2 {
-            self.base.unwrap_or(Pose2 { x_m: 0.0, y_m: 0.0, yaw_rad: 0.0 })
+            self.base.unwrap_or(Pose2 {
+                x_m: 0.0,
+                y_m: 0.0,
+                yaw_rad: 0.0,
+            })
         }
     }
 
     fn world() -> Fake {
         let mut w = Fake::default();
         w.objects.insert("cup".into(), [1.0, 0.0, 0.9]);
-        w.regions.insert("sink_basin".into(), ([1.0, 0.0, 0.85], [0.2, 0.2, 0.1]));
+        w.regions
+            .insert("sink_basin".into(), ([1.0, 0.0, 0.85], [0.2, 0.2, 0.1]));
         w.joints.insert("drawer".into(), 0.0);
         w.ee = [0.0, 0.0, 1.2];
         w
     }
 
     fn in_sink() -> Predicate {
-        Predicate::ObjectInRegion { object: "cup".into(), region: "sink_basin".into(), margin_m: 0.005, gripper_far_m: 0.1 }
+        Predicate::ObjectInRegion {
+            object: "cup".into(),
+            region: "sink_basin".into(),
+            margin_m: 0.005,
+            gripper_far_m: 0.1,
+        }
     }
 
     #[test]
@@ -714,9 +858,24 @@ mod tests {
     #[test]
     fn articulation_thresholds_are_open_at_095_and_closed_at_005() {
         let mut w = world();
-        let open = Predicate::Articulation { name: "drawer".into(), at_least: Some(OPEN_AT_LEAST), at_most: None };
-        let closed = Predicate::Articulation { name: "drawer".into(), at_least: None, at_most: Some(CLOSED_AT_MOST) };
-        for (q, o, c) in [(0.0, false, true), (0.05, false, true), (0.06, false, false), (0.94, false, false), (0.95, true, false), (1.0, true, false)] {
+        let open = Predicate::Articulation {
+            name: "drawer".into(),
+            at_least: Some(OPEN_AT_LEAST),
+            at_most: None,
+        };
+        let closed = Predicate::Articulation {
+            name: "drawer".into(),
+            at_least: None,
+            at_most: Some(CLOSED_AT_MOST),
+        };
+        for (q, o, c) in [
+            (0.0, false, true),
+            (0.05, false, true),
+            (0.06, false, false),
+            (0.94, false, false),
+            (0.95, true, false),
+            (1.0, true, false),
+        ] {
             w.joints.insert("drawer".into(), q);
             assert_eq!(open.holds(&w), o, "open at {q}");
             assert_eq!(closed.holds(&w), c, "closed at {q}");
@@ -726,18 +885,41 @@ mod tests {
     #[test]
     fn base_at_checks_distance_and_heading() {
         let mut w = world();
-        let p = Predicate::BaseAt { pose: Pose2 { x_m: 1.0, y_m: 1.0, yaw_rad: 3.1 }, tol_m: 0.15, tol_yaw_rad: 0.3 };
-        w.base = Some(Pose2 { x_m: 1.1, y_m: 1.0, yaw_rad: -3.1 }); // heading wraps around ±π
+        let p = Predicate::BaseAt {
+            pose: Pose2 {
+                x_m: 1.0,
+                y_m: 1.0,
+                yaw_rad: 3.1,
+            },
+            tol_m: 0.15,
+            tol_yaw_rad: 0.3,
+        };
+        w.base = Some(Pose2 {
+            x_m: 1.1,
+            y_m: 1.0,
+            yaw_rad: -3.1,
+        }); // heading wraps around ±π
         assert!(p.holds(&w));
-        w.base = Some(Pose2 { x_m: 1.3, y_m: 1.0, yaw_rad: 3.1 });
+        w.base = Some(Pose2 {
+            x_m: 1.3,
+            y_m: 1.0,
+            yaw_rad: 3.1,
+        });
         assert!(!p.holds(&w));
-        w.base = Some(Pose2 { x_m: 1.0, y_m: 1.0, yaw_rad: 2.5 });
+        w.base = Some(Pose2 {
+            x_m: 1.0,
+            y_m: 1.0,
+            yaw_rad: 2.5,
+        });
         assert!(!p.holds(&w));
     }
 
     fn two_step_task() -> BoundTask {
         let sg = |predicate, latching| Subgoal {
-            step: Step::Articulate { fixture: Fixture::Drawer, open: true },
+            step: Step::Articulate {
+                fixture: Fixture::Drawer,
+                open: true,
+            },
             prompt: String::new(),
             predicate,
             latching,
@@ -752,7 +934,14 @@ mod tests {
             object: Some("cup".into()),
             object_category: Some("cup".into()),
             subgoals: vec![
-                sg(Predicate::Articulation { name: "drawer".into(), at_least: Some(0.95), at_most: None }, false),
+                sg(
+                    Predicate::Articulation {
+                        name: "drawer".into(),
+                        at_least: Some(0.95),
+                        at_most: None,
+                    },
+                    false,
+                ),
                 sg(in_sink(), false),
             ],
             horizon_ticks: 100,
@@ -811,9 +1000,16 @@ mod tests {
         assert!(count(TaskKind::CompositeSeen) >= 8);
         assert!(count(TaskKind::CompositeUnseen) >= 4);
         let composites: Vec<&TaskDef> = all.iter().filter(|t| t.kind != TaskKind::Atomic).collect();
-        assert!(composites.iter().all(|t| (2..=5).contains(&t.steps.len())), "composites chain 2-5 subgoals");
+        assert!(
+            composites.iter().all(|t| (2..=5).contains(&t.steps.len())),
+            "composites chain 2-5 subgoals"
+        );
         let moving = composites.iter().filter(|t| t.needs_base_motion()).count();
-        assert!(2 * moving >= composites.len(), "{moving} of {} composites move the base", composites.len());
+        assert!(
+            2 * moving >= composites.len(),
+            "{moving} of {} composites move the base",
+            composites.len()
+        );
         let mut names: Vec<&str> = all.iter().map(|t| t.name).collect();
         names.sort();
         names.dedup();
@@ -823,7 +1019,12 @@ mod tests {
     #[test]
     fn an_unknown_task_lists_the_valid_ones() {
         let e = task("pick-counter-to-snk").unwrap_err().to_string();
-        assert!(e.contains("did you mean") && e.contains("pick-counter-to-sink") && e.contains("open-drawer"), "{e}");
+        assert!(
+            e.contains("did you mean")
+                && e.contains("pick-counter-to-sink")
+                && e.contains("open-drawer"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -832,7 +1033,9 @@ mod tests {
             let spec = crate::kitchen::generate_spec(seed);
             for t in registry() {
                 let obj = spec.objects.first().map(|o| (o.name.as_str(), o.category));
-                let b = t.bind(&spec, obj).unwrap_or_else(|e| panic!("{} in kitchen {seed}: {e}", t.name));
+                let b = t
+                    .bind(&spec, obj)
+                    .unwrap_or_else(|e| panic!("{} in kitchen {seed}: {e}", t.name));
                 assert_eq!(b.subgoals.len(), t.steps.len());
                 assert!(!b.instruction.contains('{'));
             }

@@ -3,14 +3,16 @@
 
 use std::sync::Arc;
 
-use super::layout::{Pose2, FOOT_DROP_M};
+use super::layout::Pose2;
 use super::robot::{self, FOREARM_M, SHOULDER_X_M, SHOULDER_Z0_M, UPPER_ARM_M, WRIST_TO_EE_M};
 use super::*;
 use crate::mujoco::{Data, Model};
 
 fn load(spec: &KitchenSpec) -> (Arc<Model>, Data) {
     let xml = kitchen_mjcf(spec);
-    let model = Arc::new(Model::from_xml_str(&format!("kitchen_{}", spec.seed), &xml).expect("MJCF compiles"));
+    let model = Arc::new(
+        Model::from_xml_str(&format!("kitchen_{}", spec.seed), &xml).expect("MJCF compiles"),
+    );
     let mut data = Data::new(&model).expect("data");
     data.ctrl_mut().copy_from_slice(&spec.robot.home_ctrl());
     data.forward().expect("forward");
@@ -68,21 +70,43 @@ fn layouts_have_every_station_kind_and_objects_apart_inside_the_room() {
             StationKind::Stove,
             StationKind::Dining,
         ] {
-            assert!(spec.station_of_kind(kind).is_some(), "seed {seed}: no {kind:?}");
+            assert!(
+                spec.station_of_kind(kind).is_some(),
+                "seed {seed}: no {kind:?}"
+            );
         }
         let n = spec.objects.len();
         assert!((3..=6).contains(&n), "seed {seed}: {n} objects");
-        let drawers = spec.articulations().filter(|a| a.kind == ArticulationKind::Drawer).count();
-        let knobs = spec.articulations().filter(|a| a.kind == ArticulationKind::Knob).count();
+        let drawers = spec
+            .articulations()
+            .filter(|a| a.kind == ArticulationKind::Drawer)
+            .count();
+        let knobs = spec
+            .articulations()
+            .filter(|a| a.kind == ArticulationKind::Knob)
+            .count();
         assert!(drawers >= 2 && knobs >= 2);
         let room = spec.room;
         let fa = room.free_area_in_world;
         for st in &spec.stations {
             let nav = st.nav_pose_in_world;
-            assert!(nav.x_m > fa[0] + 0.3 && nav.x_m < fa[2] - 0.3 && nav.y_m > fa[1] + 0.3 && nav.y_m < fa[3] - 0.3);
-            for corner in [[-st.depth_m, -st.width_m / 2.0, 0.0], [0.0, st.width_m / 2.0, 0.0]] {
+            assert!(
+                nav.x_m > fa[0] + 0.3
+                    && nav.x_m < fa[2] - 0.3
+                    && nav.y_m > fa[1] + 0.3
+                    && nav.y_m < fa[3] - 0.3
+            );
+            for corner in [
+                [-st.depth_m, -st.width_m / 2.0, 0.0],
+                [0.0, st.width_m / 2.0, 0.0],
+            ] {
                 let p = st.world_from_station.apply(corner);
-                assert!(p[0] >= -1e-9 && p[0] <= room.size_x_m + 1e-9 && p[1] >= -1e-9 && p[1] <= room.size_y_m + 1e-9);
+                assert!(
+                    p[0] >= -1e-9
+                        && p[0] <= room.size_x_m + 1e-9
+                        && p[1] >= -1e-9
+                        && p[1] <= room.size_y_m + 1e-9
+                );
             }
         }
         // station footprints do not overlap
@@ -90,13 +114,17 @@ fn layouts_have_every_station_kind_and_objects_apart_inside_the_room() {
             for b in &spec.stations[i + 1..] {
                 let fa_ = footprint(a);
                 let fb = footprint(b);
-                let overlap = fa_[0] < fb[2] - 1e-6 && fb[0] < fa_[2] - 1e-6 && fa_[1] < fb[3] - 1e-6 && fb[1] < fa_[3] - 1e-6;
+                let overlap = fa_[0] < fb[2] - 1e-6
+                    && fb[0] < fa_[2] - 1e-6
+                    && fa_[1] < fb[3] - 1e-6
+                    && fb[1] < fa_[3] - 1e-6;
                 assert!(!overlap, "seed {seed}: {} overlaps {}", a.name, b.name);
             }
         }
         for (i, a) in spec.objects.iter().enumerate() {
             for b in &spec.objects[i + 1..] {
-                let d = (a.p_in_world[0] - b.p_in_world[0]).hypot(a.p_in_world[1] - b.p_in_world[1]);
+                let d =
+                    (a.p_in_world[0] - b.p_in_world[0]).hypot(a.p_in_world[1] - b.p_in_world[1]);
                 assert!(
                     d >= a.shape.footprint_radius_m() + b.shape.footprint_radius_m(),
                     "seed {seed}: {} and {} overlap",
@@ -107,15 +135,27 @@ fn layouts_have_every_station_kind_and_objects_apart_inside_the_room() {
             let st = spec.station(&a.station).unwrap();
             let region = spec.region(&a.region).unwrap();
             let p = st.world_from_station.apply_inverse(a.p_in_world);
-            assert!(region.contains_in_body(p, 0.0), "seed {seed}: {} not in {}", a.name, region.name);
+            assert!(
+                region.contains_in_body(p, 0.0),
+                "seed {seed}: {} not in {}",
+                a.name,
+                region.name
+            );
         }
     }
 }
 
 fn footprint(st: &Station) -> [f64; 4] {
-    let a = st.world_from_station.apply([-st.depth_m, -st.width_m / 2.0, 0.0]);
+    let a = st
+        .world_from_station
+        .apply([-st.depth_m, -st.width_m / 2.0, 0.0]);
     let b = st.world_from_station.apply([0.0, st.width_m / 2.0, 0.0]);
-    [a[0].min(b[0]), a[1].min(b[1]), a[0].max(b[0]), a[1].max(b[1])]
+    [
+        a[0].min(b[0]),
+        a[1].min(b[1]),
+        a[0].max(b[0]),
+        a[1].max(b[1]),
+    ]
 }
 
 #[test]
@@ -130,28 +170,58 @@ fn every_seed_in_0_to_20_compiles_and_rests_for_2_s_without_warnings() {
             model.geom(&a.handle_geom).unwrap();
             model.site(&a.handle_site).unwrap();
         }
-        for s in [&spec.robot.ee_site, &spec.robot.head_cam_site, &spec.robot.wrist_cam_site] {
+        for s in [
+            &spec.robot.ee_site,
+            &spec.robot.head_cam_site,
+            &spec.robot.wrist_cam_site,
+        ] {
             model.site(s).unwrap();
         }
         let q0: Vec<f64> = data.qpos().to_vec();
         step_clean(&mut data, 400);
-        assert!(data.ncon() < NCONMAX / 4, "seed {seed}: {} contacts at rest", data.ncon());
+        assert!(
+            data.ncon() < NCONMAX / 4,
+            "seed {seed}: {} contacts at rest",
+            data.ncon()
+        );
         for o in &spec.objects {
             let a = qadr(&model, &o.joint);
-            let moved = (0..3).map(|i| (data.qpos()[a + i] - q0[a + i]).powi(2)).sum::<f64>().sqrt();
-            assert!(moved < 0.002, "seed {seed}: {} moved {moved} m at rest", o.name);
+            let moved = (0..3)
+                .map(|i| (data.qpos()[a + i] - q0[a + i]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(
+                moved < 0.002,
+                "seed {seed}: {} moved {moved} m at rest",
+                o.name
+            );
             let v = dadr(&model, &o.joint);
-            let speed = (0..3).map(|i| data.qvel()[v + i].powi(2)).sum::<f64>().sqrt();
-            assert!(speed < 1e-3, "seed {seed}: {} still moving at {speed} m/s", o.name);
+            let speed = (0..3)
+                .map(|i| data.qvel()[v + i].powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(
+                speed < 1e-3,
+                "seed {seed}: {} still moving at {speed} m/s",
+                o.name
+            );
         }
         for j in &spec.robot.joints {
             let a = qadr(&model, &j.name);
             let err = (data.qpos()[a] - j.home_q).abs();
-            assert!(err < 0.01, "seed {seed}: robot joint {} sagged {err}", j.name);
+            assert!(
+                err < 0.01,
+                "seed {seed}: robot joint {} sagged {err}",
+                j.name
+            );
         }
         for a in spec.articulations() {
             let q = data.qpos()[qadr(&model, &a.joint)];
-            assert!(a.normalised(q).abs() < 0.01, "seed {seed}: {} drifted to {q}", a.name);
+            assert!(
+                a.normalised(q).abs() < 0.01,
+                "seed {seed}: {} drifted to {q}",
+                a.name
+            );
         }
     }
 }
@@ -170,13 +240,29 @@ fn drawers_slide_open_stop_at_their_limit_and_close_again() {
     for seed in [0u64, 3, 11] {
         let spec = generate_spec(seed);
         let (model, mut data) = load(&spec);
-        for a in spec.articulations().filter(|a| a.kind == ArticulationKind::Drawer) {
+        for a in spec
+            .articulations()
+            .filter(|a| a.kind == ArticulationKind::Drawer)
+        {
             let q = push_joint(&model, &mut data, &a.joint, 40.0, 1.5);
-            assert!((q - a.range[1]).abs() < 0.005, "seed {seed}: {} at {q}, limit {}", a.name, a.range[1]);
+            assert!(
+                (q - a.range[1]).abs() < 0.005,
+                "seed {seed}: {} at {q}, limit {}",
+                a.name,
+                a.range[1]
+            );
             let q = push_joint(&model, &mut data, &a.joint, 0.0, 0.5);
-            assert!((q - a.range[1]).abs() < 0.01, "seed {seed}: open {} did not stay ({q})", a.name);
+            assert!(
+                (q - a.range[1]).abs() < 0.01,
+                "seed {seed}: open {} did not stay ({q})",
+                a.name
+            );
             let q = push_joint(&model, &mut data, &a.joint, -40.0, 1.5);
-            assert!(q.abs() < 0.005, "seed {seed}: {} did not close ({q})", a.name);
+            assert!(
+                q.abs() < 0.005,
+                "seed {seed}: {} did not close ({q})",
+                a.name
+            );
         }
     }
 }
@@ -186,16 +272,31 @@ fn cabinet_and_microwave_doors_swing_open_outward_on_their_hinges() {
     for seed in [0u64, 5, 8] {
         let spec = generate_spec(seed);
         let (model, mut data) = load(&spec);
-        for a in spec.articulations().filter(|a| a.kind == ArticulationKind::Door) {
+        for a in spec
+            .articulations()
+            .filter(|a| a.kind == ArticulationKind::Door)
+        {
             let st = spec.station(&a.station).unwrap();
             let site = model.site(&a.handle_site).unwrap();
             let before = st.world_from_station.apply_inverse(data.site_xpos(site));
             let q = push_joint(&model, &mut data, &a.joint, 3.0, 1.5);
-            assert!((q - a.range[1]).abs() < 0.03, "seed {seed}: {} at {q}", a.name);
+            assert!(
+                (q - a.range[1]).abs() < 0.03,
+                "seed {seed}: {} at {q}",
+                a.name
+            );
             let after = st.world_from_station.apply_inverse(data.site_xpos(site));
-            assert!(after[0] > before[0] + 0.2, "seed {seed}: {} handle did not swing outward", a.name);
+            assert!(
+                after[0] > before[0] + 0.2,
+                "seed {seed}: {} handle did not swing outward",
+                a.name
+            );
             let q = push_joint(&model, &mut data, &a.joint, -3.0, 1.5);
-            assert!(q.abs() < 0.03, "seed {seed}: {} did not close ({q})", a.name);
+            assert!(
+                q.abs() < 0.03,
+                "seed {seed}: {} did not close ({q})",
+                a.name
+            );
         }
     }
 }
@@ -215,20 +316,31 @@ fn microwave_button_presses_in_and_returns_by_its_spring() {
 fn stove_knobs_turn_and_hold_their_angle() {
     let spec = generate_spec(4);
     let (model, mut data) = load(&spec);
-    for a in spec.articulations().filter(|a| a.kind == ArticulationKind::Knob) {
+    for a in spec
+        .articulations()
+        .filter(|a| a.kind == ArticulationKind::Knob)
+    {
         let q = push_joint(&model, &mut data, &a.joint, 0.2, 1.0);
         assert!(a.normalised(q) > 0.95, "{} turned to {q}", a.name);
         let q2 = push_joint(&model, &mut data, &a.joint, 0.0, 1.0);
-        assert!((q2 - q).abs() < 0.05, "{} did not hold ({q} -> {q2})", a.name);
+        assert!(
+            (q2 - q).abs() < 0.05,
+            "{} did not hold ({q} -> {q2})",
+            a.name
+        );
     }
 }
 
 /// Joint targets (shoulder_pitch, elbow, wrist_pitch) that put the ee at (x, z) of the base
 /// frame (shoulder yaw 0) with the gripper pointing straight down, elbow up.
 fn top_down_ik(x_m: f64, z_m: f64, lift_m: f64) -> [f64; 3] {
-    let (wx, wz) = (x_m - SHOULDER_X_M, z_m + WRIST_TO_EE_M - (SHOULDER_Z0_M + lift_m));
+    let (wx, wz) = (
+        x_m - SHOULDER_X_M,
+        z_m + WRIST_TO_EE_M - (SHOULDER_Z0_M + lift_m),
+    );
     let d2 = wx * wx + wz * wz;
-    let c2 = ((d2 - UPPER_ARM_M.powi(2) - FOREARM_M.powi(2)) / (2.0 * UPPER_ARM_M * FOREARM_M)).clamp(-1.0, 1.0);
+    let c2 = ((d2 - UPPER_ARM_M.powi(2) - FOREARM_M.powi(2)) / (2.0 * UPPER_ARM_M * FOREARM_M))
+        .clamp(-1.0, 1.0);
     let t2 = -c2.acos();
     let t1 = wz.atan2(wx) - (FOREARM_M * t2.sin()).atan2(UPPER_ARM_M + FOREARM_M * t2.cos());
     [t1, t2, -std::f64::consts::FRAC_PI_2 - t1 - t2]
@@ -267,7 +379,8 @@ fn grasp_scene(shape: Shape, mass_kg: f64, category: ObjectCategory) -> KitchenS
     spec
 }
 
-/// Scripted pick and swing; returns the object's worst distance from the ee while carried.
+/// Scripted pick and swing; returns how far the object slipped in the hand while carried (the
+/// worst change of its ee-frame-free offset from the ee since the fingers closed).
 fn scripted_grasp_and_swing(spec: &KitchenSpec) -> f64 {
     let (model, mut data) = load(spec);
     let obj = &spec.objects[0];
@@ -275,7 +388,13 @@ fn scripted_grasp_and_swing(spec: &KitchenSpec) -> f64 {
     let lift = 0.35;
     let centre_z = obj.p_in_world[2];
     let grasp_z = centre_z + (obj.shape.half_height_m() - 0.03).max(0.0);
-    let act = |name: &str| spec.robot.actuators.iter().position(|a| a.name == name).unwrap();
+    let act = |name: &str| {
+        spec.robot
+            .actuators
+            .iter()
+            .position(|a| a.name == name)
+            .unwrap()
+    };
     let (i_lift, i_yaw, i_sp, i_el, i_wp) = (
         act("torso_lift"),
         act("shoulder_yaw"),
@@ -305,6 +424,7 @@ fn scripted_grasp_and_swing(spec: &KitchenSpec) -> f64 {
         (c[i_sp], c[i_el], c[i_wp], c[i_yaw], c[i_fl])
     };
     let mut worst_carry = 0.0f64;
+    let mut grasp_offset: Option<[f64; 3]> = None;
     let mut checked_ik = false;
     for (k, &(dur, px, pz, yaw, fing)) in plan.iter().enumerate() {
         let [t1, t2, t3] = top_down_ik(px, pz, lift);
@@ -317,17 +437,32 @@ fn scripted_grasp_and_swing(spec: &KitchenSpec) -> f64 {
             c[i_el] = prev.1 + s * (t2 - prev.1);
             c[i_wp] = prev.2 + s * (t3 - prev.2);
             c[i_yaw] = prev.3 + s * (yaw - prev.3);
-            c[i_fl] = if fing < 0.0 { fing } else { prev.4 + s * (fing - prev.4) };
+            c[i_fl] = if fing < 0.0 {
+                fing
+            } else {
+                prev.4 + s * (fing - prev.4)
+            };
             c[i_fr] = c[i_fl];
             step_clean(&mut data, 1);
             if std::env::var_os("KITCHEN_TRACE").is_some() && i % 20 == 0 {
                 let p = data.site_xpos(ee);
                 let o = data.xpos(obj_body);
-                eprintln!("phase {k} t {:.2} ee {:.3} {:.3} {:.3} obj {:.3} {:.3} {:.3}", data.time_s(), p[0], p[1], p[2], o[0], o[1], o[2]);
+                eprintln!(
+                    "phase {k} t {:.2} ee {:.3} {:.3} {:.3} obj {:.3} {:.3} {:.3}",
+                    data.time_s(),
+                    p[0],
+                    p[1],
+                    p[2],
+                    o[0],
+                    o[1],
+                    o[2]
+                );
             }
             if k >= 3 {
-                let d = dist(data.site_xpos(ee), data.xpos(obj_body));
-                worst_carry = worst_carry.max(d);
+                let (p, o) = (data.site_xpos(ee), data.xpos(obj_body));
+                let off = [o[0] - p[0], o[1] - p[1], o[2] - p[2]];
+                let g = *grasp_offset.get_or_insert(off);
+                worst_carry = worst_carry.max(dist(off, g));
             }
         }
         if k == 1 && !checked_ik {
@@ -381,9 +516,10 @@ fn friction_grasp_lifts_and_carries_a_box_and_a_can_through_a_swing() {
     for (label, shape, mass, cat) in cases {
         let spec = grasp_scene(shape, mass, cat);
         let slip = scripted_grasp_and_swing(&spec);
-        // the object stays in the hand: within 2 cm of where it was grasped relative to ee
-        assert!(slip < 0.06, "{label}: object {slip} m from the ee while carried");
-        let _ = FOOT_DROP_M;
+        eprintln!("{label} ({mass} kg): slipped {slip:.4} m in the hand while lifted and swung");
+        // the object stays in the hand (the offset is measured in the world frame, so the
+        // swing's rotation of the hand about the object also counts, a few mm)
+        assert!(slip < 0.03, "{label}: object slipped {slip} m in the hand");
     }
 }
 
