@@ -50,6 +50,13 @@ pub trait Observation: Clone {
     fn joint_positions(&self) -> &[f32];
 }
 
+/// The kitchen's observation: the write filter watches the arm joints.
+impl Observation for checkvla_obs::Observation {
+    fn joint_positions(&self) -> &[f32] {
+        &self.proprio.arm_q
+    }
+}
+
 /// A simulated environment driven at the control rate.
 ///
 /// `snapshot`/`restore` must be exact: restoring and replaying the same actions reproduces

@@ -189,18 +189,6 @@ impl Proprio {
     }
 }
 
-impl Observation {
-    /// Joint-space configuration for the keyframe write filter's displacement signal:
-    /// torso height, arm joints, gripper opening.
-    pub fn joint_positions(&self) -> Vec<f32> {
-        let mut q = Vec::with_capacity(self.proprio.arm_q.len() + 2);
-        q.push(self.proprio.torso_m);
-        q.extend_from_slice(&self.proprio.arm_q);
-        q.push(self.proprio.gripper);
-        q
-    }
-}
-
 /// What kind of trajectory a recorded episode is (the risk head's training classes).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "class", rename_all = "snake_case")]
