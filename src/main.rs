@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -23,6 +23,24 @@ enum Command {
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
+    },
+    /// Write the MJCF of a procedurally generated kitchen (it loads in MuJoCo itself).
+    Kitchen {
+        /// kitchen seed (non-negative integer)
+        #[arg(long)]
+        seed: String,
+        /// output path of the MJCF file
+        #[arg(long)]
+        out: PathBuf,
+        /// also write the kitchen spec (stations, regions, objects) as JSON here
+        #[arg(long)]
+        spec: Option<PathBuf>,
+    },
+    /// List the tasks: kind, instruction, subtask prompts, horizon.
+    Tasks {
+        /// print JSON instead of a table
+        #[arg(long)]
+        json: bool,
     },
     /// Print the event timeline of an MCAP episode log.
     Replay {
@@ -59,6 +77,52 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Kitchen { seed, out, spec } => {
+            let seed = parse_seed(&seed)?;
+            let (kspec, xml) = checkvla::kitchen::generate(seed);
+            // compile it before writing, so a written file is known to load
+            checkvla::mujoco::Model::from_xml_str(&format!("kitchen-{seed}"), &xml)?;
+            std::fs::write(&out, &xml).with_context(|| format!("writing {}", out.display()))?;
+            if let Some(p) = spec {
+                std::fs::write(&p, serde_json::to_string_pretty(&kspec)?).with_context(|| format!("writing {}", p.display()))?;
+            }
+            println!(
+                "kitchen {seed} ({} split): {} stations, {} objects -> {}",
+                kspec.split.as_str(),
+                kspec.stations.len(),
+                kspec.objects.len(),
+                out.display()
+            );
+        }
+        Command::Tasks { json } => {
+            let all = checkvla::kitchen::tasks::registry();
+            if json {
+                let rows: Vec<serde_json::Value> = all
+                    .iter()
+                    .map(|t| {
+                        serde_json::json!({
+                            "name": t.name,
+                            "kind": t.kind.as_str(),
+                            "instruction": t.instruction,
+                            "subtasks": t.steps.iter().map(|s| s.prompt("{object}")).collect::<Vec<_>>(),
+                            "horizon_ticks": t.horizon_ticks(),
+                            "base_motion": t.needs_base_motion(),
+                        })
+                    })
+                    .collect();
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                println!("{:<26} {:<17} {:>7}  instruction / subtasks", "task", "kind", "horizon");
+                for t in &all {
+                    println!("{:<26} {:<17} {:>7}  {}", t.name, t.kind.as_str(), t.horizon_ticks(), t.instruction);
+                    if t.steps.len() > 1 {
+                        for s in &t.steps {
+                            println!("{:<52}  - {}", "", s.prompt("{object}"));
+                        }
+                    }
+                }
+            }
+        }
         Command::Replay { path } => {
             for line in checkvla::log::replay_timeline(&path)? {
                 println!("{line}");
@@ -88,4 +152,11 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// A seed given on the command line: a non-negative integer.
+fn parse_seed(s: &str) -> Result<u64> {
+    s.trim().parse::<u64>().map_err(|_| {
+        anyhow::anyhow!("malformed seed `{s}`: a seed is a non-negative integer such as 0 or 1234")
+    })
 }

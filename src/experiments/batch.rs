@@ -1,0 +1,164 @@
+//! Batches of independent jobs (episodes) on rayon with results that are written as they are
+//! produced and resumable: each finished job appends one JSON line `{"job": id, "result": …}`
+//! to the results file; a rerun skips the ids already there. Results come back sorted by job
+//! id, so the outcome does not depend on the thread count.
+
+use std::collections::BTreeMap;
+use std::fs::OpenOptions;
+use std::io::{BufRead, BufReader, IsTerminal, Write};
+use std::path::Path;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use rayon::prelude::*;
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+#[derive(Serialize, serde::Deserialize)]
+struct Line<T> {
+    job: u64,
+    result: T,
+}
+
+/// A progress line on stderr when it is a terminal; silent otherwise.
+pub struct Progress {
+    label: String,
+    total: usize,
+    done: usize,
+    start: Instant,
+    tty: bool,
+    last_draw: Instant,
+}
+
+impl Progress {
+    pub fn new(label: &str, total: usize) -> Progress {
+        Progress {
+            label: label.to_string(),
+            total,
+            done: 0,
+            start: Instant::now(),
+            tty: std::io::stderr().is_terminal(),
+            last_draw: Instant::now(),
+        }
+    }
+    pub fn inc(&mut self, n: usize) {
+        self.done += n;
+        if self.tty && (self.last_draw.elapsed().as_millis() > 100 || self.done == self.total) {
+            self.last_draw = Instant::now();
+            let frac = self.done as f64 / self.total.max(1) as f64;
+            let width = 30;
+            let filled = (frac * width as f64).round() as usize;
+            let elapsed = self.start.elapsed().as_secs_f64();
+            let eta = if self.done > 0 { elapsed / self.done as f64 * (self.total - self.done) as f64 } else { 0.0 };
+            eprint!(
+                "\r{} [{}{}] {}/{} {:.0}s eta {:.0}s ",
+                self.label,
+                "#".repeat(filled),
+                "-".repeat(width - filled),
+                self.done,
+                self.total,
+                elapsed,
+                eta
+            );
+            if self.done == self.total {
+                eprintln!();
+            }
+        }
+    }
+}
+
+/// Run `f` on every job id in `jobs` in parallel. With `results` set, finished jobs are
+/// appended to that JSONL file and jobs already present there are not run again.
+pub fn run_jobs<T, F>(label: &str, jobs: &[u64], results: Option<&Path>, f: F) -> Result<BTreeMap<u64, T>>
+where
+    T: Serialize + DeserializeOwned + Send,
+    F: Fn(u64) -> Result<T> + Sync,
+{
+    let mut done: BTreeMap<u64, T> = BTreeMap::new();
+    if let Some(path) = results {
+        if path.exists() {
+            let file = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+            for (i, line) in BufReader::new(file).lines().enumerate() {
+                let line = line?;
+                if line.trim().is_empty() {
+                    continue;
+                }
+                match serde_json::from_str::<Line<T>>(&line) {
+                    Ok(l) => {
+                        done.insert(l.job, l.result);
+                    }
+                    // a line cut short by an interruption is dropped and its job rerun
+                    Err(_) if i > 0 => {}
+                    Err(e) => anyhow::bail!("{} is not a results file of this command: {e}", path.display()),
+                }
+            }
+        }
+    }
+    let todo: Vec<u64> = jobs.iter().copied().filter(|j| !done.contains_key(j)).collect();
+    let writer = match results {
+        Some(path) => {
+            let cut_short = std::fs::read(path).map(|b| !b.is_empty() && !b.ends_with(b"\n")).unwrap_or(false);
+            let mut file = OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .with_context(|| format!("opening {}", path.display()))?;
+            if cut_short {
+                writeln!(file)?; // end the line an interruption cut short
+            }
+            Some(Mutex::new(file))
+        }
+        None => None,
+    };
+    let progress = Mutex::new(Progress::new(label, jobs.len()));
+    progress.lock().unwrap().inc(jobs.len() - todo.len());
+    let fresh: Vec<(u64, T)> = todo
+        .par_iter()
+        .map(|&job| -> Result<(u64, T)> {
+            let r = f(job).with_context(|| format!("{label}: job {job}"))?;
+            if let Some(w) = &writer {
+                let line = serde_json::to_string(&Line { job, result: &r })?;
+                let mut w = w.lock().unwrap();
+                writeln!(w, "{line}")?;
+                w.flush()?;
+            }
+            progress.lock().unwrap().inc(1);
+            Ok((job, r))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    done.extend(fresh);
+    Ok(done.into_iter().filter(|(k, _)| jobs.contains(k)).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_count_and_runs_resume() {
+        let jobs: Vec<u64> = (0..40).collect();
+        let f = |j: u64| -> Result<u64> { Ok(j * j + 1) };
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| run_jobs("t", &jobs, None, f)).unwrap();
+        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(|| run_jobs("t", &jobs, None, f)).unwrap();
+        assert_eq!(one, two);
+        let dir = std::env::temp_dir().join(format!("checkvla-batch-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("r.jsonl");
+        let _ = std::fs::remove_file(&path);
+        // first run: only half of the jobs
+        run_jobs("t", &jobs[..20], Some(&path), f).unwrap();
+        // simulate an interrupted write
+        let mut file = OpenOptions::new().append(true).open(&path).unwrap();
+        write!(file, "{{\"job\": 33, \"res").unwrap();
+        drop(file);
+        let ran = std::sync::atomic::AtomicUsize::new(0);
+        let all = run_jobs("t", &jobs, Some(&path), |j| {
+            ran.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            f(j)
+        })
+        .unwrap();
+        assert_eq!(ran.load(std::sync::atomic::Ordering::SeqCst), 20, "only the missing jobs run");
+        assert_eq!(all, one);
+    }
+}

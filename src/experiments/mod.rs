@@ -1,0 +1,5 @@
+//! Protocols that put the kitchen, the policy and the verifier together: the kitchen behind the
+//! loop's `Env` trait, episode batches on rayon, calibration and the paired studies.
+
+pub mod batch;
+pub mod kitchen_env;
