@@ -8,3 +8,4 @@ pub mod experiments;
 pub mod kitchen;
 pub mod log;
 pub mod mujoco;
+pub mod settings;

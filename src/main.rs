@@ -47,6 +47,14 @@ enum Command {
         /// the .mcap file written by `run --log`
         path: PathBuf,
     },
+    /// Print the resolved configuration (defaults, then --config, then --set).
+    Config {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// override one key, e.g. --set control.d_lat_ticks=5 (repeatable)
+        #[arg(long = "set")]
+        sets: Vec<String>,
+    },
     /// Print versions of checkvla and the MuJoCo library it runs on.
     Version,
 }
@@ -84,7 +92,8 @@ fn run(cli: Cli) -> Result<()> {
             checkvla::mujoco::Model::from_xml_str(&format!("kitchen-{seed}"), &xml)?;
             std::fs::write(&out, &xml).with_context(|| format!("writing {}", out.display()))?;
             if let Some(p) = spec {
-                std::fs::write(&p, serde_json::to_string_pretty(&kspec)?).with_context(|| format!("writing {}", p.display()))?;
+                std::fs::write(&p, serde_json::to_string_pretty(&kspec)?)
+                    .with_context(|| format!("writing {}", p.display()))?;
             }
             println!(
                 "kitchen {seed} ({} split): {} stations, {} objects -> {}",
@@ -112,9 +121,18 @@ fn run(cli: Cli) -> Result<()> {
                     .collect();
                 println!("{}", serde_json::to_string_pretty(&rows)?);
             } else {
-                println!("{:<26} {:<17} {:>7}  instruction / subtasks", "task", "kind", "horizon");
+                println!(
+                    "{:<26} {:<17} {:>7}  instruction / subtasks",
+                    "task", "kind", "horizon"
+                );
                 for t in &all {
-                    println!("{:<26} {:<17} {:>7}  {}", t.name, t.kind.as_str(), t.horizon_ticks(), t.instruction);
+                    println!(
+                        "{:<26} {:<17} {:>7}  {}",
+                        t.name,
+                        t.kind.as_str(),
+                        t.horizon_ticks(),
+                        t.instruction
+                    );
                     if t.steps.len() > 1 {
                         for s in &t.steps {
                             println!("{:<52}  - {}", "", s.prompt("{object}"));
@@ -127,6 +145,10 @@ fn run(cli: Cli) -> Result<()> {
             for line in checkvla::log::replay_timeline(&path)? {
                 println!("{line}");
             }
+        }
+        Command::Config { config, sets } => {
+            let s = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
+            print!("{}", checkvla::config::to_toml(&s)?);
         }
         Command::Version => {
             println!(

@@ -50,7 +50,11 @@ impl Progress {
             let width = 30;
             let filled = (frac * width as f64).round() as usize;
             let elapsed = self.start.elapsed().as_secs_f64();
-            let eta = if self.done > 0 { elapsed / self.done as f64 * (self.total - self.done) as f64 } else { 0.0 };
+            let eta = if self.done > 0 {
+                elapsed / self.done as f64 * (self.total - self.done) as f64
+            } else {
+                0.0
+            };
             eprint!(
                 "\r{} [{}{}] {}/{} {:.0}s eta {:.0}s ",
                 self.label,
@@ -70,7 +74,12 @@ impl Progress {
 
 /// Run `f` on every job id in `jobs` in parallel. With `results` set, finished jobs are
 /// appended to that JSONL file and jobs already present there are not run again.
-pub fn run_jobs<T, F>(label: &str, jobs: &[u64], results: Option<&Path>, f: F) -> Result<BTreeMap<u64, T>>
+pub fn run_jobs<T, F>(
+    label: &str,
+    jobs: &[u64],
+    results: Option<&Path>,
+    f: F,
+) -> Result<BTreeMap<u64, T>>
 where
     T: Serialize + DeserializeOwned + Send,
     F: Fn(u64) -> Result<T> + Sync,
@@ -78,7 +87,8 @@ where
     let mut done: BTreeMap<u64, T> = BTreeMap::new();
     if let Some(path) = results {
         if path.exists() {
-            let file = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+            let file =
+                std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
             for (i, line) in BufReader::new(file).lines().enumerate() {
                 let line = line?;
                 if line.trim().is_empty() {
@@ -90,15 +100,24 @@ where
                     }
                     // a line cut short by an interruption is dropped and its job rerun
                     Err(_) if i > 0 => {}
-                    Err(e) => anyhow::bail!("{} is not a results file of this command: {e}", path.display()),
+                    Err(e) => anyhow::bail!(
+                        "{} is not a results file of this command: {e}",
+                        path.display()
+                    ),
                 }
             }
         }
     }
-    let todo: Vec<u64> = jobs.iter().copied().filter(|j| !done.contains_key(j)).collect();
+    let todo: Vec<u64> = jobs
+        .iter()
+        .copied()
+        .filter(|j| !done.contains_key(j))
+        .collect();
     let writer = match results {
         Some(path) => {
-            let cut_short = std::fs::read(path).map(|b| !b.is_empty() && !b.ends_with(b"\n")).unwrap_or(false);
+            let cut_short = std::fs::read(path)
+                .map(|b| !b.is_empty() && !b.ends_with(b"\n"))
+                .unwrap_or(false);
             let mut file = OpenOptions::new()
                 .create(true)
                 .append(true)
@@ -139,8 +158,18 @@ mod tests {
     fn results_do_not_depend_on_the_thread_count_and_runs_resume() {
         let jobs: Vec<u64> = (0..40).collect();
         let f = |j: u64| -> Result<u64> { Ok(j * j + 1) };
-        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| run_jobs("t", &jobs, None, f)).unwrap();
-        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(|| run_jobs("t", &jobs, None, f)).unwrap();
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| run_jobs("t", &jobs, None, f))
+            .unwrap();
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap()
+            .install(|| run_jobs("t", &jobs, None, f))
+            .unwrap();
         assert_eq!(one, two);
         let dir = std::env::temp_dir().join(format!("checkvla-batch-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -158,7 +187,11 @@ mod tests {
             f(j)
         })
         .unwrap();
-        assert_eq!(ran.load(std::sync::atomic::Ordering::SeqCst), 20, "only the missing jobs run");
+        assert_eq!(
+            ran.load(std::sync::atomic::Ordering::SeqCst),
+            20,
+            "only the missing jobs run"
+        );
         assert_eq!(all, one);
     }
 }

@@ -15,7 +15,13 @@ use crate::kitchen::world::KitchenWorld;
 /// Channel groups of the 10-channel action (mobility 0..3, manipulation 3..10).
 pub fn channel_groups() -> Vec<ChannelGroup> {
     (0..action::DIM)
-        .map(|c| if action::is_mobility(c) { ChannelGroup::Mobility } else { ChannelGroup::Manipulation })
+        .map(|c| {
+            if action::is_mobility(c) {
+                ChannelGroup::Mobility
+            } else {
+                ChannelGroup::Manipulation
+            }
+        })
         .collect()
 }
 
@@ -32,12 +38,27 @@ pub struct KitchenLoopEnv {
 }
 
 impl KitchenLoopEnv {
-    pub fn new(world: Arc<KitchenWorld>, task: TaskDef, cfg: EnvConfig, perturbation: Option<Perturbation>) -> Self {
-        KitchenLoopEnv { world, task, cfg, perturbation, env: None, events: Vec::new(), groups: channel_groups() }
+    pub fn new(
+        world: Arc<KitchenWorld>,
+        task: TaskDef,
+        cfg: EnvConfig,
+        perturbation: Option<Perturbation>,
+    ) -> Self {
+        KitchenLoopEnv {
+            world,
+            task,
+            cfg,
+            perturbation,
+            env: None,
+            events: Vec::new(),
+            groups: channel_groups(),
+        }
     }
 
     fn env(&self) -> Result<&KitchenEnv, BoxError> {
-        self.env.as_ref().ok_or_else(|| "kitchen env used before reset".into())
+        self.env
+            .as_ref()
+            .ok_or_else(|| "kitchen env used before reset".into())
     }
 }
 
@@ -76,25 +97,38 @@ impl Env for KitchenLoopEnv {
 
     fn step(&mut self, a: &[f32]) -> Result<StepInfo, BoxError> {
         let env = self.env.as_mut().ok_or("kitchen env used before reset")?;
-        let evs = env.step(a).map_err(|e| -> BoxError { format!("{e:#}").into() })?;
+        let evs = env
+            .step(a)
+            .map_err(|e| -> BoxError { format!("{e:#}").into() })?;
         let tick = env.tick;
         let mut events = Vec::new();
         for ev in evs {
             match &ev {
-                KitchenEvent::SubgoalDone { index } => events.push(EnvEvent::SubgoalDone { index: *index }),
-                KitchenEvent::SubgoalRegressed { index } => events.push(EnvEvent::SubgoalRegressed { index: *index }),
-                KitchenEvent::PerturbationOnset { family, severity, .. } => {
-                    events.push(EnvEvent::PerturbationOnset { label: format!("{family}:{severity}") })
+                KitchenEvent::SubgoalDone { index } => {
+                    events.push(EnvEvent::SubgoalDone { index: *index })
                 }
+                KitchenEvent::SubgoalRegressed { index } => {
+                    events.push(EnvEvent::SubgoalRegressed { index: *index })
+                }
+                KitchenEvent::PerturbationOnset {
+                    family, severity, ..
+                } => events.push(EnvEvent::PerturbationOnset {
+                    label: format!("{family}:{severity}"),
+                }),
                 KitchenEvent::GraspLost { .. } => {}
             }
             self.events.push((tick, ev));
         }
-        Ok(StepInfo { status: status(env.status), events })
+        Ok(StepInfo {
+            status: status(env.status),
+            events,
+        })
     }
 
     fn status(&self) -> EnvStatus {
-        self.env.as_ref().map_or(EnvStatus::Running, |e| status(e.status))
+        self.env
+            .as_ref()
+            .map_or(EnvStatus::Running, |e| status(e.status))
     }
 
     fn snapshot(&self) -> Result<Self::Snapshot, BoxError> {
@@ -103,7 +137,8 @@ impl Env for KitchenLoopEnv {
 
     fn restore(&mut self, s: &Self::Snapshot) -> Result<(), BoxError> {
         let env = self.env.as_mut().ok_or("kitchen env used before reset")?;
-        env.restore(&s.0).map_err(|e| -> BoxError { format!("{e:#}").into() })?;
+        env.restore(&s.0)
+            .map_err(|e| -> BoxError { format!("{e:#}").into() })?;
         self.events.truncate(s.1);
         Ok(())
     }

@@ -1,0 +1,66 @@
+//! The resolved configuration of a run: one section per component, each with the paper's
+//! values as defaults (configs/default.toml spells them out). Unknown keys are errors that
+//! list the valid ones; the resolved file is written beside every run's results.
+
+use serde::{Deserialize, Serialize};
+
+use crate::kitchen::env::EnvConfig;
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Settings {
+    /// the 10 Hz loop: chunk length, latency, suppression, guidance rates, rewrite rule
+    pub control: checkvla_control::ControlConfig,
+    /// the keyframe bank
+    pub memory: checkvla_memory::MemoryConfig,
+    /// monitoring: span bound, window, α, distance
+    pub verifier: checkvla_verifier::config::VerifierConfig,
+    /// the kitchen environment's controllers and observations
+    pub env: EnvConfig,
+}
+
+impl Settings {
+    /// Defaults ← file ← `--set key=value` overrides.
+    pub fn load(file: Option<&std::path::Path>, sets: &[String]) -> anyhow::Result<Settings> {
+        crate::config::resolve(file, sets)
+    }
+
+    /// A short content hash of the resolved configuration (for provenance).
+    pub fn hash(&self) -> String {
+        let text = toml::to_string(self).unwrap_or_default();
+        format!("{:016x}", fnv1a(text.as_bytes()))
+    }
+}
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf29ce484222325;
+    for b in bytes {
+        h ^= *b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_default_config_equals_the_built_in_defaults() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/default.toml");
+        let from_file = Settings::load(Some(&path), &[]).unwrap();
+        assert_eq!(from_file, Settings::default());
+    }
+
+    #[test]
+    fn an_unknown_section_or_key_names_the_valid_ones() {
+        let e = Settings::load(None, &["contrl.d_lat=4".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("contrl") && e.contains("control"), "{e}");
+        let e = Settings::load(None, &["control.d_latt=4".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("d_latt"), "{e}");
+    }
+}
