@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod config;
+pub mod dataset;
 pub mod experiments;
 pub mod kitchen;
 pub mod log;

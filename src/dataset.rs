@@ -1,0 +1,150 @@
+//! Recorded trajectories on disk: the demonstrations `collect` writes and the rollouts the
+//! verifier trains on. Format: a folder with `manifest.json` (what was collected, by which
+//! command and config) and one `<task>.jsonl.zst` per task — zstd-compressed JSON lines, one
+//! `checkvla_obs::Trajectory` per line — appended as episodes finish, so long runs lose nothing.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use checkvla_obs::Trajectory;
+use serde::{Deserialize, Serialize};
+
+pub const DATASET_VERSION: u32 = 1;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub version: u32,
+    /// the command line that made the dataset
+    pub command: String,
+    /// what the dataset holds, e.g. "expert demonstrations (DART noise 0.1)"
+    pub kind: String,
+    /// tasks and how many trajectories of each
+    pub counts: BTreeMap<String, usize>,
+    pub kitchen_seeds: Vec<u64>,
+    pub settings_hash: String,
+}
+
+fn task_file(dir: &Path, task: &str) -> PathBuf {
+    dir.join(format!("{task}.jsonl.zst"))
+}
+
+/// Append trajectories of one task (each call writes one complete zstd frame, so a file is
+/// readable after every call, even if a later run is interrupted).
+pub fn append(dir: &Path, task: &str, trajectories: &[Trajectory]) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = task_file(dir, task);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    let mut enc = zstd::Encoder::new(file, 3)?;
+    for t in trajectories {
+        serde_json::to_writer(&mut enc, t)?;
+        enc.write_all(b"\n")?;
+    }
+    enc.finish()?.sync_all()?;
+    Ok(())
+}
+
+/// Read every trajectory of `task` (empty when the file does not exist).
+pub fn read_task(dir: &Path, task: &str) -> Result<Vec<Trajectory>> {
+    let path = task_file(dir, task);
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let file = File::open(&path).with_context(|| format!("opening {}", path.display()))?;
+    let dec = zstd::Decoder::new(file)?;
+    let mut out = Vec::new();
+    for (i, line) in BufReader::new(dec).lines().enumerate() {
+        let line = match line {
+            Ok(l) => l,
+            // a frame cut short by an interruption: keep what was complete
+            Err(_) => break,
+        };
+        if line.trim().is_empty() {
+            continue;
+        }
+        let t: Trajectory = serde_json::from_str(&line)
+            .with_context(|| format!("{} line {}: not a trajectory", path.display(), i + 1))?;
+        out.push(t);
+    }
+    Ok(out)
+}
+
+/// Read every task file of a dataset folder.
+pub fn read_all(dir: &Path) -> Result<Vec<Trajectory>> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading dataset folder {} (run `checkvla collect` first)", dir.display()))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix(".jsonl.zst")).map(str::to_string))
+        .collect();
+    names.sort();
+    let mut out = Vec::new();
+    for n in names {
+        out.extend(read_task(dir, &n)?);
+    }
+    Ok(out)
+}
+
+pub fn write_manifest(dir: &Path, m: &Manifest) -> Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let tmp = dir.join("manifest.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(m)?)?;
+    std::fs::rename(&tmp, dir.join("manifest.json"))?;
+    Ok(())
+}
+
+pub fn read_manifest(dir: &Path) -> Result<Manifest> {
+    let p = dir.join("manifest.json");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    let m: Manifest = serde_json::from_str(&text).with_context(|| format!("{} is not a dataset manifest", p.display()))?;
+    if m.version != DATASET_VERSION {
+        anyhow::bail!("{} has dataset version {}, this checkvla reads {DATASET_VERSION}: recollect", p.display(), m.version);
+    }
+    Ok(m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use checkvla_obs::{Observation, Proprio, TrajectoryLabel};
+
+    fn traj(seed: u64) -> Trajectory {
+        let obs = Observation {
+            tick: 0,
+            proprio: Proprio { arm_q: vec![0.1; 5], ..Default::default() },
+            entities: vec![],
+            instruction: "open the drawer".into(),
+            subtask: String::new(),
+            head_depth: None,
+            wrist_depth: None,
+        };
+        Trajectory {
+            task: "open-drawer".into(),
+            kitchen_seed: 3,
+            episode_seed: seed,
+            observations: vec![obs; 3],
+            actions: vec![vec![0.25; 10]; 3],
+            chunk_starts: vec![0],
+            success: true,
+            label: TrajectoryLabel::Nominal,
+            failure_tick: None,
+        }
+    }
+
+    #[test]
+    fn appended_trajectories_read_back_exactly_across_frames() {
+        let dir = std::env::temp_dir().join(format!("checkvla-ds-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        append(&dir, "open-drawer", &[traj(1), traj(2)]).unwrap();
+        append(&dir, "open-drawer", &[traj(3)]).unwrap();
+        let back = read_task(&dir, "open-drawer").unwrap();
+        assert_eq!(back, vec![traj(1), traj(2), traj(3)]);
+        assert_eq!(read_all(&dir).unwrap().len(), 3);
+        assert!(read_task(&dir, "missing").unwrap().is_empty());
+    }
+}
