@@ -78,9 +78,19 @@ pub fn read_task(dir: &Path, task: &str) -> Result<Vec<Trajectory>> {
 /// Read every task file of a dataset folder.
 pub fn read_all(dir: &Path) -> Result<Vec<Trajectory>> {
     let mut names: Vec<String> = std::fs::read_dir(dir)
-        .with_context(|| format!("reading dataset folder {} (run `checkvla collect` first)", dir.display()))?
+        .with_context(|| {
+            format!(
+                "reading dataset folder {} (run `checkvla collect` first)",
+                dir.display()
+            )
+        })?
         .filter_map(|e| e.ok())
-        .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix(".jsonl.zst")).map(str::to_string))
+        .filter_map(|e| {
+            e.file_name()
+                .to_str()
+                .and_then(|n| n.strip_suffix(".jsonl.zst"))
+                .map(str::to_string)
+        })
         .collect();
     names.sort();
     let mut out = Vec::new();
@@ -101,9 +111,14 @@ pub fn write_manifest(dir: &Path, m: &Manifest) -> Result<()> {
 pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let p = dir.join("manifest.json");
     let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-    let m: Manifest = serde_json::from_str(&text).with_context(|| format!("{} is not a dataset manifest", p.display()))?;
+    let m: Manifest = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a dataset manifest", p.display()))?;
     if m.version != DATASET_VERSION {
-        anyhow::bail!("{} has dataset version {}, this checkvla reads {DATASET_VERSION}: recollect", p.display(), m.version);
+        anyhow::bail!(
+            "{} has dataset version {}, this checkvla reads {DATASET_VERSION}: recollect",
+            p.display(),
+            m.version
+        );
     }
     Ok(m)
 }
@@ -116,7 +131,10 @@ mod tests {
     fn traj(seed: u64) -> Trajectory {
         let obs = Observation {
             tick: 0,
-            proprio: Proprio { arm_q: vec![0.1; 5], ..Default::default() },
+            proprio: Proprio {
+                arm_q: vec![0.1; 5],
+                ..Default::default()
+            },
             entities: vec![],
             instruction: "open the drawer".into(),
             subtask: String::new(),

@@ -34,6 +34,12 @@ pub struct KitchenLoopEnv {
     pub env: Option<KitchenEnv>,
     /// every kitchen event of the episode with its tick (richer than the loop's events)
     pub events: Vec<(u64, KitchenEvent)>,
+    /// record body poses every tick and the scene at reset (for MCAP logs)
+    pub record_poses: bool,
+    /// world poses of every moving body, per tick (tick 0 = after reset)
+    pub poses: Vec<Vec<(String, crate::log::Pose)>>,
+    /// scene geometry at reset
+    pub scene: Vec<crate::log::GeomPrimitive>,
     groups: Vec<ChannelGroup>,
 }
 
@@ -51,6 +57,9 @@ impl KitchenLoopEnv {
             perturbation,
             env: None,
             events: Vec::new(),
+            record_poses: false,
+            poses: Vec::new(),
+            scene: Vec::new(),
             groups: channel_groups(),
         }
     }
@@ -73,7 +82,7 @@ fn status(s: Status) -> EnvStatus {
 
 impl Env for KitchenLoopEnv {
     type Obs = Observation;
-    type Snapshot = (EnvSnapshot, usize);
+    type Snapshot = (EnvSnapshot, usize, usize);
 
     fn channel_groups(&self) -> &[ChannelGroup] {
         &self.groups
@@ -86,8 +95,14 @@ impl Env for KitchenLoopEnv {
             p.seed ^= seed.wrapping_mul(0x9e37_79b9_7f4a_7c15);
             env.set_perturbation(p);
         }
-        self.env = Some(env);
         self.events.clear();
+        self.poses.clear();
+        if self.record_poses {
+            self.scene = super::episode::scene_geoms(&self.world, &env.data);
+            self.poses
+                .push(super::episode::body_poses(&self.world, &env.data));
+        }
+        self.env = Some(env);
         Ok(())
     }
 
@@ -97,6 +112,7 @@ impl Env for KitchenLoopEnv {
 
     fn step(&mut self, a: &[f32]) -> Result<StepInfo, BoxError> {
         let env = self.env.as_mut().ok_or("kitchen env used before reset")?;
+        let tick_before = env.tick;
         let evs = env
             .step(a)
             .map_err(|e| -> BoxError { format!("{e:#}").into() })?;
@@ -117,7 +133,14 @@ impl Env for KitchenLoopEnv {
                 }),
                 KitchenEvent::GraspLost { .. } => {}
             }
-            self.events.push((tick, ev));
+            // an onset happens at the start of the tick it is applied in; predicates are
+            // judged on the state after the tick
+            let at = if matches!(ev, KitchenEvent::PerturbationOnset { .. }) {
+                tick_before
+            } else {
+                tick
+            };
+            self.events.push((at, ev));
         }
         Ok(StepInfo {
             status: status(env.status),
@@ -132,7 +155,7 @@ impl Env for KitchenLoopEnv {
     }
 
     fn snapshot(&self) -> Result<Self::Snapshot, BoxError> {
-        Ok((self.env()?.snapshot(), self.events.len()))
+        Ok((self.env()?.snapshot(), self.events.len(), self.poses.len()))
     }
 
     fn restore(&mut self, s: &Self::Snapshot) -> Result<(), BoxError> {
@@ -140,6 +163,53 @@ impl Env for KitchenLoopEnv {
         env.restore(&s.0)
             .map_err(|e| -> BoxError { format!("{e:#}").into() })?;
         self.events.truncate(s.1);
+        self.poses.truncate(s.2);
         Ok(())
+    }
+}
+
+/// A policy that commits "hold still, gripper open" chunks: a baseline for smoke tests and
+/// for measuring loop overhead against raw physics.
+pub struct HoldPolicy {
+    /// width of one pooled token
+    pub token_dim: usize,
+    /// tokens per keyframe (must match the memory config)
+    pub tokens: usize,
+}
+
+impl checkvla_control::ChunkPolicy<Observation> for HoldPolicy {
+    fn features(&mut self, obs: &Observation, out: &mut Vec<f32>) -> Result<(), BoxError> {
+        out.clear();
+        out.extend(
+            obs.proprio
+                .to_vec()
+                .into_iter()
+                .chain(std::iter::repeat(0.0))
+                .take(self.token_dim * self.tokens),
+        );
+        Ok(())
+    }
+    fn token_dim(&self) -> usize {
+        self.token_dim
+    }
+    fn commit(
+        &mut self,
+        _obs: &Observation,
+        _bank: &checkvla_memory::KeyframeBank,
+        request: &checkvla_control::SampleRequest,
+        _rng: &mut rand_chacha::ChaCha8Rng,
+    ) -> Result<checkvla_control::Chunk, BoxError> {
+        let mut a = vec![0.0f32; request.horizon * request.action_dim];
+        for h in 0..request.horizon {
+            a[h * request.action_dim + action::GRIPPER] = 1.0;
+        }
+        // keep the hard prefix exact
+        let p = request.prefix_len.min(request.reference_len) * request.action_dim;
+        a[..p].copy_from_slice(&request.reference[..p]);
+        Ok(checkvla_control::Chunk::new(
+            request.horizon,
+            request.action_dim,
+            a,
+        )?)
     }
 }

@@ -2,4 +2,5 @@
 //! loop's `Env` trait, episode batches on rayon, calibration and the paired studies.
 
 pub mod batch;
+pub mod episode;
 pub mod kitchen_env;

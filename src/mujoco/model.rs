@@ -348,6 +348,28 @@ impl Model {
             [*p, *p.add(1), *p.add(2), *p.add(3)]
         }
     }
+    /// geom position in its body's frame
+    pub fn geom_pos(&self, g: GeomId) -> [f64; 3] {
+        unsafe {
+            let p = self.m().geom_pos.add(3 * g.0);
+            [*p, *p.add(1), *p.add(2)]
+        }
+    }
+    /// geom orientation in its body's frame (w, x, y, z)
+    pub fn geom_quat(&self, g: GeomId) -> [f64; 4] {
+        unsafe {
+            let p = self.m().geom_quat.add(4 * g.0);
+            [*p, *p.add(1), *p.add(2), *p.add(3)]
+        }
+    }
+    /// visibility group of a geom (0..5)
+    pub fn geom_group(&self, g: GeomId) -> i32 {
+        unsafe { *self.m().geom_group.add(g.0) }
+    }
+    /// the body this body is welded to (the world body 0 for static fixtures)
+    pub fn body_weld(&self, b: BodyId) -> BodyId {
+        unsafe { BodyId(*self.m().body_weldid.add(b.0) as usize) }
+    }
     pub fn site_body(&self, s: SiteId) -> BodyId {
         unsafe { BodyId(*self.m().site_bodyid.add(s.0) as usize) }
     }
