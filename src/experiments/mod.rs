@@ -2,5 +2,6 @@
 //! loop's `Env` trait, episode batches on rayon, calibration and the paired studies.
 
 pub mod batch;
+pub mod calibrate;
 pub mod episode;
 pub mod kitchen_env;
