@@ -92,3 +92,47 @@ fn an_episode_log_is_written_and_replays_its_timeline() {
     let ep = checkvla::log::read_episode(&path).unwrap();
     assert!(ep.ticks >= r.ticks);
 }
+
+#[test]
+fn a_rollout_is_recorded_as_a_labelled_trajectory() {
+    use checkvla::experiments::rollouts::rollout;
+    use checkvla_obs::TrajectoryLabel;
+    let world = Arc::new(KitchenWorld::build(2).unwrap());
+    let settings = Settings::default();
+    let mut policy = HoldPolicy {
+        token_dim: 8,
+        tokens: settings.memory.tokens_per_keyframe,
+    };
+    let mut monitor = ScriptedMonitor::new([], 0.0);
+    let (t, r) = rollout(
+        &world,
+        &spec(ExecutionMode::OpenLoop),
+        &settings,
+        &mut policy,
+        &mut monitor,
+    )
+    .unwrap();
+    assert_eq!(t.observations.len(), t.actions.len());
+    assert_eq!(t.observations.len() as u64, r.ticks);
+    assert!(t
+        .observations
+        .windows(2)
+        .all(|w| w[1].tick == w[0].tick + 1));
+    assert_eq!(t.chunk_starts[0], 0);
+    assert!(matches!(t.label, TrajectoryLabel::NaturalFailure { .. }));
+    let mut p = spec(ExecutionMode::OpenLoop);
+    p.perturbation = Some("moved-object:heavy@15".into());
+    let (t, _) = rollout(&world, &p, &settings, &mut policy, &mut monitor).unwrap();
+    assert!(
+        matches!(
+            t.label,
+            TrajectoryLabel::Perturbed {
+                onset_tick: 15,
+                benign: false,
+                ..
+            }
+        ),
+        "{:?}",
+        t.label
+    );
+}

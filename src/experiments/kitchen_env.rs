@@ -25,6 +25,16 @@ pub fn channel_groups() -> Vec<ChannelGroup> {
         .collect()
 }
 
+/// Exact snapshot of the kitchen episode plus the lengths of the recorded logs.
+#[derive(Clone, Debug)]
+pub struct LoopEnvSnapshot {
+    pub env: EnvSnapshot,
+    events: usize,
+    poses: usize,
+    observations: usize,
+    actions: usize,
+}
+
 pub struct KitchenLoopEnv {
     pub world: Arc<KitchenWorld>,
     pub task: TaskDef,
@@ -40,6 +50,10 @@ pub struct KitchenLoopEnv {
     pub poses: Vec<Vec<(String, crate::log::Pose)>>,
     /// scene geometry at reset
     pub scene: Vec<crate::log::GeomPrimitive>,
+    /// record every observation and executed action (for training rollouts)
+    pub record_trajectory: bool,
+    pub observations: Vec<Observation>,
+    pub actions: Vec<Vec<f32>>,
     groups: Vec<ChannelGroup>,
 }
 
@@ -60,6 +74,9 @@ impl KitchenLoopEnv {
             record_poses: false,
             poses: Vec::new(),
             scene: Vec::new(),
+            record_trajectory: false,
+            observations: Vec::new(),
+            actions: Vec::new(),
             groups: channel_groups(),
         }
     }
@@ -82,7 +99,7 @@ fn status(s: Status) -> EnvStatus {
 
 impl Env for KitchenLoopEnv {
     type Obs = Observation;
-    type Snapshot = (EnvSnapshot, usize, usize);
+    type Snapshot = LoopEnvSnapshot;
 
     fn channel_groups(&self) -> &[ChannelGroup] {
         &self.groups
@@ -97,6 +114,8 @@ impl Env for KitchenLoopEnv {
         }
         self.events.clear();
         self.poses.clear();
+        self.observations.clear();
+        self.actions.clear();
         if self.record_poses {
             self.scene = super::episode::scene_geoms(&self.world, &env.data);
             self.poses
@@ -107,12 +126,19 @@ impl Env for KitchenLoopEnv {
     }
 
     fn observe(&mut self) -> Result<Observation, BoxError> {
-        Ok(self.env()?.observe())
+        let obs = self.env()?.observe();
+        if self.record_trajectory && self.observations.last().is_none_or(|o| o.tick != obs.tick) {
+            self.observations.push(obs.clone());
+        }
+        Ok(obs)
     }
 
     fn step(&mut self, a: &[f32]) -> Result<StepInfo, BoxError> {
         let env = self.env.as_mut().ok_or("kitchen env used before reset")?;
         let tick_before = env.tick;
+        if self.record_trajectory {
+            self.actions.push(a.to_vec());
+        }
         let evs = env
             .step(a)
             .map_err(|e| -> BoxError { format!("{e:#}").into() })?;
@@ -155,15 +181,23 @@ impl Env for KitchenLoopEnv {
     }
 
     fn snapshot(&self) -> Result<Self::Snapshot, BoxError> {
-        Ok((self.env()?.snapshot(), self.events.len(), self.poses.len()))
+        Ok(LoopEnvSnapshot {
+            env: self.env()?.snapshot(),
+            events: self.events.len(),
+            poses: self.poses.len(),
+            observations: self.observations.len(),
+            actions: self.actions.len(),
+        })
     }
 
     fn restore(&mut self, s: &Self::Snapshot) -> Result<(), BoxError> {
         let env = self.env.as_mut().ok_or("kitchen env used before reset")?;
-        env.restore(&s.0)
+        env.restore(&s.env)
             .map_err(|e| -> BoxError { format!("{e:#}").into() })?;
-        self.events.truncate(s.1);
-        self.poses.truncate(s.2);
+        self.events.truncate(s.events);
+        self.poses.truncate(s.poses);
+        self.observations.truncate(s.observations);
+        self.actions.truncate(s.actions);
         Ok(())
     }
 }

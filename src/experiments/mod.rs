@@ -5,3 +5,4 @@ pub mod batch;
 pub mod calibrate;
 pub mod episode;
 pub mod kitchen_env;
+pub mod rollouts;

@@ -108,6 +108,8 @@ pub struct EnvSnapshot {
     pub status: Status,
     pub perturb: Option<PerturbState>,
     pub prev_grasped: bool,
+    /// the pad-contact cache (contacts of the last step, which a restore cannot recompute)
+    pub pad_touch: Vec<(BodyId, [f64; 2])>,
 }
 
 /// One episode.
@@ -127,6 +129,9 @@ pub struct KitchenEnv {
     jacp: Vec<f64>,
     jacr: Vec<f64>,
     prev_grasped: bool,
+    /// normal force of each finger pad on every non-robot body it touches, N (computed once
+    /// per tick from the contacts of the last physics step; see [`KitchenEnv::pad_forces`])
+    pad_touch: Vec<(BodyId, [f64; 2])>,
 }
 
 fn rot2(yaw: f64, v: [f64; 2]) -> [f64; 2] {
@@ -235,6 +240,7 @@ impl KitchenEnv {
             jacp: vec![0.0; 3 * nv],
             jacr: vec![0.0; 3 * nv],
             prev_grasped: false,
+            pad_touch: Vec::new(),
             world,
         };
         env.initialise(task, &mut rng)?;
@@ -323,6 +329,7 @@ impl KitchenEnv {
         self.reset_targets();
         self.tick = 0;
         self.task_state = TaskState::new(&self.task);
+        self.refresh_pad_touch();
         Ok(())
     }
 
@@ -485,11 +492,16 @@ impl KitchenEnv {
         q[a[1].qadr] + q[a[2].qadr] + q[a[3].qadr]
     }
 
-    /// Normal force between each finger pad and `body`'s geoms, N.
-    fn pad_forces(&self, body: Option<BodyId>) -> [f64; 2] {
+    /// Recompute the pad-contact cache from the current contacts (one pass, one
+    /// `mj_contactForce` per pad contact).
+    fn refresh_pad_touch(&mut self) {
+        self.pad_touch.clear();
         let pads = self.world.robot.finger_pads;
-        let mut f = [0.0; 2];
-        let m = self.world.model.as_ref();
+        let m = Arc::clone(&self.world.model);
+        let ncon = self.data.ncon();
+        if ncon == 0 {
+            return;
+        }
         for (i, c) in self.data.contacts().iter().enumerate() {
             for (k, pad) in pads.iter().enumerate() {
                 let other = if c.geom1 == *pad {
@@ -503,12 +515,27 @@ impl KitchenEnv {
                 if self.world.robot.bodies.contains(&ob) {
                     continue;
                 }
-                if body.is_some_and(|b| b != ob) {
-                    continue;
+                let fz = self.data.contact_force(i).map_or(0.0, |w| w[0].abs());
+                match self.pad_touch.iter_mut().find(|(b, _)| *b == ob) {
+                    Some((_, f)) => f[k] += fz,
+                    None => {
+                        let mut f = [0.0; 2];
+                        f[k] = fz;
+                        self.pad_touch.push((ob, f));
+                    }
                 }
-                if let Ok(w) = self.data.contact_force(i) {
-                    f[k] += w[0].abs();
-                }
+            }
+        }
+    }
+
+    /// Normal force between each finger pad and `body`'s geoms (all non-robot bodies when
+    /// None), N, at the last physics step.
+    pub fn pad_forces(&self, body: Option<BodyId>) -> [f64; 2] {
+        let mut f = [0.0; 2];
+        for (b, g) in &self.pad_touch {
+            if body.is_none_or(|want| want == *b) {
+                f[0] += g[0];
+                f[1] += g[1];
             }
         }
         f
@@ -679,6 +706,7 @@ impl KitchenEnv {
         }
         self.apply_controls(a);
         let unstable = self.run_substeps()?;
+        self.refresh_pad_touch();
         self.tick += 1;
         if unstable {
             self.status = Status::SimUnstable;
@@ -730,6 +758,7 @@ impl KitchenEnv {
             status: self.status,
             perturb: self.perturb.clone(),
             prev_grasped: self.prev_grasped,
+            pad_touch: self.pad_touch.clone(),
         }
     }
 
@@ -741,6 +770,7 @@ impl KitchenEnv {
         self.status = s.status;
         self.perturb = s.perturb.clone();
         self.prev_grasped = s.prev_grasped;
+        self.pad_touch = s.pad_touch.clone();
         Ok(())
     }
 
