@@ -6,3 +6,4 @@ pub mod calibrate;
 pub mod episode;
 pub mod kitchen_env;
 pub mod rollouts;
+pub mod verifier_pipeline;

@@ -3,6 +3,7 @@
 //! Not here: tasks, predicates, the expert, observations, perturbations (later modules).
 
 pub mod env;
+pub mod expert;
 pub mod ik;
 pub mod layout;
 pub mod mjcf;

@@ -29,7 +29,8 @@ pub enum CapacityPolicy {
 pub struct MemoryConfig {
     /// Budget K: maximum number of keyframes held.
     pub budget: usize,
-    /// Pooled policy tokens stored per keyframe (paper: 16).
+    /// Pooled policy tokens stored per keyframe (paper: 16; here 4, the CPU-sized policy pools
+    /// its prefix into 4 tokens of width 64).
     pub tokens_per_keyframe: usize,
     /// Pause window w_s: number of per-tick displacements averaged into Δq̄_t.
     pub pause_window_ticks: usize,
@@ -49,7 +50,7 @@ impl Default for MemoryConfig {
     fn default() -> Self {
         Self {
             budget: 8,
-            tokens_per_keyframe: 16,
+            tokens_per_keyframe: 4,
             pause_window_ticks: 5,
             confirm_delay_ticks: 3,
             min_write_gap_ticks: 10,

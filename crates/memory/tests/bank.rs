@@ -43,7 +43,7 @@ fn pauses_at(total: usize, candidates: &[usize]) -> Vec<Vec<f32>> {
 }
 
 #[test]
-fn the_default_config_is_the_papers() {
+fn the_default_config_is_the_papers_except_the_cpu_sized_token_count() {
     let c = MemoryConfig::default();
     assert_eq!(
         (
@@ -52,7 +52,7 @@ fn the_default_config_is_the_papers() {
             c.pause_window_ticks,
             c.confirm_delay_ticks
         ),
-        (8, 16, 5, 3)
+        (8, 4, 5, 3)
     );
     assert_eq!((c.min_write_gap_ticks, c.similarity_threshold), (10, 0.95));
     assert_eq!(c.capacity_policy, CapacityPolicy::EventDriven);

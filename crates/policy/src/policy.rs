@@ -1,0 +1,343 @@
+//! `CheckVlaPolicy`: the trained network behind the loop's `ChunkPolicy` seam. One call encodes
+//! the observation, reads the keyframe bank once, computes the prefix K/V once, and integrates
+//! the experts' field with the lead's guided sampler; optional Q extra samples give the
+//! policy-side detector scores. It does not decide when to call or what W is (the loop does).
+
+use checkvla_control::{BoxError, Chunk, ChunkPolicy, RequestKind, RewriteRule, SampleRequest};
+use checkvla_memory::KeyframeBank;
+use checkvla_nn::{ParamStore, Params};
+use checkvla_obs::Observation;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::PolicyCheckpoint;
+use crate::detectors::{flow_path_variance, mc_action_entropy, sampling_disagreement};
+use crate::encode::encode_observation;
+use crate::model::{BankTokens, ModelActs, PolicyModel};
+use crate::normalize::ActionNormalizer;
+use crate::sampler::{integrate, FlowPath, Guidance, GuidanceMode, SamplerConfig, VelocityField};
+use crate::PolicyError;
+
+/// Inference-time settings (not part of the checkpoint).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyRuntimeConfig {
+    /// Q extra samples per commit for the detector scores (0 or 1 disables them).
+    pub detector_samples: usize,
+    /// RTC guidance-weight clip β.
+    pub rtc_beta_clip: f32,
+    /// Variance floor of the MC action entropy.
+    pub entropy_var_floor: f32,
+    /// Largest bank read (tokens) the caches are sized for; bigger banks are refused.
+    pub max_bank_tokens: usize,
+}
+
+impl Default for PolicyRuntimeConfig {
+    fn default() -> Self {
+        Self {
+            detector_samples: 8,
+            rtc_beta_clip: 5.0,
+            entropy_var_floor: 1e-6,
+            max_bank_tokens: 256,
+        }
+    }
+}
+
+/// Policy-side detector scores of one commit (normalised action units).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyScores {
+    pub tick: u64,
+    pub call_index: u64,
+    pub mc_action_entropy: f32,
+    pub sampling_disagreement: f32,
+    pub flow_path_variance: f32,
+}
+
+/// The velocity field of the experts under a fixed, already computed prefix.
+struct ExpertField<'a> {
+    model: &'a PolicyModel,
+    p: Params<'a, f32>,
+    acts: &'a mut ModelActs<f32>,
+    proprio: &'a [f32],
+}
+
+impl VelocityField for ExpertField<'_> {
+    fn velocity(&mut self, y: &[f32], u: f32, v: &mut [f32]) {
+        let ModelActs { prefix, expert, .. } = &mut *self.acts;
+        self.model
+            .expert_forward(&self.p, prefix, expert, self.proprio, y, u, v);
+    }
+}
+
+/// What to sample: the request's guidance in the environment's action units.
+#[derive(Clone, Debug)]
+pub struct ChunkRequest<'a> {
+    pub reference: &'a [f32],
+    pub reference_len: usize,
+    pub prefix_len: usize,
+    pub weights: &'a [f32],
+    pub mode: GuidanceMode,
+    pub flow_steps: usize,
+}
+
+impl ChunkRequest<'_> {
+    /// Unguided sampling with `flow_steps` Euler steps.
+    pub fn unguided(flow_steps: usize) -> ChunkRequest<'static> {
+        ChunkRequest {
+            reference: &[],
+            reference_len: 0,
+            prefix_len: 0,
+            weights: &[],
+            mode: GuidanceMode::VelocityMix,
+            flow_steps,
+        }
+    }
+}
+
+/// One sampled chunk plus the detectors' extra samples.
+#[derive(Clone, Debug, Default)]
+pub struct SampledChunk {
+    /// `(H, M)` in environment units, clamped to [−1, 1], hard prefix equal to the reference.
+    pub actions: Vec<f32>,
+    /// The extra samples `(H, M)` each, in normalised units (what the detectors score).
+    pub extra_samples: Vec<Vec<f32>>,
+    /// Their flow paths.
+    pub extra_paths: Vec<FlowPath>,
+}
+
+/// The trained flow-matching policy.
+pub struct CheckVlaPolicy {
+    model: PolicyModel,
+    store: ParamStore<f32>,
+    normalizer: ActionNormalizer,
+    feature_mean: Vec<f32>,
+    runtime: PolicyRuntimeConfig,
+    acts: ModelActs<f32>,
+    last_scores: Option<PolicyScores>,
+}
+
+impl CheckVlaPolicy {
+    pub fn new(ckpt: PolicyCheckpoint, runtime: PolicyRuntimeConfig) -> Result<Self, PolicyError> {
+        let model = ckpt.model()?;
+        let acts = model.acts(runtime.max_bank_tokens);
+        Ok(Self {
+            model,
+            store: ckpt.store,
+            normalizer: ckpt.normalizer,
+            feature_mean: ckpt.feature_mean,
+            runtime,
+            acts,
+            last_scores: None,
+        })
+    }
+
+    pub fn config(&self) -> &crate::config::PolicyConfig {
+        &self.model.cfg
+    }
+
+    pub fn normalizer(&self) -> &ActionNormalizer {
+        &self.normalizer
+    }
+
+    /// Detector scores of the latest commit that computed them.
+    pub fn last_scores(&self) -> Option<&PolicyScores> {
+        self.last_scores.as_ref()
+    }
+
+    /// Pooled prefix features F_t − μ_F `(pooled_tokens, d_model)` of an observation.
+    pub fn features_of(
+        &mut self,
+        obs: &Observation,
+        out: &mut Vec<f32>,
+    ) -> Result<(), PolicyError> {
+        let inputs = encode_observation(&self.model.cfg, obs)?;
+        let p = self.store.params();
+        self.model
+            .features_forward(&p, &mut self.acts.prefix, &inputs)?;
+        self.acts
+            .prefix
+            .features(self.model.cfg.d_model, self.model.cfg.pooled_tokens, out);
+        for (x, m) in out.iter_mut().zip(&self.feature_mean) {
+            *x -= *m;
+        }
+        Ok(())
+    }
+
+    /// Features F_t of every observation of a recorded episode, `(T, F)` (e.g. for the probe).
+    pub fn trajectory_features(
+        &mut self,
+        traj: &checkvla_obs::Trajectory,
+    ) -> Result<Vec<f32>, PolicyError> {
+        let mut out = Vec::with_capacity(traj.observations.len() * self.model.cfg.feature_len());
+        let mut f = Vec::new();
+        for obs in &traj.observations {
+            self.features_of(obs, &mut f)?;
+            out.extend_from_slice(&f);
+        }
+        Ok(out)
+    }
+
+    /// A labelled probe sequence of a recorded episode under this (frozen) policy.
+    pub fn probe_sequence(
+        &mut self,
+        traj: &checkvla_obs::Trajectory,
+        delta_ticks: u64,
+    ) -> Result<crate::probe::ProbeSequence, PolicyError> {
+        Ok(crate::probe::ProbeSequence {
+            features: self.trajectory_features(traj)?,
+            labels: crate::probe::probe_labels(traj, delta_ticks),
+        })
+    }
+
+    /// Samples one chunk `(H, M)` in environment units, clamped to [−1, 1], with rows
+    /// `h < prefix_len` equal to the reference bit for bit. The main sample's noise is drawn
+    /// first from `rng`, then `extra` further samples' (for the detectors), which are returned
+    /// in normalised units with their flow paths.
+    pub fn sample(
+        &mut self,
+        obs: &Observation,
+        bank: &BankTokens,
+        req: &ChunkRequest<'_>,
+        extra: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<SampledChunk, PolicyError> {
+        let cfg = &self.model.cfg;
+        let (h, m) = (cfg.horizon, cfg.action_dim);
+        let inputs = encode_observation(cfg, obs)?;
+        let p = self.store.params();
+        self.model
+            .prefix_forward(&p, &mut self.acts.prefix, &inputs, bank)?;
+        let mut reference = req.reference.to_vec();
+        if reference.iter().any(|x| !x.is_finite()) || req.weights.iter().any(|x| !x.is_finite()) {
+            return Err(PolicyError::NonFinite {
+                what: "reference or weights",
+            });
+        }
+        self.normalizer.normalize(&mut reference);
+        let guidance = Guidance {
+            reference: &reference,
+            reference_len: req.reference_len,
+            prefix_len: req.prefix_len,
+            weights: req.weights,
+            mode: req.mode,
+        };
+        let sampler = SamplerConfig {
+            flow_steps: req.flow_steps,
+        };
+        let mut draw = || -> Vec<f32> { (0..h * m).map(|_| StandardNormal.sample(rng)).collect() };
+        let noise0 = draw();
+        let extra_noise: Vec<Vec<f32>> = (0..extra).map(|_| draw()).collect();
+        let mut field = ExpertField {
+            model: &self.model,
+            p,
+            acts: &mut self.acts,
+            proprio: &inputs.proprio,
+        };
+        let mut y = integrate(&mut field, &noise0, h, m, &guidance, &sampler, None)?;
+        let mut samples = Vec::with_capacity(extra);
+        let mut paths = Vec::with_capacity(extra);
+        for n in &extra_noise {
+            let mut path = FlowPath::default();
+            let s = integrate(&mut field, n, h, m, &guidance, &sampler, Some(&mut path))?;
+            samples.push(s);
+            paths.push(path);
+        }
+        if y.iter().any(|x| !x.is_finite()) {
+            return Err(PolicyError::NonFiniteOutput);
+        }
+        self.normalizer.denormalize(&mut y);
+        for a in y.iter_mut() {
+            *a = a.clamp(-1.0, 1.0);
+        }
+        let prefix = req.prefix_len.min(req.reference_len).min(h) * m;
+        y[..prefix].copy_from_slice(&req.reference[..prefix]);
+        Ok(SampledChunk {
+            actions: y,
+            extra_samples: samples,
+            extra_paths: paths,
+        })
+    }
+
+    fn commit_inner(
+        &mut self,
+        obs: &Observation,
+        bank: &KeyframeBank,
+        request: &SampleRequest,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Chunk, BoxError> {
+        let cfg = &self.model.cfg;
+        if request.horizon != cfg.horizon || request.action_dim != cfg.action_dim {
+            return Err(Box::new(PolicyError::RequestShape {
+                horizon: request.horizon,
+                action_dim: request.action_dim,
+                model_horizon: cfg.horizon,
+                model_action_dim: cfg.action_dim,
+            }));
+        }
+        let bank_tokens = BankTokens::from_bank(bank, cfg.d_model)?;
+        let unconstrained = matches!(
+            request.kind,
+            RequestKind::Rewrite {
+                rule: RewriteRule::Unconstrained
+            }
+        );
+        let mode = match request.kind {
+            RequestKind::Rewrite {
+                rule: RewriteRule::RtcInpainting,
+            } => GuidanceMode::RtcInpainting {
+                beta_clip: self.runtime.rtc_beta_clip,
+            },
+            _ => GuidanceMode::VelocityMix,
+        };
+        let req = if unconstrained || request.reference_len == 0 {
+            ChunkRequest::unguided(request.flow_steps)
+        } else {
+            ChunkRequest {
+                reference: &request.reference,
+                reference_len: request.reference_len,
+                prefix_len: request.prefix_len,
+                weights: &request.weights,
+                mode,
+                flow_steps: request.flow_steps,
+            }
+        };
+        let q = self.runtime.detector_samples;
+        let extra = if q >= 2 { q } else { 0 };
+        let SampledChunk {
+            actions: chunk,
+            extra_samples: samples,
+            extra_paths: paths,
+        } = self.sample(obs, &bank_tokens, &req, extra, rng)?;
+        if extra > 0 {
+            self.last_scores = Some(PolicyScores {
+                tick: request.tick,
+                call_index: request.call_index,
+                mc_action_entropy: mc_action_entropy(&samples, self.runtime.entropy_var_floor),
+                sampling_disagreement: sampling_disagreement(&samples),
+                flow_path_variance: flow_path_variance(&paths),
+            });
+        }
+        Ok(Chunk::new(request.horizon, request.action_dim, chunk)?)
+    }
+}
+
+impl ChunkPolicy<Observation> for CheckVlaPolicy {
+    fn features(&mut self, obs: &Observation, out: &mut Vec<f32>) -> Result<(), BoxError> {
+        Ok(self.features_of(obs, out)?)
+    }
+
+    fn token_dim(&self) -> usize {
+        self.model.cfg.d_model
+    }
+
+    fn commit(
+        &mut self,
+        obs: &Observation,
+        bank: &KeyframeBank,
+        request: &SampleRequest,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Chunk, BoxError> {
+        self.commit_inner(obs, bank, request, rng)
+    }
+}

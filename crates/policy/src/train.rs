@@ -1,0 +1,429 @@
+//! Flow-matching training of the policy on recorded demonstrations: (trajectory, tick) samples,
+//! chunk targets with tail padding, real keyframe banks rebuilt offline from the current
+//! model's own features, AdamW with clipping and warm-up/cosine schedule, per-sample gradients
+//! on rayon reduced in a fixed order (bit-identical results for any thread count).
+//! It does no IO; the CLI saves the returned checkpoint.
+
+use std::sync::Mutex;
+
+use checkvla_control::Observation as LoopObservation;
+use checkvla_memory::{reconstruct_at, MemoryConfig, RecordedTrajectory};
+use checkvla_nn::{AdamW, ParamStore};
+use checkvla_obs::Trajectory;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
+
+use crate::checkpoint::PolicyCheckpoint;
+use crate::config::{PolicyConfig, PolicyTrainConfig};
+use crate::encode::encode_observation;
+use crate::model::{BankTokens, FlowTarget, ModelActs, PolicyModel};
+use crate::normalize::ActionNormalizer;
+use crate::PolicyError;
+
+/// Samples whose gradients one worker accumulates into one slab, in sample order. Fixed (not
+/// the thread count), so the summation order, hence the result, is the same on any pool.
+const GRAD_GROUP: usize = 4;
+
+/// Reported after every optimiser step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainProgress {
+    pub step: usize,
+    pub steps: usize,
+    /// Mean flow-matching loss of the step's batch.
+    pub loss: f64,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+    pub lr: f64,
+}
+
+/// The chunk target A_t = actions[t..t+H], `(H, M)` row-major; positions past the end of the
+/// episode repeat the last executed action (the robot holds its final command).
+pub fn chunk_target(actions: &[Vec<f32>], t: usize, horizon: usize, action_dim: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(horizon * action_dim);
+    let last = actions.len().saturating_sub(1);
+    for h in 0..horizon {
+        let row = &actions[(t + h).min(last)];
+        out.extend((0..action_dim).map(|c| row.get(c).copied().unwrap_or(0.0)));
+    }
+    out
+}
+
+/// The memory rules with `tokens_per_keyframe` set to the model's pooled tokens.
+pub fn bank_config(memory: &MemoryConfig, model: &PolicyConfig) -> MemoryConfig {
+    MemoryConfig {
+        tokens_per_keyframe: model.pooled_tokens,
+        ..memory.clone()
+    }
+}
+
+/// Pooled features F_t − μ_F of the first `ticks` observations of `traj` under the given
+/// weights, `(T, F)`; `feature_mean` μ_F may be empty (no centring).
+pub fn trajectory_features(
+    model: &PolicyModel,
+    store: &ParamStore<f32>,
+    acts: &mut ModelActs<f32>,
+    traj: &Trajectory,
+    ticks: usize,
+    feature_mean: &[f32],
+) -> Result<Vec<f32>, PolicyError> {
+    let cfg = &model.cfg;
+    let p = store.params();
+    let mut out = Vec::with_capacity(ticks * cfg.feature_len());
+    let mut f = Vec::new();
+    for obs in traj.observations.iter().take(ticks) {
+        let inputs = encode_observation(cfg, obs)?;
+        model.features_forward(&p, &mut acts.prefix, &inputs)?;
+        acts.prefix.features(cfg.d_model, cfg.pooled_tokens, &mut f);
+        for (x, m) in f.iter_mut().zip(feature_mean) {
+            *x -= *m;
+        }
+        out.extend_from_slice(&f);
+    }
+    Ok(out)
+}
+
+/// Mean feature μ_F over every tick of every sequence `(T_i, F)`, accumulated in f64 in order.
+pub fn feature_mean(features: &[Vec<f32>], feature_len: usize) -> Vec<f32> {
+    let mut sum = vec![0.0f64; feature_len];
+    let mut n = 0usize;
+    for f in features {
+        for row in f.chunks_exact(feature_len) {
+            for (s, x) in sum.iter_mut().zip(row) {
+                *s += *x as f64;
+            }
+            n += 1;
+        }
+    }
+    sum.iter().map(|s| (s / n.max(1) as f64) as f32).collect()
+}
+
+/// Raw features of all demos under the current weights, parallel over demos.
+fn all_features(
+    pool: &rayon::ThreadPool,
+    model: &PolicyModel,
+    store: &ParamStore<f32>,
+    acts: &[Mutex<ModelActs<f32>>],
+    demos: &[Trajectory],
+    lens: &[usize],
+) -> Result<Vec<Vec<f32>>, PolicyError> {
+    let threads = acts.len();
+    let features: Vec<Result<Vec<f32>, PolicyError>> = pool.install(|| {
+        demos
+            .par_iter()
+            .zip(lens.par_iter())
+            .map(|(d, &n)| {
+                let i = rayon::current_thread_index().unwrap_or(0) % threads;
+                let mut a = acts[i].lock().expect("acts lock");
+                trajectory_features(model, store, &mut a, d, n, &[])
+            })
+            .collect()
+    });
+    features.into_iter().collect()
+}
+
+/// The banks the policy sees at `ticks` of `traj` when its features are `features` `(T, F)`:
+/// the online write filter run offline (checkvla_memory::reconstruct_at) on the same joint
+/// signal the loop feeds it (`checkvla_control::Observation::joint_positions`).
+pub fn banks_at(
+    cfg: &PolicyConfig,
+    memory: &MemoryConfig,
+    traj: &Trajectory,
+    features: &[f32],
+    ticks: &[u64],
+) -> Result<Vec<BankTokens>, PolicyError> {
+    let t_len = features.len() / cfg.feature_len();
+    let q: Vec<Vec<f32>> = traj
+        .observations
+        .iter()
+        .take(t_len)
+        .map(|o| LoopObservation::joint_positions(o).to_vec())
+        .collect();
+    let joint_dim = q.first().map_or(0, |r| r.len());
+    if q.iter().any(|r| r.len() != joint_dim) {
+        return Err(PolicyError::Data(format!(
+            "joint dimension changes within trajectory {} / {}",
+            traj.task, traj.episode_seed
+        )));
+    }
+    let flat: Vec<f32> = q.concat();
+    let rec = RecordedTrajectory {
+        joint_dim,
+        joint_positions: &flat,
+        features,
+    };
+    let banks = reconstruct_at(&bank_config(memory, cfg), cfg.d_model, rec, ticks)?;
+    banks
+        .iter()
+        .map(|b| BankTokens::from_bank(b, cfg.d_model))
+        .collect()
+}
+
+/// One training sample, fully determined before the parallel section.
+struct Sample {
+    traj: usize,
+    tick: usize,
+    bank: usize,
+    u: f32,
+    noise: Vec<f32>, // (H, M)
+    clean_rows: usize,
+}
+
+fn lr_at(cfg: &PolicyTrainConfig, step: usize) -> f64 {
+    let base = cfg.optimizer.lr;
+    if step < cfg.warmup_steps {
+        return base * (step + 1) as f64 / cfg.warmup_steps as f64;
+    }
+    let span = cfg.steps.saturating_sub(cfg.warmup_steps).max(1);
+    let x = (step - cfg.warmup_steps) as f64 / span as f64;
+    let cos = 0.5 * (1.0 + (std::f64::consts::PI * x.min(1.0)).cos());
+    base * (cfg.min_lr_frac + (1.0 - cfg.min_lr_frac) * cos)
+}
+
+/// Trains a policy on `demos` by conditional flow matching. Returns the checkpoint and the
+/// per-step mean loss. Deterministic given `rng` (independent of `cfg.threads`).
+///
+/// Per round of `refresh_every_steps` steps: features F_t of every demo tick are recomputed
+/// with the current weights and centred by their mean μ_F, the round's samples are drawn, and
+/// their banks are rebuilt from those features by the online filter, so the policy trains on
+/// real banks of its own (slightly stale: up to one round old) features. The bank tokens are
+/// inputs, not differentiated through. The final μ_F is stored in the checkpoint.
+pub fn train_policy(
+    demos: &[Trajectory],
+    cfg: &PolicyTrainConfig,
+    mut progress: impl FnMut(&TrainProgress),
+    rng: &mut ChaCha8Rng,
+) -> Result<(PolicyCheckpoint, Vec<f64>), PolicyError> {
+    let mut mc = cfg.model.clone();
+    if mc.proprio_dim == 0 {
+        mc.proprio_dim = demos
+            .iter()
+            .find_map(|d| d.observations.first())
+            .map_or(0, |o| o.proprio.to_vec().len());
+    }
+    let mc = &mc;
+    mc.validate()?;
+    cfg.memory.validate()?;
+    if !(0.0..=1.0).contains(&cfg.clean_prefix_prob) {
+        return Err(PolicyError::InvalidConfig {
+            field: "clean_prefix_prob",
+            why: "must lie in [0, 1]",
+        });
+    }
+    if cfg.batch_size == 0 || cfg.steps == 0 || cfg.refresh_every_steps == 0 {
+        return Err(PolicyError::InvalidConfig {
+            field: "steps/batch_size/refresh_every_steps",
+            why: "must be at least 1",
+        });
+    }
+    let (h, m) = (mc.horizon, mc.action_dim);
+    // usable ticks per demo: an observation with an executed action
+    let lens: Vec<usize> = demos
+        .iter()
+        .map(|d| d.observations.len().min(d.actions.len()))
+        .collect();
+    let total: usize = lens.iter().sum();
+    if total == 0 {
+        return Err(PolicyError::Data(
+            "no (observation, action) pairs in the demos".into(),
+        ));
+    }
+    for d in demos {
+        if let Some(a) = d.actions.iter().find(|a| a.len() != m) {
+            return Err(PolicyError::Data(format!(
+                "action of {} channels in {} (seed {}), the model has M = {m}",
+                a.len(),
+                d.task,
+                d.episode_seed
+            )));
+        }
+        if let Some(o) = d.observations.first() {
+            let got = o.proprio.to_vec().len();
+            if got != mc.proprio_dim {
+                return Err(PolicyError::ProprioDim {
+                    expected: mc.proprio_dim,
+                    got,
+                });
+            }
+        }
+    }
+    let all: Vec<f32> = demos
+        .iter()
+        .zip(&lens)
+        .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
+        .collect();
+    let normalizer = ActionNormalizer::fit(&all, m, cfg.normalizer_min_std);
+    let norm_actions: Vec<Vec<Vec<f32>>> = demos
+        .iter()
+        .zip(&lens)
+        .map(|(d, &n)| {
+            d.actions[..n]
+                .iter()
+                .map(|a| {
+                    let mut a = a.clone();
+                    normalizer.normalize(&mut a);
+                    a
+                })
+                .collect()
+        })
+        .collect();
+
+    let mut ckpt = PolicyCheckpoint::init(mc, normalizer, rng)?;
+    let model = ckpt.model()?;
+    let mut opt = AdamW::new(cfg.optimizer, &ckpt.store);
+    let threads = cfg.threads.max(1);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| PolicyError::Data(format!("thread pool: {e}")))?;
+    let max_mem = cfg.memory.budget * mc.pooled_tokens;
+    let acts: Vec<Mutex<ModelActs<f32>>> = (0..threads)
+        .map(|_| Mutex::new(model.acts(max_mem)))
+        .collect();
+    let mut slabs: Vec<Vec<f32>> = (0..cfg.batch_size.div_ceil(GRAD_GROUP))
+        .map(|_| ckpt.store.new_grad_slab())
+        .collect();
+    let mut history = Vec::with_capacity(cfg.steps);
+    let cum: Vec<usize> = lens
+        .iter()
+        .scan(0, |s, &n| {
+            *s += n;
+            Some(*s)
+        })
+        .collect();
+
+    let mut step = 0;
+    while step < cfg.steps {
+        let round_steps = cfg.refresh_every_steps.min(cfg.steps - step);
+        // 1. features of every demo tick under the current weights, centred by their mean
+        let mut features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens)?;
+        let mu = feature_mean(&features, mc.feature_len());
+        for f in features.iter_mut() {
+            for (i, x) in f.iter_mut().enumerate() {
+                *x -= mu[i % mu.len()];
+            }
+        }
+        // 2. the round's samples, drawn sequentially from rng
+        let mut samples = Vec::with_capacity(round_steps * cfg.batch_size);
+        let mut wanted: Vec<Vec<u64>> = vec![Vec::new(); demos.len()];
+        for _ in 0..round_steps * cfg.batch_size {
+            let k = rng.gen_range(0..total);
+            let traj = cum.partition_point(|&c| c <= k);
+            let tick = k - if traj == 0 { 0 } else { cum[traj - 1] };
+            let u: f32 = rng.gen_range(0.0..1.0);
+            let noise: Vec<f32> = (0..h * m)
+                .map(|_| StandardNormal.sample(&mut *rng))
+                .collect();
+            let clean_rows = if cfg.clean_prefix_max_rows > 0 && rng.gen_bool(cfg.clean_prefix_prob)
+            {
+                rng.gen_range(1..=cfg.clean_prefix_max_rows.min(h - 1))
+            } else {
+                0
+            };
+            samples.push(Sample {
+                traj,
+                tick,
+                bank: wanted[traj].len(),
+                u,
+                noise,
+                clean_rows,
+            });
+            wanted[traj].push(tick as u64);
+        }
+        // 3. real banks at the sampled ticks (parallel over demos)
+        let banks: Vec<Result<Vec<BankTokens>, PolicyError>> = pool.install(|| {
+            (0..demos.len())
+                .into_par_iter()
+                .map(|i| {
+                    if wanted[i].is_empty() {
+                        return Ok(Vec::new());
+                    }
+                    banks_at(mc, &cfg.memory, &demos[i], &features[i], &wanted[i])
+                })
+                .collect()
+        });
+        let banks: Vec<Vec<BankTokens>> = banks.into_iter().collect::<Result<_, _>>()?;
+        drop(features);
+        // 4. optimiser steps
+        for batch in samples.chunks(cfg.batch_size) {
+            let store = &ckpt.store;
+            let groups = batch.chunks(GRAD_GROUP);
+            let n_groups = groups.len();
+            let losses: Vec<Result<f64, PolicyError>> = pool.install(|| {
+                slabs[..n_groups]
+                    .par_iter_mut()
+                    .zip(groups.collect::<Vec<_>>().into_par_iter())
+                    .map(|(slab, group)| {
+                        let i = rayon::current_thread_index().unwrap_or(0) % threads;
+                        let mut a = acts[i].lock().expect("acts lock");
+                        slab.fill(0.0);
+                        let (p, mut g) = store.split_with(slab);
+                        let mut loss = 0.0;
+                        for s in group {
+                            let d = &demos[s.traj];
+                            let inputs = encode_observation(mc, &d.observations[s.tick])?;
+                            let target = chunk_target(&norm_actions[s.traj], s.tick, h, m);
+                            let ft = FlowTarget {
+                                actions: &target,
+                                noise: &s.noise,
+                                u: s.u,
+                                clean_rows: s.clean_rows,
+                            };
+                            loss += model.flow_loss(
+                                &p,
+                                Some(&mut g),
+                                &mut a,
+                                &inputs,
+                                &banks[s.traj][s.bank],
+                                &ft,
+                            )?;
+                        }
+                        Ok(loss)
+                    })
+                    .collect()
+            });
+            let mut loss = 0.0;
+            for l in losses {
+                loss += l?;
+            }
+            loss /= batch.len() as f64;
+            if !loss.is_finite() {
+                return Err(PolicyError::NonFiniteOutput);
+            }
+            ckpt.store.zero_grad();
+            let scale = 1.0 / batch.len() as f32;
+            {
+                let grad = ckpt.store.grads_mut();
+                for slab in &slabs[..n_groups] {
+                    for (g, s) in grad.iter_mut().zip(slab) {
+                        *g += *s * scale;
+                    }
+                }
+            }
+            let lr = lr_at(cfg, step);
+            opt.cfg.lr = lr;
+            let stats = opt.step(&mut ckpt.store);
+            history.push(loss);
+            step += 1;
+            progress(&TrainProgress {
+                step,
+                steps: cfg.steps,
+                loss,
+                grad_norm: stats.grad_norm,
+                lr,
+            });
+        }
+    }
+    // μ_F of the final weights: exported features are centred by it (see `PolicyCheckpoint`)
+    let features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens)?;
+    ckpt.feature_mean = feature_mean(&features, mc.feature_len());
+    ckpt.info.insert("steps".into(), cfg.steps.to_string());
+    ckpt.info
+        .insert("batch_size".into(), cfg.batch_size.to_string());
+    ckpt.info.insert("demos".into(), demos.len().to_string());
+    if let Some(l) = history.last() {
+        ckpt.info.insert("final_loss".into(), format!("{l:.5}"));
+    }
+    Ok((ckpt, history))
+}

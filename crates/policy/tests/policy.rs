@@ -1,0 +1,459 @@
+//! End-to-end tests of the policy crate: learning on synthetic demonstrations, the
+//! `ChunkPolicy` contract (hard prefix, W = 1, determinism), checkpoints, thread-count
+//! independence of training.
+
+use checkvla_control::{ChunkPolicy, RequestKind, RewriteRule, SampleRequest};
+use checkvla_memory::{KeyframeBank, MemoryConfig};
+use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory, TrajectoryLabel};
+use checkvla_policy::policy::ChunkRequest;
+use checkvla_policy::train::{banks_at, trajectory_features};
+use checkvla_policy::{
+    chunk_target, train_policy, ActionNormalizer, CheckVlaPolicy, PolicyCheckpoint, PolicyConfig,
+    PolicyError, PolicyRuntimeConfig, PolicyTrainConfig,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const M: usize = checkvla_obs::action::DIM;
+
+/// The expert of the synthetic task: the action is a smooth function of the target entity's
+/// position in the base frame; the base drives toward it, so the whole future chunk is
+/// determined by the current observation.
+fn expert_action(p: [f32; 3]) -> Vec<f32> {
+    let mut a = vec![
+        (2.0 * p[0]).tanh() * 0.8,
+        (2.0 * p[1]).tanh() * 0.8,
+        0.5 * (p[2] - 0.5).tanh(),
+        (p[0] - p[1]).tanh(),
+        0.5 * (1.0 + 2.0 * p[0]).sin(),
+        0.5 * (2.0 * p[1]).cos(),
+        0.3 * (p[0] + p[1]).tanh(),
+        if p[0].abs() + p[1].abs() < 0.4 {
+            -1.0
+        } else {
+            1.0
+        },
+        0.2 * (3.0 * p[2]).sin(),
+    ];
+    for c in a.len()..M {
+        a.push(0.4 * (c as f32 + 1.5 * p[0] - p[1]).sin());
+    }
+    a.truncate(M);
+    a
+}
+
+fn entity(category: &str, p: [f32; 3]) -> Entity {
+    Entity {
+        kind: EntityKind::Object,
+        category: category.into(),
+        seen: Seen::Head,
+        p_in_base: p,
+        yaw_in_base: 0.0,
+        half_size: [0.04, 0.04, 0.05],
+        state: 0.0,
+        in_gripper: false,
+    }
+}
+
+fn synthetic_demo(seed: u64, t_len: usize) -> Trajectory {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut p = [
+        rng.gen_range(-1.2..1.2),
+        rng.gen_range(-1.2..1.2),
+        rng.gen_range(0.2..1.0),
+    ];
+    let distractor = [rng.gen_range(-1.5..1.5), rng.gen_range(-1.5..1.5), 0.9];
+    let mut observations = Vec::new();
+    let mut actions = Vec::new();
+    for t in 0..t_len {
+        let a = expert_action(p);
+        observations.push(Observation {
+            tick: t as u64,
+            proprio: Proprio {
+                // the last joint swings with pauses, so the write filter finds keyframes
+                arm_q: vec![
+                    p[0],
+                    p[1],
+                    p[2],
+                    0.3 * (t as f32 * std::f32::consts::TAU / 16.0).sin(),
+                ],
+                ..Default::default()
+            },
+            entities: vec![entity("apple", p), entity("cup", distractor)],
+            instruction: "go to the apple".into(),
+            subtask: "approach the apple".into(),
+            head_depth: None,
+            wrist_depth: None,
+        });
+        p = [p[0] - 0.04 * a[0], p[1] - 0.04 * a[1], p[2] - 0.02 * a[2]];
+        actions.push(a);
+    }
+    Trajectory {
+        task: "synthetic".into(),
+        kitchen_seed: seed,
+        episode_seed: seed,
+        observations,
+        actions,
+        chunk_starts: vec![0],
+        success: true,
+        label: TrajectoryLabel::Nominal,
+        failure_tick: None,
+    }
+}
+
+fn small_config(proprio_dim: usize) -> PolicyConfig {
+    PolicyConfig {
+        d_model: 32,
+        n_heads: 4,
+        d_ff: 64,
+        expert_layers: 2,
+        text_dim: 16,
+        category_dim: 8,
+        max_entities: 4,
+        proprio_dim,
+        ..Default::default()
+    }
+}
+
+fn proprio_dim() -> usize {
+    synthetic_demo(0, 1).observations[0].proprio.to_vec().len()
+}
+
+fn random_policy(seed: u64) -> CheckVlaPolicy {
+    let cfg = small_config(proprio_dim());
+    let normalizer = ActionNormalizer {
+        mean: (0..M).map(|c| 0.1 * c as f32 - 0.3).collect(),
+        std: (0..M).map(|c| 0.3 + 0.07 * c as f32).collect(),
+    };
+    let ckpt =
+        PolicyCheckpoint::init(&cfg, normalizer, &mut ChaCha8Rng::seed_from_u64(seed)).unwrap();
+    CheckVlaPolicy::new(ckpt, PolicyRuntimeConfig::default()).unwrap()
+}
+
+fn request(
+    kind: RequestKind,
+    reference: Vec<f32>,
+    reference_len: usize,
+    prefix_len: usize,
+    weights: Vec<f32>,
+) -> SampleRequest {
+    SampleRequest {
+        kind,
+        tick: 7,
+        call_index: 1,
+        horizon: 50,
+        action_dim: M,
+        reference,
+        reference_len,
+        prefix_len,
+        weights,
+        exceedance: 0.0,
+        flow_steps: 10,
+    }
+}
+
+fn empty_bank(policy: &CheckVlaPolicy) -> KeyframeBank {
+    let mc = MemoryConfig {
+        tokens_per_keyframe: policy.config().pooled_tokens,
+        ..Default::default()
+    };
+    KeyframeBank::new(mc, policy.token_dim()).unwrap()
+}
+
+#[test]
+fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() {
+    let demos: Vec<Trajectory> = (0..24).map(|s| synthetic_demo(100 + s, 60)).collect();
+    let held_out: Vec<Trajectory> = (0..6).map(|s| synthetic_demo(900 + s, 60)).collect();
+    let cfg = PolicyTrainConfig {
+        model: small_config(0),
+        steps: 1000,
+        batch_size: 16,
+        refresh_every_steps: 250,
+        warmup_steps: 30,
+        optimizer: checkvla_nn::AdamWConfig {
+            lr: 2e-3,
+            weight_decay: 1e-4,
+            max_grad_norm: Some(1.0),
+            ..Default::default()
+        },
+        threads: 2,
+        ..Default::default()
+    };
+    let (ckpt, hist) =
+        train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
+    let head: f64 = hist[..20].iter().sum::<f64>() / 20.0;
+    let tail: f64 = hist[hist.len() - 20..].iter().sum::<f64>() / 20.0;
+    assert!(
+        tail < 0.5 * head,
+        "flow loss should fall substantially: {head:.3} -> {tail:.3}"
+    );
+
+    // mean-action baseline fitted on the training demos
+    let all: Vec<f32> = demos
+        .iter()
+        .flat_map(|d| d.actions.iter().flatten().copied())
+        .collect();
+    let mean = ActionNormalizer::fit(&all, M, 1e-3).mean;
+    let model_cfg = ckpt.config.clone();
+    let model = ckpt.model().unwrap();
+    let store = ckpt.store.clone();
+    let mu = ckpt.feature_mean.clone();
+    assert_eq!(mu.len(), model_cfg.feature_len());
+    let mut policy = CheckVlaPolicy::new(ckpt, PolicyRuntimeConfig::default()).unwrap();
+    let mut acts = model.acts::<f32>(64);
+    let (mut mse_policy, mut mse_mean, mut n) = (0.0f64, 0.0f64, 0usize);
+    for (k, d) in held_out.iter().enumerate() {
+        let feats =
+            trajectory_features(&model, &store, &mut acts, d, d.observations.len(), &mu).unwrap();
+        // the loop's features (ChunkPolicy::features) equal the ones training built banks from
+        let mut f0 = Vec::new();
+        policy.features(&d.observations[30], &mut f0).unwrap();
+        let fl = model_cfg.feature_len();
+        assert_eq!(&f0[..], &feats[30 * fl..31 * fl]);
+        let ticks = [0u64, 20, 40];
+        let banks = banks_at(&model_cfg, &MemoryConfig::default(), d, &feats, &ticks).unwrap();
+        eprintln!(
+            "bank sizes at {ticks:?}: {:?}",
+            banks
+                .iter()
+                .map(|b| b.len() / model_cfg.pooled_tokens)
+                .collect::<Vec<_>>()
+        );
+        for (&t, bank) in ticks.iter().zip(&banks) {
+            let target = chunk_target(&d.actions, t as usize, 50, M);
+            let mut rng = ChaCha8Rng::seed_from_u64(k as u64 * 100 + t);
+            let chunk = policy
+                .sample(
+                    &d.observations[t as usize],
+                    bank,
+                    &ChunkRequest::unguided(10),
+                    0,
+                    &mut rng,
+                )
+                .unwrap()
+                .actions;
+            for i in 0..target.len() {
+                mse_policy += ((chunk[i] - target[i]) as f64).powi(2);
+                mse_mean += ((mean[i % M] - target[i]) as f64).powi(2);
+            }
+            n += target.len();
+        }
+    }
+    let (mse_policy, mse_mean) = (mse_policy / n as f64, mse_mean / n as f64);
+    assert!(
+        mse_policy < 0.5 * mse_mean,
+        "policy MSE {mse_policy:.4} should beat the mean-action baseline {mse_mean:.4}"
+    );
+    eprintln!("held-out chunk MSE: policy {mse_policy:.4}, mean-action {mse_mean:.4}; loss {head:.3} -> {tail:.3}");
+}
+
+#[test]
+fn hard_prefix_is_bit_exact_and_weight_one_reproduces_the_reference() {
+    let mut policy = random_policy(1);
+    let obs = synthetic_demo(5, 1).observations.remove(0);
+    let bank = empty_bank(&policy);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let reference: Vec<f32> = (0..40 * M).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+    for kind in [
+        RequestKind::Rewrite {
+            rule: RewriteRule::HardPrefixFullRewrite,
+        },
+        RequestKind::Rewrite {
+            rule: RewriteRule::GuidedSuffix,
+        },
+        RequestKind::Rewrite {
+            rule: RewriteRule::RtcInpainting,
+        },
+    ] {
+        let w: Vec<f32> = (0..50 * M)
+            .map(|i| if i / M < 40 { 0.5 } else { 0.0 })
+            .collect();
+        let req = request(kind, reference.clone(), 40, 3, w);
+        let chunk = policy
+            .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(4))
+            .unwrap();
+        for (i, (a, r)) in chunk.as_slice()[..3 * M].iter().zip(&reference).enumerate() {
+            assert_eq!(a.to_bits(), r.to_bits(), "{kind:?} entry {i}");
+        }
+        assert!(chunk.as_slice().iter().all(|a| (-1.0..=1.0).contains(a)));
+    }
+    let full: Vec<f32> = (0..50 * M).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+    let req = request(
+        RequestKind::RegularTransition,
+        full.clone(),
+        50,
+        0,
+        vec![1.0; 50 * M],
+    );
+    let chunk = policy
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(5))
+        .unwrap();
+    for (a, r) in chunk.as_slice().iter().zip(&full) {
+        assert!(
+            (a - r).abs() < 1e-5,
+            "W = 1 must reproduce the reference: {a} vs {r}"
+        );
+    }
+}
+
+#[test]
+fn same_rng_seed_gives_the_same_chunk_and_scores() {
+    let mut policy = random_policy(2);
+    let obs = synthetic_demo(6, 1).observations.remove(0);
+    let bank = empty_bank(&policy);
+    let req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
+    let a = policy
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(11))
+        .unwrap();
+    let sa = policy.last_scores().cloned().unwrap();
+    let b = policy
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(11))
+        .unwrap();
+    let sb = policy.last_scores().cloned().unwrap();
+    let c = policy
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(12))
+        .unwrap();
+    assert_eq!(a, b);
+    assert_eq!(sa, sb);
+    assert_ne!(a, c);
+    assert!(sa.mc_action_entropy.is_finite() && sa.sampling_disagreement > 0.0);
+    assert!(sa.flow_path_variance.is_finite());
+    // the detector samples are drawn after the main sample: turning them off keeps the chunk
+    let rt = PolicyRuntimeConfig {
+        detector_samples: 0,
+        ..Default::default()
+    };
+    let cfg = small_config(proprio_dim());
+    let seed = &mut ChaCha8Rng::seed_from_u64(2);
+    let ckpt = PolicyCheckpoint::init(&cfg, policy.normalizer().clone(), seed).unwrap();
+    let mut quiet = CheckVlaPolicy::new(ckpt, rt).unwrap();
+    let d = quiet
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(11))
+        .unwrap();
+    assert_eq!(a, d);
+    // features have the bank's shape
+    let mut f = Vec::new();
+    policy.features(&obs, &mut f).unwrap();
+    assert_eq!(f.len(), policy.config().pooled_tokens * policy.token_dim());
+}
+
+#[test]
+fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
+    let cfg = small_config(proprio_dim());
+    let norm = ActionNormalizer::identity(M);
+    let ckpt =
+        PolicyCheckpoint::init(&cfg, norm.clone(), &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
+    let dir = std::env::temp_dir().join(format!("checkvla-policy-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("policy.safetensors");
+    ckpt.save(&path).unwrap();
+    let loaded = PolicyCheckpoint::load(&path).unwrap();
+    assert_eq!(loaded.config, ckpt.config);
+    assert_eq!(loaded.store.values(), ckpt.store.values());
+    let obs = synthetic_demo(7, 1).observations.remove(0);
+    let mut a = CheckVlaPolicy::new(ckpt.clone(), PolicyRuntimeConfig::default()).unwrap();
+    let mut b = CheckVlaPolicy::new(loaded, PolicyRuntimeConfig::default()).unwrap();
+    let bank = empty_bank(&a);
+    let req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
+    assert_eq!(
+        a.commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap(),
+        b.commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap()
+    );
+    std::fs::remove_dir_all(&dir).ok();
+
+    // weights of another width under this sidecar: refused, naming tensor and both shapes
+    let (_, sidecar) = ckpt.to_bytes();
+    let other = PolicyCheckpoint::init(
+        &PolicyConfig {
+            d_ff: 48,
+            ..cfg.clone()
+        },
+        norm.clone(),
+        &mut ChaCha8Rng::seed_from_u64(3),
+    )
+    .unwrap();
+    let (w_other, _) = other.to_bytes();
+    let err = PolicyCheckpoint::from_bytes(&w_other, &sidecar, "test").unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, PolicyError::Checkpoint(_)), "{msg}");
+    assert!(
+        msg.contains("fc1.weight") && msg.contains("[48, 32]") && msg.contains("[64, 32]"),
+        "{msg}"
+    );
+    // a missing tensor (one expert layer fewer) is named with its expected shape
+    let fewer = PolicyCheckpoint::init(
+        &PolicyConfig {
+            expert_layers: 1,
+            ..cfg.clone()
+        },
+        norm,
+        &mut ChaCha8Rng::seed_from_u64(3),
+    )
+    .unwrap();
+    let msg = PolicyCheckpoint::from_bytes(&fewer.to_bytes().0, &sidecar, "test")
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("missing") && msg.contains("[32, 32]"), "{msg}");
+    // tampered weights fail the content hash
+    let (mut w, _) = ckpt.to_bytes();
+    let last = w.len() - 1;
+    w[last] ^= 1;
+    assert!(PolicyCheckpoint::from_bytes(&w, &sidecar, "test").is_err());
+}
+
+#[test]
+fn training_is_bit_identical_for_any_thread_count() {
+    let demos: Vec<Trajectory> = (0..3).map(|s| synthetic_demo(40 + s, 30)).collect();
+    let run = |threads| {
+        let cfg = PolicyTrainConfig {
+            model: PolicyConfig {
+                d_model: 16,
+                n_heads: 2,
+                d_ff: 32,
+                expert_layers: 1,
+                text_dim: 8,
+                category_dim: 4,
+                ..small_config(0)
+            },
+            steps: 6,
+            batch_size: 7,
+            refresh_every_steps: 3,
+            threads,
+            ..Default::default()
+        };
+        train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(8)).unwrap()
+    };
+    let (a, ha) = run(1);
+    let (b, hb) = run(2);
+    assert_eq!(ha, hb);
+    assert_eq!(a.store.values(), b.store.values());
+}
+
+#[test]
+fn bad_requests_and_observations_are_errors_not_panics() {
+    let mut policy = random_policy(4);
+    let mut obs = synthetic_demo(8, 1).observations.remove(0);
+    let bank = empty_bank(&policy);
+    let mut req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
+    req.horizon = 40;
+    assert!(policy
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(1))
+        .is_err());
+    let req = request(
+        RequestKind::RegularTransition,
+        vec![0.0; 10 * M],
+        10,
+        12,
+        vec![0.0; 50 * M],
+    );
+    assert!(policy
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(1))
+        .is_err());
+    obs.proprio.arm_q.push(0.0);
+    let req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
+    assert!(policy
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(1))
+        .is_err());
+}

@@ -1,0 +1,2033 @@
+//! The scripted expert: a privileged-state controller that solves every registry task in a
+//! [`KitchenEnv`] by emitting the normalised 10-channel action each tick, with per-skill state
+//! machines (drive, pick-place, drawer, door, knob, button) that re-grasp and re-plan after
+//! their own slips and regressions. DART-style noise is injected by [`Expert::act_noisy`].
+//! Not a policy: it reads simulator state the policy never sees.
+
+use std::f64::consts::{FRAC_PI_2, PI};
+use std::sync::Arc;
+
+use anyhow::Result;
+use checkvla_obs::action;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::env::{EnvConfig, KitchenEnv, Status};
+use super::layout::{ArticulationKind, Pose2, RegionKind, Shape, Station, StationKind};
+use super::tasks::{Step, TaskDef, WorldView};
+use super::world::KitchenWorld;
+
+/// Expert knobs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExpertConfig {
+    /// top base speed as a fraction of the action scale (1 = `BASE_LIN_MPS`)
+    pub base_speed: f64,
+    /// re-grasp / re-plan attempts per subgoal before the expert gives up and idles
+    pub max_retries: u32,
+    /// print stage transitions to stderr
+    pub trace: bool,
+}
+
+impl Default for ExpertConfig {
+    fn default() -> Self {
+        ExpertConfig {
+            base_speed: 1.0,
+            max_retries: 6,
+            trace: false,
+        }
+    }
+}
+
+/// How the hand holds an object: pointing down (open-top regions) or horizontal (enclosed
+/// regions: microwave, cabinet).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GraspMode {
+    TopDown,
+    Side,
+}
+
+/// Stage of the current skill (one enum for all skills; each skill uses a subset).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// free the hand (open, back off) before a new skill
+    Clear,
+    Plan,
+    Drive,
+    PreGrasp,
+    Approach,
+    Close,
+    Lift,
+    PlanPlace,
+    DrivePlace,
+    PrePlace,
+    Insert,
+    Lower,
+    Release,
+    Retreat,
+    /// articulated fixtures: the motion that moves the joint
+    Actuate,
+    /// doors: move the hand around the free edge to the face it will push
+    GoAround,
+    Push,
+    Idle,
+}
+
+/// Desired arm state (base frame, absolute).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct ArmGoal {
+    ee: [f64; 3],
+    pitch: f64,
+    roll: f64,
+    /// −1 close … +1 open
+    grip: f64,
+    torso: f64,
+}
+
+/// The expert's plan memory for the current subgoal.
+#[derive(Clone, Debug, Default)]
+struct Mem {
+    mode: Option<GraspMode>,
+    base_goal: Option<Pose2>,
+    /// approach heading of the hand in the world (side mode, drawers, doors, knob, button)
+    approach_yaw: f64,
+    /// desired gripper opening heading in the world (top-down)
+    open_yaw: f64,
+    /// object centre at planning time
+    obj_at_plan: [f64; 3],
+    /// grasp point of the ee in the world
+    grasp_ee: [f64; 3],
+    /// placement target of the object centre in the world
+    spot: [f64; 3],
+    /// ee height above the object centre while held
+    ee_above_obj: f64,
+    /// height of the object bottom at the pre-place pose above the region floor
+    preplace_clear: f64,
+    region_floor_z: f64,
+    /// fixture: joint value at the start of the actuation, sign of the wrist roll
+    q_start: f64,
+    roll_sign: f64,
+    roll_start: f64,
+    /// doors: phase of the multi-step routine (0 pull, 1 push)
+    door_step: u8,
+    waypoints: Vec<[f64; 3]>,
+    hold_ee: [f64; 3],
+    lost_ticks: u32,
+}
+
+/// Drive route state.
+#[derive(Clone, Debug, Default)]
+struct Route {
+    goal: Option<Pose2>,
+    points: Vec<Pose2>,
+}
+
+/// The scripted expert. Create one per episode; call [`Expert::act`] once per tick.
+#[derive(Clone, Debug)]
+pub struct Expert {
+    pub cfg: ExpertConfig,
+    subgoal: Option<usize>,
+    stage: Stage,
+    stage_ticks: u64,
+    retries: u32,
+    mem: Mem,
+    route: Route,
+}
+
+/// A standard normal draw (Box-Muller), from `rng` only.
+fn std_normal(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = rng.gen_range(f64::MIN_POSITIVE..1.0);
+    let u2: f64 = rng.gen_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+fn wrap(a: f64) -> f64 {
+    let t = std::f64::consts::TAU;
+    (a + PI).rem_euclid(t) - PI
+}
+
+/// wrap into [−π/2, π/2) (a gripper opening is symmetric under a half turn)
+fn wrap_half(a: f64) -> f64 {
+    (a + FRAC_PI_2).rem_euclid(PI) - FRAC_PI_2
+}
+
+fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+fn heading(yaw: f64) -> [f64; 3] {
+    [yaw.cos(), yaw.sin(), 0.0]
+}
+
+fn scale(a: [f64; 3], k: f64) -> [f64; 3] {
+    [a[0] * k, a[1] * k, a[2] * k]
+}
+
+fn mat_vec(m: &[f64; 9], v: [f64; 3]) -> [f64; 3] {
+    [
+        m[0] * v[0] + m[1] * v[1] + m[2] * v[2],
+        m[3] * v[0] + m[4] * v[1] + m[5] * v[2],
+        m[6] * v[0] + m[7] * v[1] + m[8] * v[2],
+    ]
+}
+
+fn mat_t_vec(m: &[f64; 9], v: [f64; 3]) -> [f64; 3] {
+    [
+        m[0] * v[0] + m[3] * v[1] + m[6] * v[2],
+        m[1] * v[0] + m[4] * v[1] + m[7] * v[2],
+        m[2] * v[0] + m[5] * v[1] + m[8] * v[2],
+    ]
+}
+
+/// Torso lift for an ee height: top-down keeps the shoulder ~0.25 m above the wrist, side
+/// grasps keep it ~0.12 m above the hand.
+fn torso_for(mode: GraspMode, ee_z: f64) -> f64 {
+    match mode {
+        GraspMode::TopDown => (ee_z - 0.335).clamp(0.0, 0.6),
+        GraspMode::Side => (ee_z - 0.58).clamp(0.0, 0.6),
+    }
+}
+
+/// Height of the object's centre above its support when resting upright.
+fn rest_half_height(shape: &Shape) -> f64 {
+    shape.half_height_m()
+}
+
+impl Expert {
+    pub fn new(cfg: ExpertConfig) -> Expert {
+        Expert {
+            cfg,
+            subgoal: None,
+            stage: Stage::Clear,
+            stage_ticks: 0,
+            retries: 0,
+            mem: Mem::default(),
+            route: Route::default(),
+        }
+    }
+
+    /// The stage of the current skill (for logs and tests).
+    pub fn stage(&self) -> Stage {
+        self.stage
+    }
+
+    fn goto(&mut self, s: Stage) {
+        if self.cfg.trace {
+            eprintln!(
+                "  [expert] subgoal {:?}: {:?} -> {:?} after {} ticks",
+                self.subgoal, self.stage, s, self.stage_ticks
+            );
+        }
+        self.stage = s;
+        self.stage_ticks = 0;
+    }
+
+    fn retry(&mut self, s: Stage) {
+        self.retries += 1;
+        if self.retries > self.cfg.max_retries {
+            self.goto(Stage::Idle);
+        } else {
+            self.goto(s);
+        }
+    }
+
+    /// Clean expert action and a noisy executed action: Gaussian noise of standard deviation
+    /// `noise_std` (in normalised action units) on every channel but the gripper, clamped to
+    /// [−1, 1]. Demonstrations record the clean action and execute the noisy one (DART).
+    pub fn act_noisy(
+        &mut self,
+        env: &KitchenEnv,
+        rng: &mut ChaCha8Rng,
+        noise_std: f64,
+    ) -> ([f32; action::DIM], [f32; action::DIM]) {
+        let clean = self.act(env);
+        let mut noisy = clean;
+        if noise_std > 0.0 && noise_std.is_finite() {
+            for (c, v) in noisy.iter_mut().enumerate() {
+                if c == action::GRIPPER {
+                    continue;
+                }
+                *v = (*v as f64 + noise_std * std_normal(rng)).clamp(-1.0, 1.0) as f32;
+            }
+        }
+        (clean, noisy)
+    }
+
+    /// The expert action for the current tick.
+    pub fn act(&mut self, env: &KitchenEnv) -> [f32; action::DIM] {
+        let cur = env.task_state.current();
+        if cur != self.subgoal {
+            self.subgoal = cur;
+            self.stage = Stage::Clear;
+            self.stage_ticks = 0;
+            self.retries = 0;
+            self.mem = Mem::default();
+            self.route = Route::default();
+            if self.cfg.trace {
+                eprintln!("[expert] tick {} subgoal {:?}", env.tick, cur);
+            }
+        }
+        let Some(i) = cur else {
+            return self.hold(env);
+        };
+        let step = env.task.subgoals[i].step;
+        let a = match step {
+            Step::Navigate { .. } => self.navigate(env, i),
+            Step::PickPlace { .. } => self.pick_place(env, i),
+            Step::Articulate { .. } | Step::Press { .. } | Step::TurnOn { .. } => {
+                let name = env.task.subgoals[i]
+                    .articulation
+                    .clone()
+                    .unwrap_or_default();
+                match env.world.spec.articulation(&name).map(|a| a.kind) {
+                    Some(ArticulationKind::Drawer) => self.drawer(env, i, &name),
+                    Some(ArticulationKind::Door) => self.door(env, i, &name),
+                    Some(ArticulationKind::Knob) => self.knob(env, &name),
+                    Some(ArticulationKind::Button) => self.button(env, &name),
+                    None => self.hold(env),
+                }
+            }
+        };
+        self.stage_ticks += 1;
+        a
+    }
+
+    // ---- low-level commands ------------------------------------------------------------------
+
+    fn hold(&self, env: &KitchenEnv) -> [f32; action::DIM] {
+        let mut a = [0.0f32; action::DIM];
+        a[action::GRIPPER] = if env.targets.gripper > 0.5 { 1.0 } else { -1.0 };
+        a
+    }
+
+    /// Arm channels toward `g` (absolute base-frame goal) at `speed` ∈ (0, 1] of the step limits.
+    fn arm(&self, env: &KitchenEnv, g: &ArmGoal, speed: f64, a: &mut [f32; action::DIM]) {
+        use action::*;
+        let t = &env.targets;
+        let ts = TORSO_STEP_M as f64;
+        let a9 = ((g.torso - t.torso) / ts).clamp(-1.0, 1.0);
+        let new_torso = (t.torso + a9 * ts).clamp(0.0, 0.6);
+        let dz_torso = new_torso - t.torso;
+        let mut d = [
+            g.ee[0] - t.ee_in_base[0],
+            g.ee[1] - t.ee_in_base[1],
+            g.ee[2] - t.ee_in_base[2] - dz_torso,
+        ];
+        let step = EE_STEP_M as f64 * speed;
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        if n > step {
+            d = scale(d, step / n);
+        }
+        for i in 0..3 {
+            a[3 + i] = (d[i] / EE_STEP_M as f64).clamp(-1.0, 1.0) as f32;
+        }
+        a[6] = ((g.pitch - t.hand_pitch) / PITCH_STEP_RAD as f64).clamp(-1.0, 1.0) as f32;
+        a[7] = ((g.roll - t.wrist_roll) / ROLL_STEP_RAD as f64).clamp(-1.0, 1.0) as f32;
+        a[8] = g.grip.clamp(-1.0, 1.0) as f32;
+        a[9] = a9 as f32;
+    }
+
+    /// Base channels toward `goal` (P control, straight line); true when there.
+    fn base_to(
+        &self,
+        env: &KitchenEnv,
+        goal: Pose2,
+        vmax: f64,
+        a: &mut [f32; action::DIM],
+    ) -> bool {
+        use action::*;
+        let p = env.base_pose();
+        let e = [goal.x_m - p.x_m, goal.y_m - p.y_m];
+        let dist = e[0].hypot(e[1]);
+        let vmax = vmax * BASE_LIN_MPS as f64 * self.cfg.base_speed;
+        let v = (2.0 * dist).min(vmax);
+        let vw = if dist > 1e-9 {
+            [e[0] / dist * v, e[1] / dist * v]
+        } else {
+            [0.0, 0.0]
+        };
+        let (s, c) = p.yaw_rad.sin_cos();
+        let vb = [c * vw[0] + s * vw[1], -s * vw[0] + c * vw[1]];
+        let eyaw = wrap(goal.yaw_rad - p.yaw_rad);
+        let w = (2.5 * eyaw).clamp(-1.0, 1.0) * BASE_YAW_RADPS as f64;
+        a[0] = (vb[0] / BASE_LIN_MPS as f64).clamp(-1.0, 1.0) as f32;
+        a[1] = (vb[1] / BASE_LIN_MPS as f64).clamp(-1.0, 1.0) as f32;
+        a[2] = (w / BASE_YAW_RADPS as f64).clamp(-1.0, 1.0) as f32;
+        dist < 0.015 && eyaw.abs() < 0.03
+    }
+
+    /// Drive to `goal` through waypoints that keep clear of the stations (back off from the
+    /// wall, cross the room, approach straight); true on arrival.
+    fn drive(&mut self, env: &KitchenEnv, goal: Pose2, a: &mut [f32; action::DIM]) -> bool {
+        if self.route.goal != Some(goal) {
+            self.route = Route {
+                goal: Some(goal),
+                points: plan_route(env, goal),
+            };
+        }
+        while self.route.points.len() > 1 {
+            let p = env.base_pose();
+            let w = self.route.points[0];
+            if (w.x_m - p.x_m).hypot(w.y_m - p.y_m) < 0.12 {
+                self.route.points.remove(0);
+            } else {
+                break;
+            }
+        }
+        let w = self.route.points.first().copied().unwrap_or(goal);
+        if self.route.points.len() > 1 {
+            // through a waypoint at full speed, already turning toward the final heading
+            let wp = Pose2 {
+                yaw_rad: goal.yaw_rad,
+                ..w
+            };
+            self.base_to(env, wp, 1.0, a);
+            let p = env.base_pose();
+            let e = [w.x_m - p.x_m, w.y_m - p.y_m];
+            let d = e[0].hypot(e[1]).max(1e-9);
+            // keep the speed up when passing the waypoint
+            let vmax = self.cfg.base_speed;
+            let (s, c) = p.yaw_rad.sin_cos();
+            let vb = [c * e[0] / d + s * e[1] / d, -s * e[0] / d + c * e[1] / d];
+            a[0] = (vb[0] * vmax).clamp(-1.0, 1.0) as f32;
+            a[1] = (vb[1] * vmax).clamp(-1.0, 1.0) as f32;
+            false
+        } else {
+            self.base_to(env, goal, 1.0, a)
+        }
+    }
+
+    fn tuck(&self, env: &KitchenEnv, mode: GraspMode) -> ArmGoal {
+        ArmGoal {
+            ee: [0.36, 0.0, 1.02],
+            pitch: match mode {
+                GraspMode::TopDown => -FRAC_PI_2,
+                GraspMode::Side => 0.0,
+            },
+            roll: 0.0,
+            grip: if env.targets.gripper > 0.5 { 1.0 } else { -1.0 },
+            torso: 0.4,
+        }
+    }
+
+    /// ee within `tol_m` of `goal` (base frame), measured.
+    fn ee_at(env: &KitchenEnv, goal: [f64; 3], tol_m: f64) -> bool {
+        dist3(env.ee_in_base(), goal) < tol_m
+    }
+
+    /// Free the hand before a new skill: open (unless the task object is held and wanted),
+    /// back off 10 cm; true when done.
+    fn clear(&mut self, env: &KitchenEnv, keep_object: bool, a: &mut [f32; action::DIM]) -> bool {
+        let held = env.task.object.as_deref().is_some_and(|o| env.grasped(o));
+        if keep_object && held {
+            return true;
+        }
+        let ee = env.ee_in_base();
+        if self.stage_ticks == 0 {
+            self.mem.hold_ee = [ee[0] - 0.10, ee[1], ee[2] + 0.03];
+        }
+        let far = ee[0] < 0.45 && env.pad_forces(None).iter().all(|f| *f < 0.1);
+        if far && self.stage_ticks == 0 {
+            return true;
+        }
+        let g = ArmGoal {
+            ee: self.mem.hold_ee,
+            pitch: env.targets.hand_pitch,
+            roll: env.targets.wrist_roll,
+            grip: 1.0,
+            torso: env.targets.torso,
+        };
+        self.arm(env, &g, 0.6, a);
+        self.stage_ticks >= 4 && (Self::ee_at(env, g.ee, 0.03) || self.stage_ticks > 12)
+    }
+
+    // ---- navigation ----------------------------------------------------------------------------
+
+    fn navigate(&mut self, env: &KitchenEnv, i: usize) -> [f32; action::DIM] {
+        let mut a = [0.0f32; action::DIM];
+        let Step::Navigate { to } = env.task.subgoals[i].step else {
+            return a;
+        };
+        if self.stage == Stage::Clear {
+            if self.clear(env, true, &mut a) {
+                self.goto(Stage::Drive);
+            }
+            return a;
+        }
+        let Ok(st) = super::tasks::station_for(&env.world.spec, to) else {
+            return self.hold(env);
+        };
+        let goal = st.nav_pose_in_world;
+        let mode = GraspMode::TopDown;
+        let g = self.tuck(env, mode);
+        self.arm(env, &g, 1.0, &mut a);
+        self.drive(env, goal, &mut a);
+        a
+    }
+
+    // ---- pick and place --------------------------------------------------------------------------
+
+    fn pick_place(&mut self, env: &KitchenEnv, i: usize) -> [f32; action::DIM] {
+        let mut a = [0.0f32; action::DIM];
+        let sg = &env.task.subgoals[i];
+        let Step::PickPlace { from, to } = sg.step else {
+            return a;
+        };
+        let Some(obj) = env.task.object.clone() else {
+            return a;
+        };
+        let Some(region) = sg.region.clone() else {
+            return a;
+        };
+        let w = Arc::clone(&env.world);
+        let Some(oid) = w.object(&obj) else {
+            return a;
+        };
+        let Some(ospec) = w.spec.object(&obj) else {
+            return a;
+        };
+        let held = env.grasped(&obj);
+        let o = env.object_pos(&obj);
+        let enclosed = |p: super::tasks::Place| {
+            matches!(
+                p,
+                super::tasks::Place::Microwave | super::tasks::Place::Cabinet
+            )
+        };
+        let mode = if enclosed(from) || enclosed(to) {
+            GraspMode::Side
+        } else {
+            GraspMode::TopDown
+        };
+        self.mem.mode = Some(mode);
+        let pitch = match mode {
+            GraspMode::TopDown => -FRAC_PI_2,
+            GraspMode::Side => 0.0,
+        };
+        // lost the object while it should be held: re-plan the pick
+        if matches!(
+            self.stage,
+            Stage::Lift
+                | Stage::PlanPlace
+                | Stage::DrivePlace
+                | Stage::PrePlace
+                | Stage::Insert
+                | Stage::Lower
+        ) {
+            if held {
+                self.mem.lost_ticks = 0;
+            } else {
+                self.mem.lost_ticks += 1;
+                if self.mem.lost_ticks >= 3 {
+                    self.mem.lost_ticks = 0;
+                    self.retry(Stage::Clear);
+                }
+            }
+        }
+        match self.stage {
+            Stage::Clear => {
+                if self.clear(env, true, &mut a) {
+                    self.goto(if held { Stage::PlanPlace } else { Stage::Plan });
+                }
+            }
+            Stage::Plan => {
+                let (base, approach) =
+                    pick_pose(env, o, &ospec.shape, ospec.yaw_rad_now(env, oid.body), mode);
+                self.mem.base_goal = Some(base);
+                self.mem.approach_yaw = approach;
+                self.mem.obj_at_plan = o;
+                self.mem.open_yaw = opening_yaw(env, oid.body, &ospec.shape);
+                let support = support_floor_z(env, o, &ospec.shape);
+                let hh = rest_half_height(&ospec.shape);
+                let gz = grasp_height(mode, o[2], hh, support, &ospec.shape);
+                self.mem.grasp_ee = [o[0], o[1], gz];
+                self.goto(Stage::Drive);
+            }
+            Stage::Drive => {
+                let base = self.mem.base_goal.expect("planned");
+                let mut g = self.tuck(env, mode);
+                g.grip = 1.0;
+                let near = {
+                    let p = env.base_pose();
+                    (p.x_m - base.x_m).hypot(p.y_m - base.y_m) < 0.3
+                };
+                if near {
+                    g.torso = torso_for(mode, self.mem.grasp_ee[2] + 0.1);
+                }
+                self.arm(env, &g, 1.0, &mut a);
+                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                    self.goto(Stage::PreGrasp);
+                }
+            }
+            Stage::PreGrasp | Stage::Approach | Stage::Close => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                // follow the object if it moved a little; re-plan if it moved a lot
+                if dist3(o, self.mem.obj_at_plan) > 0.06 && !held {
+                    self.retry(Stage::Plan);
+                    return a;
+                }
+                let gp = {
+                    let dz = self.mem.grasp_ee[2] - self.mem.obj_at_plan[2];
+                    [o[0], o[1], o[2] + dz]
+                };
+                let pre = match mode {
+                    GraspMode::TopDown => add(gp, [0.0, 0.0, 0.12]),
+                    GraspMode::Side => add(gp, scale(heading(self.mem.approach_yaw), -0.13)),
+                };
+                let roll = match mode {
+                    GraspMode::TopDown => self.topdown_roll(env, self.mem.open_yaw),
+                    GraspMode::Side => 0.0,
+                };
+                let torso = torso_for(mode, gp[2] + 0.1);
+                let target = if self.stage == Stage::PreGrasp {
+                    pre
+                } else {
+                    gp
+                };
+                let g = ArmGoal {
+                    ee: env.to_base(target),
+                    pitch,
+                    roll,
+                    grip: if self.stage == Stage::Close {
+                        -1.0
+                    } else {
+                        1.0
+                    },
+                    torso,
+                };
+                let speed = if self.stage == Stage::PreGrasp {
+                    1.0
+                } else {
+                    0.45
+                };
+                self.arm(env, &g, speed, &mut a);
+                match self.stage {
+                    Stage::PreGrasp => {
+                        let ok = Self::ee_at(env, g.ee, 0.02)
+                            && (env.hand_pitch() - pitch).abs() < 0.08
+                            && (env.targets.wrist_roll - roll).abs() < 0.05
+                            && (env.targets.torso - torso).abs() < 0.01;
+                        if ok || self.stage_ticks > 60 {
+                            self.goto(Stage::Approach);
+                        }
+                    }
+                    Stage::Approach => {
+                        if Self::ee_at(env, g.ee, 0.008) || self.stage_ticks > 30 {
+                            self.goto(Stage::Close);
+                        }
+                    }
+                    _ => {
+                        if held && self.stage_ticks >= 4 {
+                            let ee = env.ee_world();
+                            self.mem.ee_above_obj = ee[2] - o[2];
+                            self.mem.hold_ee = env.ee_in_base();
+                            self.goto(Stage::Lift);
+                        } else if self.stage_ticks > 14 {
+                            self.retry(Stage::Plan);
+                        }
+                    }
+                }
+            }
+            Stage::Lift => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let lift = match mode {
+                    GraspMode::TopDown => [0.0, 0.0, 0.15],
+                    GraspMode::Side => {
+                        let up = if from == super::tasks::Place::Microwave {
+                            0.015
+                        } else {
+                            0.04
+                        };
+                        [-0.12, 0.0, up]
+                    }
+                };
+                let goal = add(self.mem.hold_ee, lift);
+                let g = ArmGoal {
+                    ee: goal,
+                    pitch,
+                    roll: env.targets.wrist_roll,
+                    grip: -1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.6, &mut a);
+                if Self::ee_at(env, goal, 0.02) || self.stage_ticks > 25 {
+                    self.goto(Stage::PlanPlace);
+                }
+            }
+            Stage::PlanPlace => {
+                let Some((spot, floor_z, clear)) =
+                    choose_spot(env, &region, &obj, &ospec.shape, mode)
+                else {
+                    self.goto(Stage::Idle);
+                    return a;
+                };
+                self.mem.spot = spot;
+                self.mem.region_floor_z = floor_z;
+                self.mem.preplace_clear = clear;
+                let (base, approach) = place_pose(env, &region, spot, mode);
+                self.mem.base_goal = Some(base);
+                self.mem.approach_yaw = approach;
+                self.goto(Stage::DrivePlace);
+                a[action::GRIPPER] = -1.0;
+            }
+            Stage::DrivePlace => {
+                let base = self.mem.base_goal.expect("planned");
+                let hh = rest_half_height(&ospec.shape);
+                let release_z = self.mem.region_floor_z + hh + 0.012 + self.ee_above(env, &obj);
+                let carry_z = match mode {
+                    GraspMode::TopDown => (release_z + self.mem.preplace_clear).max(1.12),
+                    GraspMode::Side => release_z + 0.02,
+                };
+                let g = ArmGoal {
+                    ee: [0.40, 0.0, carry_z],
+                    pitch,
+                    roll: env.targets.wrist_roll,
+                    grip: -1.0,
+                    torso: torso_for(mode, carry_z),
+                };
+                self.arm(env, &g, 0.8, &mut a);
+                let arm_ok = Self::ee_at(env, g.ee, 0.08);
+                if !arm_ok {
+                    // lift the object before moving far
+                    let p = env.base_pose();
+                    let d = (p.x_m - base.x_m).hypot(p.y_m - base.y_m);
+                    if d > 0.25 && self.stage_ticks < 25 {
+                        self.base_to(env, p, 0.2, &mut a);
+                        return a;
+                    }
+                }
+                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                    self.goto(Stage::PrePlace);
+                }
+            }
+            Stage::PrePlace | Stage::Insert | Stage::Lower => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let hh = rest_half_height(&ospec.shape);
+                let above = self.ee_above(env, &obj);
+                let ee_w = env.ee_world();
+                // ee horizontal offset from the object centre (in-hand offset)
+                let off = [ee_w[0] - o[0], ee_w[1] - o[1], 0.0];
+                let release = {
+                    let s = self.mem.spot;
+                    [
+                        s[0] + off[0],
+                        s[1] + off[1],
+                        self.mem.region_floor_z + hh + 0.012 + above,
+                    ]
+                };
+                let target = match (mode, self.stage) {
+                    (GraspMode::TopDown, Stage::PrePlace) => {
+                        add(release, [0.0, 0.0, self.mem.preplace_clear])
+                    }
+                    (GraspMode::TopDown, _) => release,
+                    (GraspMode::Side, Stage::PrePlace) => add(
+                        add(release, scale(heading(self.mem.approach_yaw), -0.2)),
+                        [0.0, 0.0, 0.02],
+                    ),
+                    (GraspMode::Side, Stage::Insert) => add(release, [0.0, 0.0, 0.02]),
+                    (GraspMode::Side, _) => release,
+                };
+                let g = ArmGoal {
+                    ee: env.to_base(target),
+                    pitch,
+                    roll: env.targets.wrist_roll,
+                    grip: -1.0,
+                    torso: torso_for(mode, target[2]),
+                };
+                let speed = if self.stage == Stage::PrePlace {
+                    0.8
+                } else {
+                    0.4
+                };
+                self.arm(env, &g, speed, &mut a);
+                let tol = if self.stage == Stage::Lower {
+                    0.01
+                } else {
+                    0.02
+                };
+                let reached = Self::ee_at(env, g.ee, tol);
+                let touching =
+                    self.stage == Stage::Lower && o[2] - hh - self.mem.region_floor_z < 0.006;
+                if reached || touching || self.stage_ticks > 50 {
+                    let next = match (mode, self.stage) {
+                        (GraspMode::Side, Stage::PrePlace) => Stage::Insert,
+                        (_, Stage::PrePlace) | (_, Stage::Insert) => Stage::Lower,
+                        _ => Stage::Release,
+                    };
+                    self.goto(next);
+                }
+            }
+            Stage::Release => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                if self.stage_ticks == 0 {
+                    self.mem.hold_ee = env.ee_in_base();
+                }
+                let g = ArmGoal {
+                    ee: self.mem.hold_ee,
+                    pitch,
+                    roll: env.targets.wrist_roll,
+                    grip: 1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.5, &mut a);
+                if self.stage_ticks >= 5 && !held {
+                    self.goto(Stage::Retreat);
+                }
+            }
+            Stage::Retreat => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let back = match mode {
+                    GraspMode::TopDown => [0.0, 0.0, 0.16],
+                    GraspMode::Side => [-0.22, 0.0, 0.01],
+                };
+                let goal = add(self.mem.hold_ee, back);
+                let g = ArmGoal {
+                    ee: goal,
+                    pitch,
+                    roll: env.targets.wrist_roll,
+                    grip: 1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.7, &mut a);
+                if Self::ee_at(env, goal, 0.02) || self.stage_ticks > 30 {
+                    // not in the region (dropped short, rolled away): pick it up again
+                    let inside = env.in_region(&region, o, 0.0);
+                    if !inside && !held {
+                        self.retry(Stage::Plan);
+                    } else {
+                        self.goto(Stage::Idle);
+                    }
+                }
+            }
+            _ => {
+                // idle: hold the arm away from the object; re-plan if the subgoal is not done
+                let g = ArmGoal {
+                    ee: env.targets.ee_in_base,
+                    pitch: env.targets.hand_pitch,
+                    roll: env.targets.wrist_roll,
+                    grip: 1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.5, &mut a);
+                if self.stage_ticks > 20
+                    && !env.in_region(&region, o, 0.005)
+                    && self.retries < self.cfg.max_retries
+                {
+                    self.retry(Stage::Clear);
+                }
+            }
+        }
+        a
+    }
+
+    /// ee height above the held object's centre (measured now when held, else at grasp).
+    fn ee_above(&self, env: &KitchenEnv, obj: &str) -> f64 {
+        if env.grasped(obj) {
+            env.ee_world()[2] - env.object_pos(obj)[2]
+        } else {
+            self.mem.ee_above_obj
+        }
+    }
+
+    /// Wrist roll target that turns the (downward) gripper's opening to heading `open_yaw`.
+    fn topdown_roll(&self, env: &KitchenEnv, open_yaw: f64) -> f64 {
+        let m = env.data.site_xmat(env.world.robot.ee_site);
+        let cur = m[4].atan2(m[1]);
+        let err = wrap_half(open_yaw - cur);
+        let q = env.data.qpos()[env.world.robot.arm[4].qadr];
+        let mut r = q - err;
+        if r > 2.9 {
+            r -= PI;
+        } else if r < -2.9 {
+            r += PI;
+        }
+        r
+    }
+
+    // ---- drawers ---------------------------------------------------------------------------------
+
+    fn drawer(&mut self, env: &KitchenEnv, i: usize, name: &str) -> [f32; action::DIM] {
+        let mut a = [0.0f32; action::DIM];
+        let Step::Articulate { open, .. } = env.task.subgoals[i].step else {
+            return a;
+        };
+        let w = Arc::clone(&env.world);
+        let (Some(ids), Some(spec_a)) = (w.articulation(name), w.spec.articulation(name)) else {
+            return a;
+        };
+        let Some(st) = w.spec.station(&spec_a.station) else {
+            return a;
+        };
+        let handle = env.data.site_xpos(ids.handle_site);
+        let qn = env.articulation(name);
+        let travel = ids.range.1 - ids.range.0;
+        let face = st.nav_pose_in_world.yaw_rad;
+        let out = heading(face + PI); // from the station toward the robot (drawer pull axis)
+        let grip_goal = |stage: Stage, handle: [f64; 3]| -> [f64; 3] {
+            match stage {
+                Stage::PreGrasp => add(handle, scale(out, 0.11)),
+                _ => add(handle, scale(out, 0.004)),
+            }
+        };
+        match self.stage {
+            Stage::Clear => {
+                if self.clear(env, false, &mut a) {
+                    self.goto(Stage::Plan);
+                }
+            }
+            Stage::Plan => {
+                // base so that the handle is 0.62 m straight ahead
+                let b = add(handle, scale(out, 0.62 + 0.0));
+                let base = clamp_to_free(
+                    env,
+                    Pose2 {
+                        x_m: b[0],
+                        y_m: b[1],
+                        yaw_rad: face,
+                    },
+                );
+                self.mem.base_goal = Some(base);
+                self.goto(Stage::Drive);
+            }
+            Stage::Drive => {
+                let base = self.mem.base_goal.expect("planned");
+                let mut g = self.tuck(env, GraspMode::Side);
+                g.grip = 1.0;
+                self.arm(env, &g, 1.0, &mut a);
+                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                    self.goto(Stage::PreGrasp);
+                }
+            }
+            Stage::PreGrasp | Stage::Approach | Stage::Close => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let target = grip_goal(self.stage, handle);
+                let g = ArmGoal {
+                    ee: env.to_base(target),
+                    pitch: 0.0,
+                    roll: FRAC_PI_2,
+                    grip: if self.stage == Stage::Close {
+                        -1.0
+                    } else {
+                        1.0
+                    },
+                    torso: torso_for(GraspMode::Side, target[2]),
+                };
+                self.arm(
+                    env,
+                    &g,
+                    if self.stage == Stage::PreGrasp {
+                        1.0
+                    } else {
+                        0.4
+                    },
+                    &mut a,
+                );
+                match self.stage {
+                    Stage::PreGrasp => {
+                        if (Self::ee_at(env, g.ee, 0.015)
+                            && (env.targets.wrist_roll - FRAC_PI_2).abs() < 0.05)
+                            || self.stage_ticks > 60
+                        {
+                            self.goto(Stage::Approach);
+                        }
+                    }
+                    Stage::Approach => {
+                        if Self::ee_at(env, g.ee, 0.008) || self.stage_ticks > 30 {
+                            self.goto(Stage::Close);
+                        }
+                    }
+                    _ => {
+                        let f = env.pad_forces(Some(ids.body));
+                        if f[0] > 0.5 && f[1] > 0.5 && self.stage_ticks >= 4 {
+                            self.mem.q_start = qn;
+                            self.mem.hold_ee = env.ee_in_base();
+                            self.goto(Stage::Actuate);
+                        } else if self.stage_ticks > 12 {
+                            self.retry(Stage::Plan);
+                        }
+                    }
+                }
+            }
+            Stage::Actuate => {
+                // hold the arm, drive the base along the slide axis
+                let g = ArmGoal {
+                    ee: self.mem.hold_ee,
+                    pitch: 0.0,
+                    roll: FRAC_PI_2,
+                    grip: -1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.5, &mut a);
+                let want = if open { 1.0 } else { 0.0 };
+                let remaining = (want - qn) * travel; // + opens (toward the robot)
+                let p = env.base_pose();
+                let target = add(
+                    [p.x_m, p.y_m, 0.0],
+                    scale(out, remaining + remaining.signum() * 0.02),
+                );
+                self.base_to(
+                    env,
+                    Pose2 {
+                        x_m: target[0],
+                        y_m: target[1],
+                        yaw_rad: face,
+                    },
+                    0.35,
+                    &mut a,
+                );
+                let f = env.pad_forces(Some(ids.body));
+                let slipped = f[0] < 0.05 && f[1] < 0.05;
+                let done = if open { qn >= 0.985 } else { qn <= 0.01 };
+                if done || self.stage_ticks > 80 {
+                    self.goto(Stage::Release);
+                } else if slipped && self.stage_ticks > 3 {
+                    self.retry(Stage::Plan);
+                }
+            }
+            Stage::Release | Stage::Retreat => {
+                if self.stage_ticks == 0 && self.stage == Stage::Release {
+                    self.mem.hold_ee = env.ee_in_base();
+                    let p = env.base_pose();
+                    self.mem.base_goal = Some(p);
+                }
+                let base = self.mem.base_goal.expect("set");
+                self.base_to(env, base, 0.3, &mut a);
+                let goal = if self.stage == Stage::Release {
+                    self.mem.hold_ee
+                } else {
+                    add(self.mem.hold_ee, [-0.12, 0.0, 0.0])
+                };
+                let g = ArmGoal {
+                    ee: goal,
+                    pitch: 0.0,
+                    roll: FRAC_PI_2,
+                    grip: 1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.6, &mut a);
+                if self.stage == Stage::Release && self.stage_ticks >= 4 {
+                    self.goto(Stage::Retreat);
+                } else if self.stage == Stage::Retreat
+                    && (Self::ee_at(env, goal, 0.02) || self.stage_ticks > 20)
+                {
+                    self.goto(Stage::Idle);
+                }
+            }
+            _ => {
+                let done = if open { qn >= 0.95 } else { qn <= 0.05 };
+                a = self.hold(env);
+                if !done && self.stage_ticks > 5 {
+                    self.retry(Stage::Plan);
+                }
+            }
+        }
+        a
+    }
+
+    // ---- hinged doors -------------------------------------------------------------------------
+
+    /// World point of door-body coordinates `p_body` at hinge angle `q`.
+    fn door_point(
+        st: &Station,
+        a: &super::layout::Articulation,
+        q: f64,
+        p_body: [f64; 3],
+    ) -> [f64; 3] {
+        let axis = if a.hinge_side > 0.0 { 1.0 } else { -1.0 };
+        let th = axis * q;
+        let (s, c) = th.sin_cos();
+        let local = [
+            a.pos_in_station[0] + c * p_body[0] - s * p_body[1],
+            a.pos_in_station[1] + s * p_body[0] + c * p_body[1],
+            a.pos_in_station[2] + p_body[2],
+        ];
+        st.world_from_station.apply(local)
+    }
+
+    fn door(&mut self, env: &KitchenEnv, i: usize, name: &str) -> [f32; action::DIM] {
+        let mut a = [0.0f32; action::DIM];
+        let Step::Articulate { open, .. } = env.task.subgoals[i].step else {
+            return a;
+        };
+        let w = Arc::clone(&env.world);
+        let (Some(ids), Some(sa)) = (w.articulation(name), w.spec.articulation(name)) else {
+            return a;
+        };
+        let Some(st) = w.spec.station(&sa.station) else {
+            return a;
+        };
+        let q = env.data.qpos()[ids.dof.qadr];
+        let qn = env.articulation(name);
+        let (lo, hi) = ids.range;
+        let s = -sa.hinge_side; // the door extends from the hinge toward s * y (body)
+        let door_w = sa.size_m[1];
+        let t = sa.size_m[0];
+        let hz = sa.handle_in_body[2];
+        let face = st.nav_pose_in_world.yaw_rad;
+        // door-local working points
+        let handle_b = [sa.handle_in_body[0] - 0.005, sa.handle_in_body[1], hz];
+        let push_r = door_w - 0.07;
+        let back_b = [-0.045, s * push_r, hz];
+        let front_b = [t + 0.045, s * push_r, hz];
+        let pull_to = lo + 0.55 * (hi - lo) * 0.0 + 0.75;
+        match self.stage {
+            Stage::Clear => {
+                if self.clear(env, false, &mut a) {
+                    self.goto(Stage::Plan);
+                }
+            }
+            Stage::Plan => {
+                // stand beside the swing: toward the free edge to open, toward the hinge to close
+                let hinge_y = sa.pos_in_station[1];
+                let free_y = hinge_y + s * door_w;
+                let (bx, by) = if open {
+                    (0.55, hinge_y + s * (door_w + 0.12))
+                } else {
+                    (0.62, hinge_y - s * 0.22)
+                };
+                let _ = free_y;
+                let bw = st.world_from_station.apply([bx - 0.0, by, 0.0]);
+                let base = clamp_to_free(
+                    env,
+                    Pose2 {
+                        x_m: bw[0],
+                        y_m: bw[1],
+                        yaw_rad: face,
+                    },
+                );
+                self.mem.base_goal = Some(base);
+                self.mem.door_step = if open && qn < 0.35 { 0 } else { 1 };
+                self.goto(Stage::Drive);
+            }
+            Stage::Drive => {
+                let base = self.mem.base_goal.expect("planned");
+                let mut g = self.tuck(env, GraspMode::Side);
+                g.grip = 1.0;
+                self.arm(env, &g, 1.0, &mut a);
+                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                    self.goto(if self.mem.door_step == 0 {
+                        Stage::PreGrasp
+                    } else {
+                        Stage::GoAround
+                    });
+                }
+            }
+            Stage::PreGrasp | Stage::Approach | Stage::Close => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let hp = Self::door_point(st, sa, q, handle_b);
+                let n = {
+                    let p0 = Self::door_point(st, sa, q, [0.0, 0.0, hz]);
+                    let p1 = Self::door_point(st, sa, q, [1.0, 0.0, hz]);
+                    [p1[0] - p0[0], p1[1] - p0[1], 0.0]
+                };
+                let target = if self.stage == Stage::PreGrasp {
+                    add(hp, scale(n, 0.11))
+                } else {
+                    hp
+                };
+                let g = ArmGoal {
+                    ee: env.to_base(target),
+                    pitch: 0.0,
+                    roll: 0.0,
+                    grip: if self.stage == Stage::Close {
+                        -1.0
+                    } else {
+                        1.0
+                    },
+                    torso: torso_for(GraspMode::Side, target[2]),
+                };
+                self.arm(
+                    env,
+                    &g,
+                    if self.stage == Stage::PreGrasp {
+                        1.0
+                    } else {
+                        0.4
+                    },
+                    &mut a,
+                );
+                match self.stage {
+                    Stage::PreGrasp => {
+                        if Self::ee_at(env, g.ee, 0.015) || self.stage_ticks > 60 {
+                            self.goto(Stage::Approach);
+                        }
+                    }
+                    Stage::Approach => {
+                        if Self::ee_at(env, g.ee, 0.008) || self.stage_ticks > 30 {
+                            self.goto(Stage::Close);
+                        }
+                    }
+                    _ => {
+                        let f = env.pad_forces(Some(ids.body));
+                        if f[0] > 0.3 && f[1] > 0.3 && self.stage_ticks >= 4 {
+                            self.goto(Stage::Actuate);
+                        } else if self.stage_ticks > 12 {
+                            self.retry(Stage::Plan);
+                        }
+                    }
+                }
+            }
+            Stage::Actuate => {
+                // pull the handle along its arc to `pull_to`
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let qc = (q + 0.12).min(pull_to + 0.05);
+                let target = Self::door_point(st, sa, qc, handle_b);
+                let g = ArmGoal {
+                    ee: env.to_base(target),
+                    pitch: 0.0,
+                    roll: 0.0,
+                    grip: -1.0,
+                    torso: torso_for(GraspMode::Side, target[2]),
+                };
+                self.arm(env, &g, 0.5, &mut a);
+                let f = env.pad_forces(Some(ids.body));
+                if q >= pull_to || self.stage_ticks > 60 {
+                    self.mem.door_step = 1;
+                    self.mem.hold_ee = env.ee_in_base();
+                    self.goto(Stage::Release);
+                } else if f[0] < 0.05 && f[1] < 0.05 && self.stage_ticks > 3 {
+                    self.mem.door_step = 1;
+                    self.mem.hold_ee = env.ee_in_base();
+                    self.goto(Stage::Release);
+                }
+            }
+            Stage::Release => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let g = ArmGoal {
+                    ee: self.mem.hold_ee,
+                    pitch: 0.0,
+                    roll: 0.0,
+                    grip: 1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.5, &mut a);
+                if self.stage_ticks >= 4 {
+                    self.mem.waypoints.clear();
+                    self.goto(Stage::GoAround);
+                }
+            }
+            Stage::GoAround => {
+                // waypoints (door-local, at the current angle): out in front of the door, past
+                // its free edge, to the face to push
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let pts_b: Vec<[f64; 3]> = if open {
+                    vec![
+                        [t + 0.14, s * (push_r - 0.05), hz],
+                        [t + 0.14, s * (door_w + 0.10), hz],
+                        [-0.10, s * (door_w + 0.10), hz],
+                        [back_b[0] - 0.04, back_b[1], hz],
+                    ]
+                } else {
+                    vec![
+                        [front_b[0] + 0.12, front_b[1], hz],
+                        [front_b[0] + 0.02, front_b[1], hz],
+                    ]
+                };
+                let k = (self.mem.door_step as usize).saturating_sub(1);
+                let k = k.min(pts_b.len() - 1);
+                let target = Self::door_point(st, sa, q, pts_b[k]);
+                let g = ArmGoal {
+                    ee: env.to_base(target),
+                    pitch: 0.0,
+                    roll: 0.0,
+                    grip: -1.0,
+                    torso: torso_for(GraspMode::Side, target[2]),
+                };
+                self.arm(env, &g, 0.8, &mut a);
+                if Self::ee_at(env, g.ee, 0.03) || self.stage_ticks > 40 {
+                    if k + 1 >= pts_b.len() {
+                        self.mem.door_step = 1;
+                        self.goto(Stage::Push);
+                    } else {
+                        self.mem.door_step += 1;
+                        self.stage_ticks = 0;
+                    }
+                }
+            }
+            Stage::Push => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let (qc, pb) = if open {
+                    ((q + 0.15).min(hi + 0.1), back_b)
+                } else {
+                    ((q - 0.15).max(lo - 0.1), front_b)
+                };
+                let target = Self::door_point(st, sa, qc, pb);
+                let g = ArmGoal {
+                    ee: env.to_base(target),
+                    pitch: 0.0,
+                    roll: 0.0,
+                    grip: -1.0,
+                    torso: torso_for(GraspMode::Side, target[2]),
+                };
+                self.arm(env, &g, 0.5, &mut a);
+                let done = if open { qn >= 0.975 } else { qn <= 0.01 };
+                if done || self.stage_ticks > 90 {
+                    self.mem.hold_ee = env.ee_in_base();
+                    self.goto(Stage::Retreat);
+                }
+            }
+            Stage::Retreat => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let n = {
+                    let p0 = Self::door_point(st, sa, q, [0.0, 0.0, hz]);
+                    let p1 = Self::door_point(st, sa, q, [1.0, 0.0, hz]);
+                    env.to_base(add(env.ee_world(), [p1[0] - p0[0], p1[1] - p0[1], 0.0]))
+                };
+                let _ = n;
+                let goal = add(self.mem.hold_ee, [-0.10, 0.0, 0.0]);
+                let g = ArmGoal {
+                    ee: goal,
+                    pitch: 0.0,
+                    roll: 0.0,
+                    grip: 1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.5, &mut a);
+                if Self::ee_at(env, goal, 0.02) || self.stage_ticks > 20 {
+                    self.goto(Stage::Idle);
+                }
+            }
+            _ => {
+                let done = if open { qn >= 0.95 } else { qn <= 0.05 };
+                a = self.hold(env);
+                if !done && self.stage_ticks > 5 {
+                    self.retry(Stage::Plan);
+                }
+            }
+        }
+        a
+    }
+
+    // ---- knob and button ---------------------------------------------------------------------------
+
+    fn knob(&mut self, env: &KitchenEnv, name: &str) -> [f32; action::DIM] {
+        let mut a = [0.0f32; action::DIM];
+        let w = Arc::clone(&env.world);
+        let (Some(ids), Some(sa)) = (w.articulation(name), w.spec.articulation(name)) else {
+            return a;
+        };
+        let Some(st) = w.spec.station(&sa.station) else {
+            return a;
+        };
+        let qn = env.articulation(name);
+        let face = st.nav_pose_in_world.yaw_rad;
+        let out = heading(face + PI);
+        // grasp point: 3.5 cm in front of the stove front, at the knob's axis
+        let knob_w = {
+            let p = sa.pos_in_station;
+            st.world_from_station.apply([p[0] + 0.035, p[1], p[2]])
+        };
+        match self.stage {
+            Stage::Clear => {
+                if self.clear(env, false, &mut a) {
+                    self.goto(Stage::Plan);
+                }
+            }
+            Stage::Plan => {
+                let b = add(knob_w, scale(out, 0.56));
+                self.mem.base_goal = Some(clamp_to_free(
+                    env,
+                    Pose2 {
+                        x_m: b[0],
+                        y_m: b[1],
+                        yaw_rad: face,
+                    },
+                ));
+                self.goto(Stage::Drive);
+            }
+            Stage::Drive => {
+                let base = self.mem.base_goal.expect("planned");
+                let mut g = self.tuck(env, GraspMode::Side);
+                g.grip = 1.0;
+                self.arm(env, &g, 1.0, &mut a);
+                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                    self.goto(Stage::PreGrasp);
+                }
+            }
+            Stage::PreGrasp | Stage::Approach | Stage::Close => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let target = if self.stage == Stage::PreGrasp {
+                    add(knob_w, scale(out, 0.10))
+                } else {
+                    knob_w
+                };
+                let g = ArmGoal {
+                    ee: env.to_base(target),
+                    pitch: 0.0,
+                    roll: 0.0,
+                    grip: if self.stage == Stage::Close {
+                        -1.0
+                    } else {
+                        1.0
+                    },
+                    torso: torso_for(GraspMode::Side, target[2]),
+                };
+                self.arm(
+                    env,
+                    &g,
+                    if self.stage == Stage::PreGrasp {
+                        1.0
+                    } else {
+                        0.4
+                    },
+                    &mut a,
+                );
+                match self.stage {
+                    Stage::PreGrasp => {
+                        if (Self::ee_at(env, g.ee, 0.012) && env.targets.wrist_roll.abs() < 0.05)
+                            || self.stage_ticks > 60
+                        {
+                            self.goto(Stage::Approach);
+                        }
+                    }
+                    Stage::Approach => {
+                        if Self::ee_at(env, g.ee, 0.006) || self.stage_ticks > 30 {
+                            self.goto(Stage::Close);
+                        }
+                    }
+                    _ => {
+                        let f = env.pad_forces(Some(ids.body));
+                        if f[0] > 0.5 && f[1] > 0.5 && self.stage_ticks >= 4 {
+                            self.mem.q_start = qn;
+                            self.mem.roll_start = env.targets.wrist_roll;
+                            if self.mem.roll_sign == 0.0 {
+                                self.mem.roll_sign = -1.0;
+                            }
+                            self.mem.hold_ee = env.ee_in_base();
+                            self.goto(Stage::Actuate);
+                        } else if self.stage_ticks > 12 {
+                            self.retry(Stage::Plan);
+                        }
+                    }
+                }
+            }
+            Stage::Actuate => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let roll = self.mem.roll_start + self.mem.roll_sign * 1.75;
+                let g = ArmGoal {
+                    ee: self.mem.hold_ee,
+                    pitch: 0.0,
+                    roll,
+                    grip: -1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.5, &mut a);
+                // wrong way round: turn back and the other way
+                if self.stage_ticks == 6 && qn < self.mem.q_start - 0.02 {
+                    self.mem.roll_sign = -self.mem.roll_sign;
+                }
+                if qn >= 0.985 || self.stage_ticks > 40 {
+                    self.mem.hold_ee = env.ee_in_base();
+                    self.goto(Stage::Release);
+                }
+            }
+            Stage::Release | Stage::Retreat => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let goal = if self.stage == Stage::Release {
+                    self.mem.hold_ee
+                } else {
+                    add(self.mem.hold_ee, [-0.12, 0.0, 0.0])
+                };
+                let g = ArmGoal {
+                    ee: goal,
+                    pitch: 0.0,
+                    roll: env.targets.wrist_roll,
+                    grip: 1.0,
+                    torso: env.targets.torso,
+                };
+                self.arm(env, &g, 0.5, &mut a);
+                if self.stage == Stage::Release && self.stage_ticks >= 4 {
+                    self.goto(Stage::Retreat);
+                } else if self.stage == Stage::Retreat
+                    && (Self::ee_at(env, goal, 0.02) || self.stage_ticks > 20)
+                {
+                    self.goto(Stage::Idle);
+                }
+            }
+            _ => {
+                a = self.hold(env);
+                if qn < 0.95 && self.stage_ticks > 5 {
+                    self.retry(Stage::Plan);
+                }
+            }
+        }
+        a
+    }
+
+    fn button(&mut self, env: &KitchenEnv, name: &str) -> [f32; action::DIM] {
+        let mut a = [0.0f32; action::DIM];
+        let w = Arc::clone(&env.world);
+        let Some(sa) = w.spec.articulation(name) else {
+            return a;
+        };
+        let Some(st) = w.spec.station(&sa.station) else {
+            return a;
+        };
+        let face = st.nav_pose_in_world.yaw_rad;
+        let out = heading(face + PI);
+        // the cap's front face is 2 * depth in front of the panel; fingertips are 3 cm ahead
+        // of the ee
+        let cap = {
+            let p = sa.pos_in_station;
+            st.world_from_station
+                .apply([p[0] + 2.0 * sa.size_m[0], p[1], p[2]])
+        };
+        match self.stage {
+            Stage::Clear => {
+                if self.clear(env, false, &mut a) {
+                    self.goto(Stage::Plan);
+                }
+            }
+            Stage::Plan => {
+                let b = add(cap, scale(out, 0.60));
+                self.mem.base_goal = Some(clamp_to_free(
+                    env,
+                    Pose2 {
+                        x_m: b[0],
+                        y_m: b[1],
+                        yaw_rad: face,
+                    },
+                ));
+                self.goto(Stage::Drive);
+            }
+            Stage::Drive => {
+                let base = self.mem.base_goal.expect("planned");
+                let mut g = self.tuck(env, GraspMode::Side);
+                g.grip = -1.0;
+                self.arm(env, &g, 1.0, &mut a);
+                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                    self.goto(Stage::PreGrasp);
+                }
+            }
+            Stage::PreGrasp | Stage::Push => {
+                let base = self.mem.base_goal.expect("planned");
+                self.base_to(env, base, 0.3, &mut a);
+                let target = if self.stage == Stage::PreGrasp {
+                    add(cap, scale(out, 0.03 + 0.08))
+                } else {
+                    add(cap, scale(out, 0.03 - 0.016))
+                };
+                let g = ArmGoal {
+                    ee: env.to_base(target),
+                    pitch: 0.0,
+                    roll: FRAC_PI_2,
+                    grip: -1.0,
+                    torso: torso_for(GraspMode::Side, target[2]),
+                };
+                self.arm(
+                    env,
+                    &g,
+                    if self.stage == Stage::PreGrasp {
+                        1.0
+                    } else {
+                        0.3
+                    },
+                    &mut a,
+                );
+                if self.stage == Stage::PreGrasp {
+                    if Self::ee_at(env, g.ee, 0.012) || self.stage_ticks > 60 {
+                        self.goto(Stage::Push);
+                    }
+                } else if self.stage_ticks > 40 {
+                    self.retry(Stage::PreGrasp);
+                }
+            }
+            _ => {
+                a = self.hold(env);
+            }
+        }
+        a
+    }
+}
+
+// ---- planning helpers ----------------------------------------------------------------------------
+
+trait YawNow {
+    fn yaw_rad_now(&self, env: &KitchenEnv, body: crate::mujoco::BodyId) -> f64;
+}
+
+impl YawNow for super::layout::ObjectSpec {
+    fn yaw_rad_now(&self, env: &KitchenEnv, body: crate::mujoco::BodyId) -> f64 {
+        let m = env.data.xmat(body);
+        m[3].atan2(m[0])
+    }
+}
+
+/// Keep a base pose inside the free floor area (shrunk by the base radius and a margin).
+fn clamp_to_free(env: &KitchenEnv, p: Pose2) -> Pose2 {
+    let fa = env.world.spec.room.free_area_in_world;
+    let m = super::robot::BASE_RADIUS_M + 0.04;
+    Pose2 {
+        x_m: p.x_m.clamp(fa[0] + m, fa[2] - m),
+        y_m: p.y_m.clamp(fa[1] + m, fa[3] - m),
+        yaw_rad: p.yaw_rad,
+    }
+}
+
+/// Waypoints from the current base pose to `goal`: straight when both are close, otherwise back
+/// off from the current wall, cross at ≥ 0.95 m from the walls, approach the goal straight.
+fn plan_route(env: &KitchenEnv, goal: Pose2) -> Vec<Pose2> {
+    let p = env.base_pose();
+    let d = (goal.x_m - p.x_m).hypot(goal.y_m - p.y_m);
+    if d < 0.5 {
+        return vec![goal];
+    }
+    let fa = env.world.spec.room.free_area_in_world;
+    let inner = |x: f64, y: f64| -> Pose2 {
+        let (x0, x1) = (fa[0] + 0.95, fa[2] - 0.95);
+        let (y0, y1) = (fa[1] + 0.6, fa[3] - 0.95);
+        let cx = 0.5 * (fa[0] + fa[2]);
+        let cy = 0.5 * (fa[1] + fa[3]);
+        Pose2 {
+            x_m: if x0 < x1 { x.clamp(x0, x1) } else { cx },
+            y_m: if y0 < y1 { y.clamp(y0, y1) } else { cy },
+            yaw_rad: goal.yaw_rad,
+        }
+    };
+    let a = inner(p.x_m, p.y_m);
+    let b = inner(goal.x_m, goal.y_m);
+    let mut pts = Vec::new();
+    if (a.x_m - p.x_m).hypot(a.y_m - p.y_m) > 0.1 {
+        pts.push(a);
+    }
+    if (b.x_m - a.x_m).hypot(b.y_m - a.y_m) > 0.1 {
+        pts.push(b);
+    }
+    pts.push(goal);
+    pts
+}
+
+/// The station whose regions hold point `p` (grown by 5 cm), else the one whose front centre is
+/// nearest.
+fn station_at<'a>(env: &'a KitchenEnv, p: [f64; 3]) -> &'a Station {
+    let spec = &env.world.spec;
+    spec.stations
+        .iter()
+        .find(|s| s.regions.iter().any(|r| env.in_region(&r.name, p, -0.05)))
+        .unwrap_or_else(|| {
+            spec.stations
+                .iter()
+                .min_by(|a, b| {
+                    let da = dist_xy(a.world_from_station, p);
+                    let db = dist_xy(b.world_from_station, p);
+                    da.total_cmp(&db)
+                })
+                .expect("kitchens have stations")
+        })
+}
+
+fn dist_xy(s: Pose2, p: [f64; 3]) -> f64 {
+    (s.x_m - p[0]).hypot(s.y_m - p[1])
+}
+
+/// Base pose facing `st` that puts the world point `target` at `reach_m` straight ahead of the
+/// base centre (farther if the base would come closer than `min_standoff_m` to the front).
+fn facing_pose(
+    env: &KitchenEnv,
+    st: &Station,
+    target: [f64; 3],
+    reach_m: f64,
+    min_standoff_m: f64,
+) -> Pose2 {
+    let yaw = st.nav_pose_in_world.yaw_rad;
+    let local = st.world_from_station.apply_inverse(target);
+    // station frame: +x out of the front; the base stands at x = local.x + reach
+    let bx = (local[0] + reach_m).max(min_standoff_m);
+    let bw = st.world_from_station.apply([bx, local[1], 0.0]);
+    clamp_to_free(
+        env,
+        Pose2 {
+            x_m: bw[0],
+            y_m: bw[1],
+            yaw_rad: yaw,
+        },
+    )
+}
+
+/// Minimum distance of the base centre from a station front: open drawers stick out.
+fn min_standoff(env: &KitchenEnv, st: &Station) -> f64 {
+    let mut m: f64 = 0.32;
+    if st.kind == StationKind::DrawerStack {
+        for a in &st.articulations {
+            let q = env.articulation(&a.name) * (a.range[1] - a.range[0]);
+            m = m.max(0.30 + q + 0.03);
+        }
+    }
+    m
+}
+
+/// Base pose and hand approach heading for picking the object at `o`.
+fn pick_pose(
+    env: &KitchenEnv,
+    o: [f64; 3],
+    shape: &Shape,
+    yaw: f64,
+    mode: GraspMode,
+) -> (Pose2, f64) {
+    let st = station_at(env, o);
+    let face = st.nav_pose_in_world.yaw_rad;
+    let ms = min_standoff(env, st);
+    match mode {
+        GraspMode::TopDown => (facing_pose(env, st, o, 0.60, ms), face),
+        GraspMode::Side => {
+            // boxes: approach along the box axis nearest the station normal
+            let approach = match shape {
+                Shape::Box { .. } => {
+                    let mut best = face;
+                    let mut err = f64::INFINITY;
+                    for k in 0..4 {
+                        let c = wrap(yaw + k as f64 * FRAC_PI_2);
+                        let e = wrap(c - face).abs();
+                        if e < err {
+                            err = e;
+                            best = c;
+                        }
+                    }
+                    best
+                }
+                _ => face,
+            };
+            // shoulder on the approach line through the object, 0.58 m from it
+            let local = st.world_from_station.apply_inverse(o);
+            let delta = wrap(approach - face);
+            let mut r: f64 = 0.58;
+            // base standoff = local.x + r cos δ + 0.1 ≥ ms
+            let need = (ms - 0.10 - local[0]) / delta.cos().max(0.5);
+            r = r.max(need);
+            let sh = add(o, scale(heading(approach), -r));
+            let b = add(sh, scale(heading(face), -super::robot::SHOULDER_X_M));
+            (
+                clamp_to_free(
+                    env,
+                    Pose2 {
+                        x_m: b[0],
+                        y_m: b[1],
+                        yaw_rad: face,
+                    },
+                ),
+                approach,
+            )
+        }
+    }
+}
+
+/// Base pose and approach heading for placing at `spot` (object centre) in `region`.
+fn place_pose(env: &KitchenEnv, region: &str, spot: [f64; 3], mode: GraspMode) -> (Pose2, f64) {
+    let st = env
+        .world
+        .spec
+        .stations
+        .iter()
+        .find(|s| s.regions.iter().any(|r| r.name == region))
+        .unwrap_or_else(|| station_at(env, spot));
+    let face = st.nav_pose_in_world.yaw_rad;
+    let ms = min_standoff(env, st);
+    let reach = match mode {
+        GraspMode::TopDown => 0.55,
+        GraspMode::Side => 0.10 + 0.60,
+    };
+    (facing_pose(env, st, spot, reach, ms), face)
+}
+
+/// Opening heading for a top-down grasp: across the narrow horizontal side of boxes, across
+/// the straw; anything for round objects (keep the current arm heading).
+fn opening_yaw(env: &KitchenEnv, body: crate::mujoco::BodyId, shape: &Shape) -> f64 {
+    let m = env.data.xmat(body);
+    let x_yaw = m[3].atan2(m[0]);
+    match shape {
+        Shape::Box { half_size_m } => {
+            if half_size_m[0] < half_size_m[1] {
+                x_yaw
+            } else {
+                x_yaw + FRAC_PI_2
+            }
+        }
+        Shape::Capsule { .. } => x_yaw + FRAC_PI_2,
+        _ => env.base_pose().yaw_rad + FRAC_PI_2,
+    }
+}
+
+/// Height of the surface under the object (its resting support).
+fn support_floor_z(env: &KitchenEnv, o: [f64; 3], shape: &Shape) -> f64 {
+    let _ = env;
+    o[2] - rest_half_height(shape)
+}
+
+/// ee height for grasping an object centred at `z` with resting half height `hh`.
+fn grasp_height(mode: GraspMode, z: f64, hh: f64, floor: f64, shape: &Shape) -> f64 {
+    match mode {
+        GraspMode::TopDown => {
+            let g = match shape {
+                Shape::Sphere { .. } => z,
+                Shape::Capsule { .. } => z,
+                _ => z + (hh - 0.03).max(0.0),
+            };
+            g.max(floor + 0.033)
+        }
+        GraspMode::Side => {
+            let g = match shape {
+                Shape::Sphere { .. } => z,
+                _ => z + (hh - 0.035).clamp(0.0, 0.02),
+            };
+            g.max(floor + 0.042)
+        }
+    }
+}
+
+/// A free spot for the object centre in `region`: (spot, floor z, pre-place clearance).
+fn choose_spot(
+    env: &KitchenEnv,
+    region: &str,
+    obj: &str,
+    shape: &Shape,
+    mode: GraspMode,
+) -> Option<([f64; 3], f64, f64)> {
+    let w = &env.world;
+    let r = w.region(region)?;
+    let kind = w.spec.region(region).map(|r| r.kind)?;
+    let bp = env.data.xpos(r.body);
+    let bm = env.data.xmat(r.body);
+    let c = r.center_in_body;
+    let h = r.half_size_m;
+    let rad = shape.footprint_radius_m();
+    let floor_local = c[2] - h[2];
+    let hh = rest_half_height(shape);
+    // x range (body frame) by region kind
+    let (x_lo, x_hi) = match kind {
+        RegionKind::CounterTop | RegionKind::DiningTop | RegionKind::StoveTop => {
+            (-(0.26_f64).min(2.0 * h[0] - 0.05), -(0.10 + rad))
+        }
+        RegionKind::DrawerInterior => {
+            // the part outside the carcass: the drawer body origin is at the station front
+            // plus the drawer's travel out
+            let q = env
+                .world
+                .articulations
+                .iter()
+                .find(|a| a.body == r.body)
+                .map(|a| env.data.qpos()[a.dof.qadr])
+                .unwrap_or(0.0);
+            (-(q - rad - 0.02).max(0.0), c[0] + h[0] - rad - 0.012)
+        }
+        RegionKind::MicrowaveInterior | RegionKind::CabinetInterior => {
+            let front = c[0] + h[0];
+            (front - 0.16, front - (0.09_f64).max(rad + 0.05))
+        }
+        RegionKind::SinkBasin => (c[0] - h[0] + rad + 0.03, c[0] + h[0] - rad - 0.03),
+    };
+    let (x_lo, x_hi) = (
+        x_lo.max(c[0] - h[0] + rad + 0.01),
+        x_hi.min(c[0] + h[0] - rad - 0.01),
+    );
+    let y_half = h[1] - rad - 0.03;
+    if y_half < 0.0 {
+        return None;
+    }
+    let x_hi = x_hi.max(x_lo);
+    let others: Vec<([f64; 3], f64)> = w
+        .objects
+        .iter()
+        .filter(|o| o.name != obj)
+        .filter_map(|o| {
+            let s = w.spec.object(&o.name)?;
+            Some((env.data.xpos(o.body), s.shape.footprint_radius_m()))
+        })
+        .collect();
+    // prefer the point straight ahead of the robot, then nearer the middle
+    let base = env.base_pose();
+    let base_local = mat_t_vec(&bm, [base.x_m - bp[0], base.y_m - bp[1], 0.0]);
+    let y_pref = match kind {
+        RegionKind::MicrowaveInterior
+        | RegionKind::CabinetInterior
+        | RegionKind::SinkBasin
+        | RegionKind::DrawerInterior => c[1],
+        _ => base_local[1].clamp(c[1] - y_half, c[1] + y_half),
+    };
+    let x_pref = match kind {
+        RegionKind::SinkBasin => c[0] + 0.3 * (x_hi - c[0]).max(0.0),
+        _ => 0.5 * (x_lo + x_hi),
+    };
+    let mut best: Option<([f64; 3], f64)> = None;
+    for iy in -12i32..=12 {
+        for ix in 0..=6 {
+            let y = c[1] + y_half * iy as f64 / 12.0;
+            let x = x_lo + (x_hi - x_lo) * ix as f64 / 6.0;
+            let local = [x, y, floor_local + hh];
+            let p = add(bp, mat_vec(&bm, local));
+            let free = others
+                .iter()
+                .all(|(q, r2)| (q[0] - p[0]).hypot(q[1] - p[1]) > rad + r2 + 0.04);
+            if !free {
+                continue;
+            }
+            let cost = (y - y_pref).abs() + 0.5 * (x - x_pref).abs();
+            if best.is_none_or(|(_, c0)| cost < c0) {
+                best = Some((p, cost));
+            }
+        }
+    }
+    let (spot, _) = best?;
+    let floor_z = add(bp, mat_vec(&bm, [0.0, 0.0, floor_local]))[2];
+    let clear = match (kind, mode) {
+        (RegionKind::SinkBasin, _) => (c[2] + h[2]) - floor_local + 0.04,
+        (RegionKind::DrawerInterior, _) => (c[2] + h[2]) - floor_local + 0.06,
+        (_, GraspMode::Side) => 0.02,
+        _ => 0.08,
+    };
+    Some((spot, floor_z, clear))
+}
+
+// ---- running episodes ------------------------------------------------------------------------------
+
+/// Outcome of one expert episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeOutcome {
+    pub task: String,
+    pub kitchen_seed: u64,
+    pub episode_seed: u64,
+    pub status: Status,
+    pub success: bool,
+    pub ticks: u64,
+    pub regressions: u32,
+    /// the kitchen could not host the task (KitchenEnv::new failed); not counted as a failure
+    pub skipped: Option<String>,
+    pub wall_s: f64,
+}
+
+/// Summary over episodes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ExpertSummary {
+    pub task: String,
+    pub episodes: usize,
+    pub skipped: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    pub mean_ticks: f64,
+    pub sim_unstable: usize,
+    pub ticks_per_s: f64,
+}
+
+/// One expert episode of `task` in `world`, optionally with DART noise; returns the outcome
+/// and the (clean) action sequence.
+pub fn run_expert_episode(
+    world: Arc<KitchenWorld>,
+    task: &TaskDef,
+    episode_seed: u64,
+    noise_std: f64,
+    cfg: &ExpertConfig,
+) -> Result<(EpisodeOutcome, Vec<[f32; action::DIM]>)> {
+    let t0 = std::time::Instant::now();
+    let kitchen_seed = world.spec.seed;
+    let mut env = KitchenEnv::new(world, task, episode_seed, EnvConfig::default())?;
+    let mut ex = Expert::new(cfg.clone());
+    let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x6578_7065_7274_2121);
+    let mut actions = Vec::new();
+    while env.status == Status::Running {
+        let (clean, noisy) = ex.act_noisy(&env, &mut rng, noise_std);
+        env.step(&noisy)?;
+        actions.push(clean);
+    }
+    Ok((
+        EpisodeOutcome {
+            task: task.name.to_string(),
+            kitchen_seed,
+            episode_seed,
+            status: env.status,
+            success: env.status == Status::Success,
+            ticks: env.tick,
+            regressions: env.task_state.regressions,
+            skipped: None,
+            wall_s: t0.elapsed().as_secs_f64(),
+        },
+        actions,
+    ))
+}
+
+/// Expert episodes of `task_name` on the given kitchen seeds (episode seed = `seed` mixed with
+/// the episode index). Kitchens that cannot host the task are reported as skipped.
+pub fn run_expert_episodes(
+    task_name: &str,
+    kitchen_seeds: &[u64],
+    seed: u64,
+    noise_std: f64,
+    cfg: &ExpertConfig,
+) -> Result<(Vec<EpisodeOutcome>, ExpertSummary)> {
+    let task = super::tasks::task(task_name)?;
+    let mut out = Vec::new();
+    let mut total_ticks = 0u64;
+    let mut total_s = 0.0;
+    for (k, &ks) in kitchen_seeds.iter().enumerate() {
+        let world = Arc::new(KitchenWorld::build(ks)?);
+        let es = seed
+            .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+            .wrapping_add(k as u64);
+        match run_expert_episode(world, &task, es, noise_std, cfg) {
+            Ok((o, _)) => {
+                total_ticks += o.ticks;
+                total_s += o.wall_s;
+                out.push(o);
+            }
+            Err(e) => out.push(EpisodeOutcome {
+                task: task.name.to_string(),
+                kitchen_seed: ks,
+                episode_seed: es,
+                status: Status::Running,
+                success: false,
+                ticks: 0,
+                regressions: 0,
+                skipped: Some(format!("{e:#}")),
+                wall_s: 0.0,
+            }),
+        }
+    }
+    let ran: Vec<&EpisodeOutcome> = out.iter().filter(|o| o.skipped.is_none()).collect();
+    let successes = ran.iter().filter(|o| o.success).count();
+    let summary = ExpertSummary {
+        task: task.name.to_string(),
+        episodes: ran.len(),
+        skipped: out.len() - ran.len(),
+        successes,
+        success_rate: if ran.is_empty() {
+            0.0
+        } else {
+            successes as f64 / ran.len() as f64
+        },
+        mean_ticks: if ran.is_empty() {
+            0.0
+        } else {
+            ran.iter().map(|o| o.ticks as f64).sum::<f64>() / ran.len() as f64
+        },
+        sim_unstable: ran
+            .iter()
+            .filter(|o| o.status == Status::SimUnstable)
+            .count(),
+        ticks_per_s: if total_s > 0.0 {
+            total_ticks as f64 / total_s
+        } else {
+            0.0
+        },
+    };
+    Ok((out, summary))
+}
