@@ -19,6 +19,43 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run episodes of a task on held-out kitchens under one execution mode.
+    Run {
+        /// task name (see `checkvla tasks`)
+        #[arg(long)]
+        task: String,
+        /// open-loop, periodic, shadow, wait-for-boundary or checkvla
+        #[arg(long, default_value = "checkvla")]
+        mode: String,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// first episode seed (episode i uses seed + i)
+        #[arg(long, default_value = "0")]
+        seed: String,
+        /// FAMILY[:SEVERITY][@TICK|@PHASE], e.g. grasp-slip:heavy@transport
+        #[arg(long)]
+        perturb: Option<String>,
+        /// scheduled inference latency in control ticks (default: the config's d_lat)
+        #[arg(long)]
+        d_lat: Option<u32>,
+        /// write an MCAP log (one file per episode when several)
+        #[arg(long)]
+        log: Option<PathBuf>,
+        /// folder for per-episode results (JSONL, resumable), summary and resolved config
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// print JSON lines instead of text
+        #[arg(long)]
+        json: bool,
+        /// folder with checkpoints and calibration (default: the shipped assets/)
+        #[arg(long)]
+        assets: Option<PathBuf>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// override one config key, e.g. --set control.s_min_ticks=4 (repeatable)
+        #[arg(long = "set")]
+        sets: Vec<String>,
+    },
     /// Throughput benchmarks.
     Bench {
         #[command(subcommand)]
@@ -85,6 +122,74 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Run {
+            task,
+            mode,
+            episodes,
+            seed,
+            perturb,
+            d_lat,
+            log,
+            out,
+            json,
+            assets,
+            config,
+            sets,
+        } => {
+            use checkvla::experiments::{assets::AssetPaths, run};
+            let mut settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
+            if let Some(d) = d_lat {
+                settings.control.d_lat_ticks = d;
+            }
+            checkvla::kitchen::tasks::task(&task)?;
+            let mode = run::parse_mode(&mode)?;
+            let args = run::RunArgs {
+                task,
+                mode,
+                episodes,
+                seed: parse_seed(&seed)?,
+                perturb,
+                log,
+                out,
+                assets: assets
+                    .map(|p| AssetPaths::new(&p))
+                    .unwrap_or_else(AssetPaths::shipped),
+            };
+            let (rows, summary) = run::run(&args, &settings)?;
+            for r in &rows {
+                if json {
+                    println!("{}", serde_json::to_string(r)?);
+                } else {
+                    println!(
+                        "episode seed {:>5} kitchen {:>4}: {:<7} {:>4} ticks, {:>2} policy calls, {} interventions{}",
+                        r.episode_seed,
+                        r.kitchen_seed,
+                        if r.success { "success" } else { "failure" },
+                        r.ticks,
+                        r.policy_calls,
+                        r.interventions,
+                        r.onset_tick.map(|t| format!(", perturbation at tick {t}")).unwrap_or_default()
+                    );
+                }
+            }
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                println!(
+                    "{} [{}]: success {}/{} = {:.1}% (95% CI {:.1}-{:.1}%), {:.2} policy calls/episode, {:.2} interventions/episode, {} sim_unstable",
+                    summary.task,
+                    summary.mode,
+                    summary.successes,
+                    summary.episodes,
+                    100.0 * summary.success_rate,
+                    100.0 * summary.success_interval_95.0,
+                    100.0 * summary.success_interval_95.1,
+                    summary.policy_calls_per_episode,
+                    summary.interventions_per_episode,
+                    summary.sim_unstable
+                );
+            }
+        }
         Command::Kitchen { seed, out, spec } => {
             let seed = parse_seed(&seed)?;
             let (kspec, xml) = checkvla::kitchen::generate(seed);

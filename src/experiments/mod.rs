@@ -1,9 +1,11 @@
 //! Protocols that put the kitchen, the policy and the verifier together: the kitchen behind the
 //! loop's `Env` trait, episode batches on rayon, calibration and the paired studies.
 
+pub mod assets;
 pub mod batch;
 pub mod calibrate;
 pub mod episode;
 pub mod kitchen_env;
 pub mod rollouts;
+pub mod run;
 pub mod verifier_pipeline;

@@ -1,0 +1,266 @@
+//! `checkvla run --task T`: episodes of one task on held-out (test-split) kitchens under one
+//! execution mode, in parallel, with the trained policy and the calibrated verifier. Each
+//! episode's row is appended to `--out` as it finishes (resumable); the summary follows.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result};
+use checkvla_control::toy::ScriptedMonitor;
+use checkvla_control::ExecutionMode;
+use checkvla_policy::{CheckVlaPolicy, PolicyCheckpoint, PolicyRuntimeConfig};
+use checkvla_stats::binomial::clopper_pearson;
+use checkvla_verifier::monitor::{CheckVlaMonitor, MonitorModels, Trigger};
+use serde::{Deserialize, Serialize};
+
+use super::assets::{self, AssetPaths};
+use super::batch::run_jobs;
+use super::episode::{run_episode, EpisodeResult, EpisodeSpec};
+use crate::kitchen::layout::Split;
+use crate::kitchen::world::KitchenWorld;
+use crate::settings::Settings;
+
+/// Parse a mode name; the error lists the valid ones.
+pub fn parse_mode(s: &str) -> Result<ExecutionMode> {
+    Ok(match s {
+        "open-loop" | "open_loop" => ExecutionMode::OpenLoop,
+        "periodic" => ExecutionMode::Periodic,
+        "shadow" => ExecutionMode::Shadow,
+        "wait-for-boundary" | "wait_for_boundary" => ExecutionMode::WaitForBoundary,
+        "checkvla" => ExecutionMode::CheckVla,
+        _ => anyhow::bail!("unknown mode `{s}`; valid modes: open-loop, periodic, shadow, wait-for-boundary, checkvla"),
+    })
+}
+
+pub fn mode_name(m: ExecutionMode) -> &'static str {
+    match m {
+        ExecutionMode::OpenLoop => "open-loop",
+        ExecutionMode::Periodic => "periodic",
+        ExecutionMode::Shadow => "shadow",
+        ExecutionMode::WaitForBoundary => "wait-for-boundary",
+        ExecutionMode::CheckVla => "checkvla",
+    }
+}
+
+/// Kitchen worlds compiled once and shared by every episode that uses them.
+#[derive(Default)]
+pub struct WorldCache {
+    worlds: Mutex<HashMap<u64, Arc<KitchenWorld>>>,
+}
+
+impl WorldCache {
+    pub fn get(&self, seed: u64) -> Result<Arc<KitchenWorld>> {
+        if let Some(w) = self.worlds.lock().unwrap().get(&seed) {
+            return Ok(Arc::clone(w));
+        }
+        let w = Arc::new(KitchenWorld::build(seed)?);
+        self.worlds.lock().unwrap().insert(seed, Arc::clone(&w));
+        Ok(w)
+    }
+}
+
+/// Kitchens of `split` that can host `task` (the task object exists there), in seed order.
+pub fn host_kitchens(task: &crate::kitchen::tasks::TaskDef, split: Split, n: usize) -> Vec<u64> {
+    let mut out = Vec::new();
+    for seed in (0u64..).filter(|&s| crate::kitchen::split_of(s) == split) {
+        if out.len() >= n || seed > 100_000 {
+            break;
+        }
+        let spec = crate::kitchen::generate_spec(seed);
+        let ok = !task.needs_object()
+            || spec
+                .objects
+                .iter()
+                .any(|o| task.objects.is_empty() || task.objects.contains(&o.category));
+        if ok {
+            out.push(seed);
+        }
+    }
+    out
+}
+
+/// The episode specs of a run: episode i uses kitchen i mod (number of host kitchens) and
+/// episode seed `seed + i`.
+pub fn episode_specs(
+    task: &str,
+    mode: ExecutionMode,
+    episodes: usize,
+    seed: u64,
+    perturb: Option<&str>,
+    split: Split,
+) -> Result<Vec<EpisodeSpec>> {
+    let def = crate::kitchen::tasks::task(task)?;
+    let kitchens = host_kitchens(&def, split, episodes.clamp(1, 50));
+    if kitchens.is_empty() {
+        anyhow::bail!("no {} kitchen can host task {task}", split.as_str());
+    }
+    Ok((0..episodes)
+        .map(|i| EpisodeSpec {
+            task: task.to_string(),
+            kitchen_seed: kitchens[i % kitchens.len()],
+            episode_seed: seed + i as u64,
+            mode,
+            perturbation: perturb.map(str::to_string),
+        })
+        .collect())
+}
+
+/// Everything the episodes of a run share.
+pub struct Models {
+    pub policy: PolicyCheckpoint,
+    pub runtime: PolicyRuntimeConfig,
+    pub monitor: Option<Arc<MonitorModels>>,
+    pub trigger: Trigger,
+}
+
+impl Models {
+    /// Load the policy; for modes that run the verifier, the monitor and a calibration made
+    /// for exactly these checkpoints.
+    pub fn load(paths: &AssetPaths, mode: ExecutionMode, settings: &Settings) -> Result<Models> {
+        let (policy, policy_hash) = assets::load_policy(paths)?;
+        let needs_monitor = !matches!(mode, ExecutionMode::OpenLoop);
+        let (monitor, trigger) = if needs_monitor {
+            let m = assets::load_monitor(paths)?;
+            let trigger = match mode {
+                ExecutionMode::Periodic => Trigger::Shadow,
+                _ => {
+                    let expected = assets::provenance(&policy_hash, &m, &settings.hash());
+                    Trigger::Conformal(assets::load_calibration(paths, &expected)?)
+                }
+            };
+            (Some(m), trigger)
+        } else {
+            (None, Trigger::Shadow)
+        };
+        Ok(Models {
+            policy,
+            runtime: PolicyRuntimeConfig {
+                detector_samples: 0,
+                ..Default::default()
+            },
+            monitor,
+            trigger,
+        })
+    }
+}
+
+/// Run one spec with fresh policy and monitor instances built from `models`.
+pub fn run_spec(
+    world: &Arc<KitchenWorld>,
+    spec: &EpisodeSpec,
+    settings: &Settings,
+    models: &Models,
+    log: Option<&std::path::Path>,
+) -> Result<EpisodeResult> {
+    let mut policy = CheckVlaPolicy::new(models.policy.clone(), models.runtime.clone())?;
+    let r = match &models.monitor {
+        Some(m) => {
+            let mut monitor = CheckVlaMonitor::new(Arc::clone(m), models.trigger.clone())?;
+            run_episode(world, spec, settings, &mut policy, &mut monitor, log)?.0
+        }
+        None => {
+            let mut monitor = ScriptedMonitor::new([], 0.0);
+            run_episode(world, spec, settings, &mut policy, &mut monitor, log)?.0
+        }
+    };
+    Ok(r)
+}
+
+/// The summary line(s) of a run.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub task: String,
+    pub mode: String,
+    pub episodes: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    pub success_interval_95: (f64, f64),
+    pub policy_calls_per_episode: f64,
+    pub interventions_per_episode: f64,
+    pub sim_unstable: usize,
+}
+
+pub fn summarize(task: &str, mode: ExecutionMode, rows: &[EpisodeResult]) -> RunSummary {
+    let n = rows.len();
+    let s = rows.iter().filter(|r| r.success).count();
+    let ci = clopper_pearson(s as u64, n as u64, 0.95)
+        .map(|i| (i.lo, i.hi))
+        .unwrap_or((0.0, 1.0));
+    let mean =
+        |f: &dyn Fn(&EpisodeResult) -> f64| rows.iter().map(f).sum::<f64>() / n.max(1) as f64;
+    RunSummary {
+        task: task.to_string(),
+        mode: mode_name(mode).to_string(),
+        episodes: n,
+        successes: s,
+        success_rate: s as f64 / n.max(1) as f64,
+        success_interval_95: ci,
+        policy_calls_per_episode: mean(&|r| r.policy_calls as f64),
+        interventions_per_episode: mean(&|r| r.interventions as f64),
+        sim_unstable: rows.iter().filter(|r| r.sim_unstable).count(),
+    }
+}
+
+/// Options of `checkvla run`.
+pub struct RunArgs {
+    pub task: String,
+    pub mode: ExecutionMode,
+    pub episodes: usize,
+    pub seed: u64,
+    pub perturb: Option<String>,
+    pub log: Option<PathBuf>,
+    pub out: Option<PathBuf>,
+    pub assets: AssetPaths,
+}
+
+pub fn run(args: &RunArgs, settings: &Settings) -> Result<(Vec<EpisodeResult>, RunSummary)> {
+    if let Some(p) = &args.perturb {
+        crate::kitchen::perturb::Perturbation::parse(p, 0)?; // validate before loading anything
+    }
+    let specs = episode_specs(
+        &args.task,
+        args.mode,
+        args.episodes,
+        args.seed,
+        args.perturb.as_deref(),
+        Split::Test,
+    )?;
+    let models = Models::load(&args.assets, args.mode, settings)?;
+    let cache = WorldCache::default();
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(dir.join("config.toml"), crate::config::to_toml(settings)?)?;
+    }
+    let results_path = args.out.as_ref().map(|d| d.join("episodes.jsonl"));
+    let jobs: Vec<u64> = (0..specs.len() as u64).collect();
+    let log_path = |i: usize| -> Option<PathBuf> {
+        let p = args.log.as_ref()?;
+        if specs.len() == 1 {
+            Some(p.clone())
+        } else {
+            let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or("episode");
+            Some(p.with_file_name(format!("{stem}-{i:03}.mcap")))
+        }
+    };
+    let rows = run_jobs("episodes", &jobs, results_path.as_deref(), |j| {
+        let spec = &specs[j as usize];
+        let world = cache.get(spec.kitchen_seed)?;
+        run_spec(
+            &world,
+            spec,
+            settings,
+            &models,
+            log_path(j as usize).as_deref(),
+        )
+    })?;
+    let rows: Vec<EpisodeResult> = rows.into_values().collect();
+    let summary = summarize(&args.task, args.mode, &rows);
+    if let Some(dir) = &args.out {
+        std::fs::write(
+            dir.join("summary.json"),
+            serde_json::to_string_pretty(&summary)?,
+        )?;
+    }
+    Ok((rows, summary))
+}
