@@ -122,6 +122,24 @@ where
     P: ChunkPolicy<Observation>,
     M: Monitor<Observation>,
 {
+    run_episode_with(world, spec, settings, policy, monitor, log, false)
+}
+
+/// [`run_episode`] that can also keep the per-tick trace (risk, threshold, actions) in the
+/// record without writing a log.
+pub fn run_episode_with<P, M>(
+    world: &Arc<KitchenWorld>,
+    spec: &EpisodeSpec,
+    settings: &Settings,
+    policy: &mut P,
+    monitor: &mut M,
+    log: Option<&Path>,
+    trace: bool,
+) -> Result<(EpisodeResult, EpisodeRecord)>
+where
+    P: ChunkPolicy<Observation>,
+    M: Monitor<Observation>,
+{
     let task = crate::kitchen::tasks::task(&spec.task)?;
     let perturbation = spec
         .perturbation
@@ -140,7 +158,7 @@ where
         seed: spec.episode_seed,
         mode: spec.mode,
         max_ticks: task.horizon_ticks() + 5,
-        trace: log.is_some(),
+        trace: trace || log.is_some(),
         capture_first_trigger: false,
     };
     let outcome = {

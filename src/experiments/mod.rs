@@ -4,8 +4,10 @@
 pub mod assets;
 pub mod batch;
 pub mod calibrate;
+pub mod collect;
 pub mod episode;
 pub mod kitchen_env;
+pub mod pipeline;
 pub mod rollouts;
 pub mod run;
 pub mod verifier_pipeline;

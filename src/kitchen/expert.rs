@@ -1078,7 +1078,7 @@ impl Expert {
         let hz = sa.handle_in_body[2];
         let face = st.nav_pose_in_world.yaw_rad;
         // door-local working points
-        let handle_b = [sa.handle_in_body[0] - 0.005, sa.handle_in_body[1], hz];
+        let handle_b = [sa.handle_in_body[0] + 0.008, sa.handle_in_body[1], hz];
         let push_r = door_w - 0.07;
         let back_b = [-0.045, s * push_r, hz];
         let front_b = [t + 0.045, s * push_r, hz];
@@ -1173,6 +1173,15 @@ impl Expert {
                     }
                     _ => {
                         let f = env.pad_forces(Some(ids.body));
+                        if self.cfg.trace && self.stage_ticks == 10 {
+                            eprintln!(
+                                "    door grasp: ee {:?} goal {:?} pads {:?} all {:?} q {q:.3}",
+                                env.ee_in_base(),
+                                g.ee,
+                                f,
+                                env.pad_forces(None)
+                            );
+                        }
                         if f[0] > 0.3 && f[1] > 0.3 && self.stage_ticks >= 4 {
                             self.goto(Stage::Actuate);
                         } else if self.stage_ticks > 12 {
@@ -1279,6 +1288,14 @@ impl Expert {
                 };
                 self.arm(env, &g, 0.5, &mut a);
                 let done = if open { qn >= 0.975 } else { qn <= 0.01 };
+                if self.cfg.trace && self.stage_ticks % 10 == 0 {
+                    eprintln!(
+                        "    door push: q {q:.3} ee {:?} goal {:?} pads {:?}",
+                        env.ee_in_base(),
+                        g.ee,
+                        env.pad_forces(None)
+                    );
+                }
                 if done || self.stage_ticks > 90 {
                     self.mem.hold_ee = env.ee_in_base();
                     self.goto(Stage::Retreat);

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::robot::{self, RobotSpec};
 
 /// Bumped whenever the same seed would give a different layout or MJCF.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 
 /// Planar pose: position on the floor and heading about world +z.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -445,6 +445,9 @@ pub const SLAB_M: f64 = 0.03;
 /// Thickness of door panels; a door occupies x in [0, DOOR_M] of its body frame, hinge axis
 /// through the body origin.
 pub const DOOR_M: f64 = 0.02;
+/// Door handle bars stand this far out of the door's hinge plane (bar axis; the panel's
+/// front face is at DOOR_M), so finger pads fit between bar and panel (version 2; was 0.04).
+pub const DOOR_HANDLE_STANDOFF_M: f64 = 0.065;
 /// How far the microwave button travels in when pressed.
 pub const BUTTON_TRAVEL_M: f64 = 0.008;
 /// Cylinders rest on three invisible sphere feet that reach this far below their bottom face
@@ -843,7 +846,7 @@ fn fill_station_parts(st: &mut Station, rng: &mut ChaCha8Rng) {
                 range: [0.0, 1.75],
                 pos_in_station: [front_x, q4(hinge_side * w / 2.0), z_c],
                 handle_in_body: [
-                    0.04,
+                    DOOR_HANDLE_STANDOFF_M,
                     q4(-hinge_side * (door_w - 0.06)),
                     q4(-door_h / 2.0 + 0.12),
                 ],
@@ -904,7 +907,7 @@ fn fill_station_parts(st: &mut Station, rng: &mut ChaCha8Rng) {
                     q4(offset_y_m - box_width_m / 2.0),
                     q4(h + box_height_m / 2.0),
                 ],
-                handle_in_body: [0.04, q4(door_w - 0.04), 0.0],
+                handle_in_body: [DOOR_HANDLE_STANDOFF_M, q4(door_w - 0.045), 0.0],
                 size_m: [DOOR_M, door_w, door_h],
                 hinge_side: -1.0,
                 region: Some(format!("{n}_interior")),

@@ -1,0 +1,148 @@
+//! `checkvla collect`: scripted-expert demonstrations (the Human300 stand-in) on training-split
+//! kitchens, with DART-style noise in the executed actions and the clean expert action
+//! recorded. Successful demonstrations are written to the dataset as they finish.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::Result;
+use checkvla_obs::{Trajectory, TrajectoryLabel};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::batch::Progress;
+use super::run::{host_kitchens, WorldCache};
+use crate::kitchen::env::{EnvConfig, KitchenEnv, Status};
+use crate::kitchen::expert::{Expert, ExpertConfig};
+use crate::kitchen::layout::Split;
+use crate::kitchen::tasks::{TaskDef, TaskKind};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CollectConfig {
+    /// demonstrations kept per task
+    pub demos_per_task: usize,
+    /// std of the DART noise on executed actions (normalised units)
+    pub noise_std: f64,
+    /// give up on a task after this many attempts per kept demonstration
+    pub max_attempts_factor: usize,
+    /// distinct training kitchens to draw from per task
+    pub kitchens_per_task: usize,
+    /// chunk length used to mark chunk starts in the recorded trajectories
+    pub chunk_len: usize,
+}
+
+impl Default for CollectConfig {
+    fn default() -> Self {
+        CollectConfig { demos_per_task: 20, noise_std: 0.1, max_attempts_factor: 3, kitchens_per_task: 20, chunk_len: 50 }
+    }
+}
+
+/// The tasks policies train on: atomic and composite-seen (composite-unseen are held out).
+pub fn training_tasks() -> Vec<TaskDef> {
+    crate::kitchen::tasks::registry().into_iter().filter(|t| t.kind != TaskKind::CompositeUnseen).collect()
+}
+
+/// One expert demonstration with observations, or None when the expert failed.
+pub fn demonstrate(
+    world: Arc<crate::kitchen::world::KitchenWorld>,
+    task: &TaskDef,
+    episode_seed: u64,
+    cfg: &CollectConfig,
+    env_cfg: &EnvConfig,
+) -> Result<(Option<Trajectory>, u64)> {
+    let kitchen_seed = world.spec.seed;
+    let mut env = KitchenEnv::new(world, task, episode_seed, env_cfg.clone())?;
+    let mut expert = Expert::new(ExpertConfig::default());
+    let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x6465_6d6f_6e73_7472);
+    let mut observations = Vec::new();
+    let mut actions = Vec::new();
+    while env.status == Status::Running {
+        observations.push(env.observe());
+        let (clean, noisy) = expert.act_noisy(&env, &mut rng, cfg.noise_std);
+        env.step(&noisy)?;
+        actions.push(clean.to_vec());
+    }
+    let ticks = env.tick;
+    if env.status != Status::Success {
+        return Ok((None, ticks));
+    }
+    let n = observations.len() as u64;
+    Ok((
+        Some(Trajectory {
+            task: task.name.to_string(),
+            kitchen_seed,
+            episode_seed,
+            observations,
+            actions,
+            chunk_starts: (0..n).step_by(cfg.chunk_len.max(1)).collect(),
+            success: true,
+            label: TrajectoryLabel::Nominal,
+            failure_tick: None,
+        }),
+        ticks,
+    ))
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct CollectReport {
+    pub kept: BTreeMap<String, usize>,
+    pub attempts: BTreeMap<String, usize>,
+}
+
+/// Collect `cfg.demos_per_task` demonstrations of every task into `dir` (appending; tasks
+/// that already have enough are skipped, so an interrupted collection resumes).
+pub fn collect(dir: &Path, tasks: &[TaskDef], seed: u64, cfg: &CollectConfig, env_cfg: &EnvConfig) -> Result<CollectReport> {
+    use rayon::prelude::*;
+    let cache = WorldCache::default();
+    let mut report = CollectReport::default();
+    let mut progress = Progress::new("collect", tasks.len() * cfg.demos_per_task);
+    for task in tasks {
+        let existing = crate::dataset::read_task(dir, task.name)?;
+        let have = existing.len();
+        let done_seeds: std::collections::BTreeSet<u64> = existing.iter().map(|t| t.episode_seed).collect();
+        let need = cfg.demos_per_task.saturating_sub(have);
+        progress.inc(have.min(cfg.demos_per_task));
+        let kitchens = host_kitchens(task, Split::Train, cfg.kitchens_per_task);
+        if kitchens.is_empty() || need == 0 {
+            report.kept.insert(task.name.to_string(), have);
+            continue;
+        }
+        let mut kept = have;
+        let mut attempt = 0u64;
+        let max_attempts = (cfg.demos_per_task * cfg.max_attempts_factor + have) as u64;
+        while kept < cfg.demos_per_task && attempt < max_attempts {
+            // a batch of attempts in parallel, kept in attempt order (deterministic)
+            let batch: Vec<u64> = (attempt..(attempt + (cfg.demos_per_task - kept) as u64).min(max_attempts)).collect();
+            let results: Vec<Result<Option<Trajectory>>> = batch
+                .par_iter()
+                .map(|&a| {
+                    let es = seed.wrapping_mul(1_000_003).wrapping_add(a);
+                    if done_seeds.contains(&es) {
+                        return Ok(None); // kept by an earlier, interrupted run
+                    }
+                    let ks = kitchens[a as usize % kitchens.len()];
+                    let world = cache.get(ks)?;
+                    Ok(demonstrate(world, task, es, cfg, env_cfg)?.0)
+                })
+                .collect();
+            attempt += batch.len() as u64;
+            let mut fresh = Vec::new();
+            for r in results {
+                if let Some(t) = r? {
+                    if kept + fresh.len() < cfg.demos_per_task {
+                        fresh.push(t);
+                    }
+                }
+            }
+            kept += fresh.len();
+            progress.inc(fresh.len());
+            crate::dataset::append(dir, task.name, &fresh)?;
+        }
+        report.kept.insert(task.name.to_string(), kept);
+        report.attempts.insert(task.name.to_string(), attempt as usize);
+    }
+    Ok(report)
+}

@@ -1,0 +1,329 @@
+//! `checkvla train`: the whole pipeline — collect expert demonstrations → train the policy →
+//! roll it out (nominal, natural failures, perturbed) on training kitchens → train the
+//! verifier → calibrate on calibration kitchens — into one assets folder with a manifest
+//! (command, preset, seeds, hashes). Each stage can also run alone (`train policy`, ...).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use checkvla_control::toy::ScriptedMonitor;
+use checkvla_control::ExecutionMode;
+use checkvla_obs::{Trajectory, TrajectoryLabel};
+use checkvla_policy::{CheckVlaPolicy, PolicyCheckpoint, PolicyRuntimeConfig, PolicyTrainConfig};
+use checkvla_verifier::monitor::{CheckVlaMonitor, MonitorModels, Trigger};
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use super::assets::{self, AssetPaths};
+use super::batch::{run_jobs, Progress};
+use super::calibrate::{calibrate_pools, CalibrationReport, ShadowEpisode};
+use super::collect::{collect, training_tasks, CollectConfig};
+use super::episode::EpisodeSpec;
+use super::rollouts::rollout;
+use super::run::{host_kitchens, WorldCache};
+use super::verifier_pipeline::{save_bundle, train_verifier, VerifierTrainConfig};
+use crate::kitchen::layout::Split;
+use crate::kitchen::perturb::Family;
+use crate::settings::Settings;
+
+/// How many rollouts of each class train the verifier.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RolloutConfig {
+    /// unperturbed rollouts (they become nominal successes and natural failures)
+    pub unperturbed: usize,
+    /// perturbed rollouts, families and phases balanced
+    pub perturbed: usize,
+    /// nominal successes held out for the span statistics
+    pub heldout: usize,
+    pub kitchens: usize,
+}
+
+impl Default for RolloutConfig {
+    fn default() -> Self {
+        RolloutConfig { unperturbed: 240, perturbed: 120, heldout: 40, kitchens: 40 }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrateConfig {
+    pub alpha: f64,
+    pub n_fit: usize,
+    pub n_cal: usize,
+    pub n_holdout: usize,
+    pub kitchens: usize,
+}
+
+impl Default for CalibrateConfig {
+    fn default() -> Self {
+        CalibrateConfig { alpha: 0.05, n_fit: 200, n_cal: 400, n_holdout: 200, kitchens: 40 }
+    }
+}
+
+/// A training preset (`configs/presets/*.toml`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Preset {
+    /// tasks to train on (empty: every atomic and composite-seen task)
+    pub tasks: Vec<String>,
+    pub collect: CollectConfig,
+    pub policy: PolicyTrainConfig,
+    pub rollouts: RolloutConfig,
+    pub verifier: VerifierTrainConfig,
+    pub calibrate: CalibrateConfig,
+}
+
+impl Preset {
+    pub fn task_defs(&self) -> Result<Vec<crate::kitchen::tasks::TaskDef>> {
+        if self.tasks.is_empty() {
+            Ok(training_tasks())
+        } else {
+            self.tasks.iter().map(|t| crate::kitchen::tasks::task(t)).collect()
+        }
+    }
+}
+
+/// Progress bar for a trainer's per-step reports.
+fn stage_progress(label: &str, total: usize) -> impl FnMut(usize) {
+    let mut p = Progress::new(label, total);
+    let mut last = 0;
+    move |step| {
+        if step > last {
+            p.inc(step - last);
+            last = step;
+        }
+    }
+}
+
+/// Train the policy on the demonstrations in `data`; writes the checkpoint and its loss curve.
+pub fn train_policy_stage(data: &Path, out: &AssetPaths, cfg: &PolicyTrainConfig, seed: u64) -> Result<(PolicyCheckpoint, String, Vec<f64>)> {
+    let demos = crate::dataset::read_all(data)?;
+    if demos.is_empty() {
+        anyhow::bail!("no demonstrations in {}: run `checkvla collect` first", data.display());
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut bar = stage_progress("train policy", cfg.steps);
+    let (ckpt, losses) = checkvla_policy::train_policy(&demos, cfg, |p| bar(p.step), &mut rng)?;
+    let path = out.policy();
+    std::fs::create_dir_all(path.parent().unwrap())?;
+    let hash = ckpt.save(&path)?;
+    std::fs::write(out.root.join("checkpoints/policy_loss.json"), serde_json::to_string(&losses)?)?;
+    Ok((ckpt, hash, losses))
+}
+
+/// Roll the policy out on training kitchens: unperturbed episodes and perturbed ones with
+/// families (disruptive and benign) and onset phases balanced by index.
+pub fn rollouts_stage(
+    ckpt: &PolicyCheckpoint,
+    tasks: &[crate::kitchen::tasks::TaskDef],
+    settings: &Settings,
+    cfg: &RolloutConfig,
+    seed: u64,
+) -> Result<Vec<Trajectory>> {
+    let cache = WorldCache::default();
+    let runtime = PolicyRuntimeConfig { detector_samples: 0, ..Default::default() };
+    let phases = ["navigation", "pre-contact", "transport", "appliance"];
+    let total = cfg.unperturbed + cfg.perturbed + cfg.heldout;
+    let specs: Vec<EpisodeSpec> = (0..total)
+        .map(|i| {
+            let task = &tasks[i % tasks.len()];
+            let kitchens = host_kitchens(task, Split::Train, cfg.kitchens.max(1));
+            let perturbation = (i >= cfg.unperturbed + cfg.heldout).then(|| {
+                let j = i - cfg.unperturbed - cfg.heldout;
+                let fam = Family::ALL[j % Family::ALL.len()];
+                format!("{}:medium@{}", fam.as_str(), phases[(j / Family::ALL.len()) % phases.len()])
+            });
+            EpisodeSpec {
+                task: task.name.to_string(),
+                kitchen_seed: kitchens[(i / tasks.len()) % kitchens.len().max(1)],
+                episode_seed: seed.wrapping_mul(7_919).wrapping_add(i as u64),
+                mode: ExecutionMode::OpenLoop,
+                perturbation,
+            }
+        })
+        .collect();
+    let jobs: Vec<u64> = (0..specs.len() as u64).collect();
+    let out = run_jobs("rollouts", &jobs, None, |j| {
+        let spec = &specs[j as usize];
+        let world = cache.get(spec.kitchen_seed)?;
+        let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
+        let mut monitor = ScriptedMonitor::new([], 0.0);
+        Ok(rollout(&world, spec, settings, &mut policy, &mut monitor)?.0)
+    })?;
+    Ok(out.into_values().collect())
+}
+
+/// Split rollouts into the verifier's training set and held-out nominal successes.
+pub fn split_rollouts(all: Vec<Trajectory>, cfg: &RolloutConfig) -> (Vec<Trajectory>, Vec<Trajectory>) {
+    let mut train = Vec::new();
+    let mut held = Vec::new();
+    for (i, t) in all.into_iter().enumerate() {
+        let in_heldout_range = i >= cfg.unperturbed && i < cfg.unperturbed + cfg.heldout;
+        if in_heldout_range {
+            if t.success && matches!(t.label, TrajectoryLabel::Nominal) {
+                held.push(t);
+            }
+        } else {
+            train.push(t);
+        }
+    }
+    (train, held)
+}
+
+/// Shadow-mode nominal episodes on calibration-split kitchens, their risk trajectories.
+pub fn shadow_pool(
+    ckpt: &PolicyCheckpoint,
+    monitor: &Arc<MonitorModels>,
+    tasks: &[crate::kitchen::tasks::TaskDef],
+    settings: &Settings,
+    n: usize,
+    kitchens: usize,
+    seed_base: u64,
+    label: &str,
+) -> Result<Vec<ShadowEpisode>> {
+    let cache = WorldCache::default();
+    let runtime = PolicyRuntimeConfig { detector_samples: 0, ..Default::default() };
+    let jobs: Vec<u64> = (0..n as u64).collect();
+    let out = run_jobs(label, &jobs, None, |j| {
+        let task = &tasks[j as usize % tasks.len()];
+        let ks = host_kitchens(task, Split::Calib, kitchens.max(1));
+        let spec = EpisodeSpec {
+            task: task.name.to_string(),
+            kitchen_seed: ks[(j as usize / tasks.len()) % ks.len().max(1)],
+            episode_seed: seed_base + j,
+            mode: ExecutionMode::Shadow,
+            perturbation: None,
+        };
+        let world = cache.get(spec.kitchen_seed)?;
+        let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
+        let mut mon = CheckVlaMonitor::new(Arc::clone(monitor), Trigger::Shadow)?;
+        let mut risks = Vec::new();
+        let (r, rec) = run_episode_traced(&world, &spec, settings, &mut policy, &mut mon)?;
+        if let Some(trace) = &rec.trace {
+            risks = trace.iter().map(|t| t.risk as f64).collect();
+        }
+        Ok(ShadowEpisode { task: spec.task.clone(), kitchen_seed: spec.kitchen_seed, episode_seed: spec.episode_seed, success: r.success, risks })
+    })?;
+    Ok(out.into_values().collect())
+}
+
+fn run_episode_traced(
+    world: &Arc<crate::kitchen::world::KitchenWorld>,
+    spec: &EpisodeSpec,
+    settings: &Settings,
+    policy: &mut CheckVlaPolicy,
+    monitor: &mut CheckVlaMonitor,
+) -> Result<(super::episode::EpisodeResult, checkvla_control::EpisodeRecord)> {
+    super::episode::run_episode_with(world, spec, settings, policy, monitor, None, true)
+}
+
+/// Seeds of the three calibration pools: disjoint, documented ranges.
+pub fn pool_seeds(cfg: &CalibrateConfig) -> [(u64, usize); 3] {
+    let base = 1_000_000u64;
+    [(base, cfg.n_fit), (base + 100_000, cfg.n_cal), (base + 200_000, cfg.n_holdout)]
+}
+
+/// Calibrate the monitor for the policy; writes `calibration.json` into `out`.
+pub fn calibrate_stage(
+    out: &AssetPaths,
+    ckpt: &PolicyCheckpoint,
+    policy_hash: &str,
+    monitor: &Arc<MonitorModels>,
+    tasks: &[crate::kitchen::tasks::TaskDef],
+    settings: &Settings,
+    cfg: &CalibrateConfig,
+) -> Result<CalibrationReport> {
+    let seeds = pool_seeds(cfg);
+    let fit = shadow_pool(ckpt, monitor, tasks, settings, seeds[0].1, cfg.kitchens, seeds[0].0, "fit pool")?;
+    let cal = shadow_pool(ckpt, monitor, tasks, settings, seeds[1].1, cfg.kitchens, seeds[1].0, "calibration pool")?;
+    let hold = shadow_pool(ckpt, monitor, tasks, settings, seeds[2].1, cfg.kitchens, seeds[2].0, "held-out pool")?;
+    let mut prov = assets::provenance(policy_hash, monitor, &settings.hash());
+    prov.insert(
+        "seed_ranges".into(),
+        format!(
+            "fit {}..{}, calibration {}..{}, held-out {}..{} (calib-split kitchens)",
+            seeds[0].0,
+            seeds[0].0 + seeds[0].1 as u64,
+            seeds[1].0,
+            seeds[1].0 + seeds[1].1 as u64,
+            seeds[2].0,
+            seeds[2].0 + seeds[2].1 as u64
+        ),
+    );
+    prov.insert("tasks".into(), tasks.iter().map(|t| t.name).collect::<Vec<_>>().join(","));
+    let (calibration, report) = calibrate_pools(
+        &fit,
+        &cal,
+        &hold,
+        cfg.alpha,
+        settings.verifier.epsilon,
+        settings.verifier.fit_min_trajectories,
+        prov,
+    )?;
+    calibration.save(&out.calibration())?;
+    std::fs::write(out.root.join("calibration_report.json"), serde_json::to_string_pretty(&report)?)?;
+    Ok(report)
+}
+
+/// What the manifest records about a pipeline run.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PipelineManifest {
+    pub command: String,
+    pub preset: Preset,
+    pub settings_hash: String,
+    pub seed: u64,
+    pub policy_hash: String,
+    pub monitor: BTreeMap<String, String>,
+    pub demonstrations: BTreeMap<String, usize>,
+    pub rollouts: BTreeMap<String, usize>,
+    pub calibration: CalibrationReport,
+}
+
+/// Run the whole pipeline into `out`, using `work` for the datasets.
+pub fn pipeline(out: &AssetPaths, work: &Path, preset: &Preset, settings: &Settings, seed: u64, command: &str) -> Result<PipelineManifest> {
+    let tasks = preset.task_defs()?;
+    let demos_dir: PathBuf = work.join("demos");
+    let creport = collect(&demos_dir, &tasks, seed, &preset.collect, &settings.env).context("collecting demonstrations")?;
+    let (ckpt, policy_hash, _losses) = train_policy_stage(&demos_dir, out, &preset.policy, seed).context("training the policy")?;
+    let all = rollouts_stage(&ckpt, &tasks, settings, &preset.rollouts, seed).context("rolling the policy out")?;
+    let mut counts = BTreeMap::new();
+    for t in &all {
+        let k = match &t.label {
+            TrajectoryLabel::Nominal => "nominal",
+            TrajectoryLabel::NaturalFailure { .. } => "natural_failure",
+            TrajectoryLabel::Perturbed { benign: true, .. } => "perturbed_benign",
+            TrajectoryLabel::Perturbed { .. } => "perturbed",
+        };
+        *counts.entry(k.to_string()).or_insert(0) += 1;
+    }
+    let (train, held) = split_rollouts(all, &preset.rollouts);
+    let total = preset.verifier.encoder.steps
+        + preset.verifier.world_model.teacher_forcing_steps
+        + preset.verifier.world_model.self_rollout_steps
+        + preset.verifier.risk_head.steps;
+    let mut bar = Progress::new("train verifier", total);
+    let (models, _vrep) = train_verifier(&train, &held, &settings.verifier, settings.control.chunk_len, &preset.verifier, &mut |_| {
+        bar.inc(1);
+    })
+    .context("training the verifier")?;
+    save_bundle(&models, &out.monitor())?;
+    let models = Arc::new(models);
+    let report = calibrate_stage(out, &ckpt, &policy_hash, &models, &tasks, settings, &preset.calibrate).context("calibrating")?;
+    let manifest = PipelineManifest {
+        command: command.to_string(),
+        preset: preset.clone(),
+        settings_hash: settings.hash(),
+        seed,
+        policy_hash,
+        monitor: models.provenance().into_iter().collect(),
+        demonstrations: creport.kept,
+        rollouts: counts,
+        calibration: report,
+    };
+    std::fs::write(out.manifest(), serde_json::to_string_pretty(&manifest)?)?;
+    std::fs::write(out.root.join("config.toml"), crate::config::to_toml(settings)?)?;
+    Ok(manifest)
+}
