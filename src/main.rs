@@ -56,6 +56,78 @@ enum Command {
         #[arg(long = "set")]
         sets: Vec<String>,
     },
+    /// Run the scripted expert (privileged state) on test-split kitchens.
+    Expert {
+        #[arg(long)]
+        task: String,
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        #[arg(long, default_value = "0")]
+        seed: String,
+        /// DART noise std on executed actions
+        #[arg(long, default_value_t = 0.0)]
+        noise: f64,
+        /// print JSON lines (per episode, then a summary)
+        #[arg(long)]
+        json: bool,
+    },
+    /// Collect expert demonstrations on training-split kitchens.
+    Collect {
+        /// dataset folder
+        #[arg(long, default_value = "data/demos")]
+        out: PathBuf,
+        /// tasks (default: every atomic and composite-seen task)
+        #[arg(long)]
+        task: Vec<String>,
+        #[arg(long, default_value_t = 20)]
+        demos: usize,
+        #[arg(long, default_value = "0")]
+        seed: String,
+        #[arg(long, default_value_t = 0.1)]
+        noise: f64,
+    },
+    /// Train: the whole pipeline (collect, policy, verifier, calibration) with a preset, or
+    /// one stage.
+    Train {
+        #[command(subcommand)]
+        stage: Option<TrainStage>,
+        /// smoke (minutes) or full, or a path to a preset TOML
+        #[arg(long, default_value = "smoke")]
+        preset: String,
+        /// output assets folder
+        #[arg(long, default_value = "runs/assets")]
+        out: PathBuf,
+        /// working folder for datasets
+        #[arg(long, default_value = "runs/work")]
+        work: PathBuf,
+        #[arg(long, default_value = "0")]
+        seed: String,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long = "set")]
+        sets: Vec<String>,
+    },
+    /// Calibrate the verifier's functional conformal threshold for the assets' checkpoints
+    /// and report the empirical episode FWER on a held-out nominal pool.
+    Calibrate {
+        #[arg(long, default_value_t = 0.05)]
+        alpha: f64,
+        #[arg(long, default_value_t = 200)]
+        fit: usize,
+        #[arg(long, default_value_t = 400)]
+        cal: usize,
+        #[arg(long, default_value_t = 200)]
+        holdout: usize,
+        /// tasks whose nominal episodes form the pools (default: the manifest's tasks)
+        #[arg(long)]
+        task: Vec<String>,
+        #[arg(long)]
+        assets: Option<PathBuf>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long = "set")]
+        sets: Vec<String>,
+    },
     /// Throughput benchmarks.
     Bench {
         #[command(subcommand)]
@@ -94,6 +166,15 @@ enum Command {
     },
     /// Print versions of checkvla and the MuJoCo library it runs on.
     Version,
+}
+
+#[derive(Subcommand)]
+enum TrainStage {
+    /// Train only the policy on a demonstration dataset.
+    Policy {
+        #[arg(long, default_value = "data/demos")]
+        data: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -189,6 +270,126 @@ fn run(cli: Cli) -> Result<()> {
                     summary.sim_unstable
                 );
             }
+        }
+        Command::Expert { task, episodes, seed, noise, json } => {
+            use checkvla::kitchen::expert::{run_expert_episodes, ExpertConfig};
+            let def = checkvla::kitchen::tasks::task(&task)?;
+            let kitchens = checkvla::experiments::run::host_kitchens(&def, checkvla::kitchen::Split::Test, episodes);
+            let seeds: Vec<u64> = (0..episodes).map(|i| kitchens[i % kitchens.len()]).collect();
+            let (rows, summary) = run_expert_episodes(&task, &seeds, parse_seed(&seed)?, noise, &ExpertConfig::default())?;
+            for r in &rows {
+                if json {
+                    println!("{}", serde_json::to_string(r)?);
+                } else {
+                    println!(
+                        "kitchen {:>4} episode seed {:>20}: {:?} in {} ticks{}",
+                        r.kitchen_seed,
+                        r.episode_seed,
+                        r.status,
+                        r.ticks,
+                        r.skipped.as_ref().map(|s| format!(" (skipped: {s})")).unwrap_or_default()
+                    );
+                }
+            }
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                println!(
+                    "{}: success {}/{} ({:.1}%), mean length {:.0} ticks, {} sim_unstable, {} skipped, {:.0} ticks/s",
+                    summary.task,
+                    summary.successes,
+                    summary.episodes,
+                    100.0 * summary.success_rate,
+                    summary.mean_ticks,
+                    summary.sim_unstable,
+                    summary.skipped,
+                    summary.ticks_per_s
+                );
+            }
+        }
+        Command::Collect { out, task, demos, seed, noise } => {
+            use checkvla::experiments::collect::{collect, training_tasks, CollectConfig};
+            let tasks = if task.is_empty() {
+                training_tasks()
+            } else {
+                task.iter().map(|t| checkvla::kitchen::tasks::task(t)).collect::<Result<Vec<_>>>()?
+            };
+            let cfg = CollectConfig { demos_per_task: demos, noise_std: noise, ..Default::default() };
+            let settings = checkvla::settings::Settings::default();
+            let report = collect(&out, &tasks, parse_seed(&seed)?, &cfg, &settings.env)?;
+            let manifest = checkvla::dataset::Manifest {
+                version: checkvla::dataset::DATASET_VERSION,
+                command: std::env::args().collect::<Vec<_>>().join(" "),
+                kind: format!("scripted-expert demonstrations, DART noise {noise}"),
+                counts: report.kept.clone(),
+                kitchen_seeds: Vec::new(),
+                settings_hash: settings.hash(),
+            };
+            checkvla::dataset::write_manifest(&out, &manifest)?;
+            for (t, n) in &report.kept {
+                println!("{t}: {n} demonstrations ({} attempts)", report.attempts.get(t).copied().unwrap_or(*n));
+            }
+        }
+        Command::Train { stage, preset, out, work, seed, config, sets } => {
+            use checkvla::experiments::{assets::AssetPaths, pipeline};
+            let preset_path = match preset.as_str() {
+                "smoke" | "full" => std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("configs/presets/{preset}.toml")),
+                p => PathBuf::from(p),
+            };
+            if !preset_path.exists() {
+                anyhow::bail!("unknown preset `{preset}`: use smoke, full, or a path to a preset TOML");
+            }
+            let p: pipeline::Preset = checkvla::config::resolve(Some(&preset_path), &[])?;
+            let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
+            let out = AssetPaths::new(&out);
+            let seed = parse_seed(&seed)?;
+            match stage {
+                Some(TrainStage::Policy { data }) => {
+                    let (_, hash, losses) = pipeline::train_policy_stage(&data, &out, &p.policy, seed)?;
+                    println!(
+                        "policy {} written to {}: loss {:.4} -> {:.4}",
+                        hash,
+                        out.policy().display(),
+                        losses.first().copied().unwrap_or(f64::NAN),
+                        losses.last().copied().unwrap_or(f64::NAN)
+                    );
+                }
+                None => {
+                    let cmd = std::env::args().collect::<Vec<_>>().join(" ");
+                    let m = pipeline::pipeline(&out, &work, &p, &settings, seed, &cmd)?;
+                    for l in m.calibration.lines() {
+                        println!("{l}");
+                    }
+                    println!("assets written to {} (manifest {})", out.root.display(), out.manifest().display());
+                }
+            }
+        }
+        Command::Calibrate { alpha, fit, cal, holdout, task, assets, config, sets } => {
+            use checkvla::experiments::{assets as a, pipeline};
+            let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
+            let paths = assets.map(|p| a::AssetPaths::new(&p)).unwrap_or_else(a::AssetPaths::shipped);
+            let (ckpt, hash) = a::load_policy(&paths)?;
+            let monitor = a::load_monitor(&paths)?;
+            let tasks = if task.is_empty() {
+                let m: serde_json::Value = std::fs::read_to_string(paths.manifest())
+                    .ok()
+                    .and_then(|t| serde_json::from_str(&t).ok())
+                    .unwrap_or_default();
+                let names: Vec<String> = m["preset"]["tasks"].as_array().map(|v| v.iter().filter_map(|x| x.as_str().map(String::from)).collect()).unwrap_or_default();
+                if names.is_empty() {
+                    checkvla::experiments::collect::training_tasks()
+                } else {
+                    names.iter().map(|t| checkvla::kitchen::tasks::task(t)).collect::<Result<Vec<_>>>()?
+                }
+            } else {
+                task.iter().map(|t| checkvla::kitchen::tasks::task(t)).collect::<Result<Vec<_>>>()?
+            };
+            let cfg = pipeline::CalibrateConfig { alpha, n_fit: fit, n_cal: cal, n_holdout: holdout, ..Default::default() };
+            let report = pipeline::calibrate_stage(&paths, &ckpt, &hash, &monitor, &tasks, &settings, &cfg)?;
+            for l in report.lines() {
+                println!("{l}");
+            }
+            println!("calibration written to {}", paths.calibration().display());
         }
         Command::Kitchen { seed, out, spec } => {
             let seed = parse_seed(&seed)?;

@@ -1108,6 +1108,16 @@ impl Expert {
                         yaw_rad: face,
                     },
                 );
+                if self.cfg.trace {
+                    eprintln!(
+                        "    door plan: station {:?} hinge {:?} base {:?} (wanted {:?}) front point {:?}",
+                        st.world_from_station,
+                        sa.pos_in_station,
+                        base,
+                        bw,
+                        Self::door_point(st, sa, q, front_b)
+                    );
+                }
                 self.mem.base_goal = Some(base);
                 self.mem.door_step = if open && qn < 0.35 { 0 } else { 1 };
                 self.goto(Stage::Drive);
