@@ -83,3 +83,65 @@ pub fn load_bench_model(mjcf: Option<&Path>) -> Result<Arc<Model>> {
     };
     Ok(Arc::new(model))
 }
+
+/// Full-loop throughput against raw physics on the same episodes.
+#[derive(Debug, Serialize)]
+pub struct LoopBench {
+    pub task: String,
+    pub mode: String,
+    pub episodes: usize,
+    pub ticks: u64,
+    pub physics_steps: u64,
+    /// wall time of the full loop (env + controllers + observations + policy + monitor)
+    pub loop_s: f64,
+    /// wall time of the same number of raw mj_step calls on the same kitchens
+    pub raw_s: f64,
+    pub loop_ticks_per_s: f64,
+    pub raw_steps_per_s: f64,
+    /// raw_s / loop_s: the fraction of raw physics throughput the loop keeps (budget ≥ 0.85)
+    pub throughput_ratio: f64,
+}
+
+/// Run `specs` one after another on this thread with the full loop, then step each episode's
+/// kitchen raw for as many physics steps as that episode used (controls held at the home
+/// posture), and compare.
+pub fn loop_vs_physics(
+    specs: &[crate::experiments::episode::EpisodeSpec],
+    settings: &crate::settings::Settings,
+    models: &crate::experiments::run::Models,
+) -> Result<LoopBench> {
+    let cache = crate::experiments::run::WorldCache::default();
+    let mut ticks = 0u64;
+    let mut steps = 0u64;
+    let mut loop_s = 0.0;
+    let mut raw_s = 0.0;
+    for spec in specs {
+        let world = cache.get(spec.kitchen_seed)?;
+        let t0 = Instant::now();
+        let r = crate::experiments::run::run_spec(&world, spec, settings, models, None)?;
+        loop_s += t0.elapsed().as_secs_f64();
+        ticks += r.ticks;
+        let n = r.ticks * world.substeps as u64;
+        steps += n;
+        let mut data = Data::new(&world.model)?;
+        let home = world.spec.robot.home_ctrl();
+        data.ctrl_mut().copy_from_slice(&home);
+        let t1 = Instant::now();
+        for _ in 0..n {
+            data.step()?;
+        }
+        raw_s += t1.elapsed().as_secs_f64();
+    }
+    Ok(LoopBench {
+        task: specs.first().map(|s| s.task.clone()).unwrap_or_default(),
+        mode: specs.first().map(|s| crate::experiments::run::mode_name(s.mode).to_string()).unwrap_or_default(),
+        episodes: specs.len(),
+        ticks,
+        physics_steps: steps,
+        loop_s,
+        raw_s,
+        loop_ticks_per_s: ticks as f64 / loop_s,
+        raw_steps_per_s: steps as f64 / raw_s,
+        throughput_ratio: raw_s / loop_s,
+    })
+}

@@ -9,4 +9,5 @@ pub mod experiments;
 pub mod kitchen;
 pub mod log;
 pub mod mujoco;
+pub mod report;
 pub mod settings;

@@ -92,19 +92,19 @@ enum Command {
         #[command(subcommand)]
         stage: Option<TrainStage>,
         /// smoke (minutes) or full, or a path to a preset TOML
-        #[arg(long, default_value = "smoke")]
+        #[arg(long, global = true, default_value = "smoke")]
         preset: String,
         /// output assets folder
-        #[arg(long, default_value = "runs/assets")]
+        #[arg(long, global = true, default_value = "runs/assets")]
         out: PathBuf,
         /// working folder for datasets
-        #[arg(long, default_value = "runs/work")]
+        #[arg(long, global = true, default_value = "runs/work")]
         work: PathBuf,
-        #[arg(long, default_value = "0")]
+        #[arg(long, global = true, default_value = "0")]
         seed: String,
-        #[arg(long)]
+        #[arg(long, global = true)]
         config: Option<PathBuf>,
-        #[arg(long = "set")]
+        #[arg(long = "set", global = true)]
         sets: Vec<String>,
     },
     /// Calibrate the verifier's functional conformal threshold for the assets' checkpoints
@@ -179,6 +179,20 @@ enum TrainStage {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Full-loop throughput (policy, monitor, controllers, observations, physics) against raw
+    /// mj_step on the same episodes, on one thread.
+    Loop {
+        #[arg(long, default_value = "open-drawer")]
+        task: String,
+        #[arg(long, default_value = "checkvla")]
+        mode: String,
+        #[arg(long, default_value_t = 4)]
+        episodes: usize,
+        #[arg(long)]
+        assets: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Raw mj_step throughput of a model on one core (the reference for loop overhead).
     Physics {
         /// MJCF file to measure (default: the built-in probe scene)
@@ -463,6 +477,23 @@ fn run(cli: Cli) -> Result<()> {
                 checkvla::mujoco::library_version(),
                 checkvla::mujoco::HEADER_VERSION
             );
+        }
+        Command::Bench { what: BenchCommand::Loop { task, mode, episodes, assets, json } } => {
+            use checkvla::experiments::{assets::AssetPaths, run};
+            let settings = checkvla::settings::Settings::default();
+            let mode = run::parse_mode(&mode)?;
+            let specs = run::episode_specs(&task, mode, episodes, 0, None, checkvla::kitchen::Split::Test)?;
+            let paths = assets.map(|p| AssetPaths::new(&p)).unwrap_or_else(AssetPaths::shipped);
+            let models = run::Models::load(&paths, mode, &settings)?;
+            let r = checkvla::bench::loop_vs_physics(&specs, &settings, &models)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{} [{}], {} episodes, {} ticks: loop {:.2} s ({:.0} ticks/s), raw mj_step {:.2} s ({:.0} steps/s): the loop keeps {:.2} of raw physics throughput",
+                    r.task, r.mode, r.episodes, r.ticks, r.loop_s, r.loop_ticks_per_s, r.raw_s, r.raw_steps_per_s, r.throughput_ratio
+                );
+            }
         }
         Command::Bench {
             what: BenchCommand::Physics { mjcf, steps, json },

@@ -4,9 +4,11 @@
 pub mod assets;
 pub mod batch;
 pub mod calibrate;
+pub mod compare;
 pub mod collect;
 pub mod episode;
 pub mod kitchen_env;
+pub mod paired;
 pub mod pipeline;
 pub mod rollouts;
 pub mod run;

@@ -135,6 +135,8 @@ pub struct Expert {
     retries: u32,
     mem: Mem,
     route: Route,
+    /// the stage changed during this tick (its tick counter starts at 0 next tick)
+    fresh: bool,
 }
 
 /// A standard normal draw (Box-Muller), from `rng` only.
@@ -210,6 +212,7 @@ impl Expert {
             retries: 0,
             mem: Mem::default(),
             route: Route::default(),
+            fresh: false,
         }
     }
 
@@ -227,6 +230,7 @@ impl Expert {
         }
         self.stage = s;
         self.stage_ticks = 0;
+        self.fresh = true;
     }
 
     fn retry(&mut self, s: Stage) {
@@ -295,7 +299,11 @@ impl Expert {
                 }
             }
         };
-        self.stage_ticks += 1;
+        if self.fresh {
+            self.fresh = false;
+        } else {
+            self.stage_ticks += 1;
+        }
         a
     }
 
@@ -647,7 +655,7 @@ impl Expert {
                         } else {
                             0.04
                         };
-                        [-0.12, 0.0, up]
+                        [-0.24, 0.0, up]
                     }
                 };
                 let goal = add(self.mem.hold_ee, lift);
@@ -659,7 +667,7 @@ impl Expert {
                     torso: env.targets.torso,
                 };
                 self.arm(env, &g, 0.6, &mut a);
-                if Self::ee_at(env, goal, 0.02) || self.stage_ticks > 25 {
+                if Self::ee_at(env, goal, 0.02) || self.stage_ticks > 35 {
                     self.goto(Stage::PlanPlace);
                 }
             }
@@ -685,7 +693,7 @@ impl Expert {
                 let release_z = self.mem.region_floor_z + hh + 0.012 + self.ee_above(env, &obj);
                 let carry_z = match mode {
                     GraspMode::TopDown => (release_z + self.mem.preplace_clear).max(1.12),
-                    GraspMode::Side => release_z + 0.02,
+                    GraspMode::Side => (release_z + 0.02).max(env.ee_in_base()[2].min(1.3)),
                 };
                 let g = ArmGoal {
                     ee: [0.40, 0.0, carry_z],
@@ -1081,8 +1089,24 @@ impl Expert {
         let handle_b = [sa.handle_in_body[0] + 0.008, sa.handle_in_body[1], hz];
         let push_r = door_w - 0.07;
         let back_b = [-0.045, s * push_r, hz];
-        let front_b = [t + 0.045, s * push_r, hz];
-        let pull_to = lo + 0.55 * (hi - lo) * 0.0 + 0.75;
+        // closing pushes nearer the hinge: the contact stays within reach of a base beside it
+        let front_b = [t + 0.045, s * (0.5 * door_w).max(0.2), hz];
+        let pull_to = 0.75;
+        // low doors (the microwave) are closed reaching over their top edge with the hand
+        // pointing down, from the free side (the hinge side may be a corner)
+        let top = 0.5 * sa.size_m[2];
+        let over = !open && st.world_from_station.apply(sa.pos_in_station)[2] + top < 1.35;
+        let over_b = [t + 0.045, s * push_r, top - 0.06];
+        let tangent_yaw = {
+            let p0 = Self::door_point(st, sa, q, [0.0, 0.0, 0.0]);
+            let p1 = Self::door_point(st, sa, q, [0.0, 1.0, 0.0]);
+            (p1[1] - p0[1]).atan2(p1[0] - p0[0])
+        };
+        let (push_pitch, push_roll, push_mode) = if over {
+            (-FRAC_PI_2, self.topdown_roll(env, tangent_yaw), GraspMode::TopDown)
+        } else {
+            (0.0, 0.0, GraspMode::Side)
+        };
         match self.stage {
             Stage::Clear => {
                 if self.clear(env, false, &mut a) {
@@ -1093,10 +1117,10 @@ impl Expert {
                 // stand beside the swing: toward the free edge to open, toward the hinge to close
                 let hinge_y = sa.pos_in_station[1];
                 let free_y = hinge_y + s * door_w;
-                let (bx, by) = if open {
+                let (bx, by) = if open || over {
                     (0.55, hinge_y + s * (door_w + 0.12))
                 } else {
-                    (0.62, hinge_y - s * 0.22)
+                    (0.72, hinge_y - s * 0.24)
                 };
                 let _ = free_y;
                 let bw = st.world_from_station.apply([bx - 0.0, by, 0.0]);
@@ -1253,6 +1277,12 @@ impl Expert {
                         [-0.10, s * (door_w + 0.10), hz],
                         [back_b[0] - 0.04, back_b[1], hz],
                     ]
+                } else if over {
+                    vec![
+                        [-0.12, over_b[1], top + 0.10],
+                        [over_b[0], over_b[1], top + 0.10],
+                        over_b,
+                    ]
                 } else {
                     vec![
                         [front_b[0] + 0.12, front_b[1], hz],
@@ -1264,10 +1294,10 @@ impl Expert {
                 let target = Self::door_point(st, sa, q, pts_b[k]);
                 let g = ArmGoal {
                     ee: env.to_base(target),
-                    pitch: 0.0,
-                    roll: 0.0,
+                    pitch: push_pitch,
+                    roll: push_roll,
                     grip: -1.0,
-                    torso: torso_for(GraspMode::Side, target[2]),
+                    torso: torso_for(push_mode, target[2]),
                 };
                 self.arm(env, &g, 0.8, &mut a);
                 if Self::ee_at(env, g.ee, 0.03) || self.stage_ticks > 40 {
@@ -1281,20 +1311,29 @@ impl Expert {
                 }
             }
             Stage::Push => {
-                let base = self.mem.base_goal.expect("planned");
+                let mut base = self.mem.base_goal.expect("planned");
+                if !open && !over {
+                    // step in as the door closes (the contact point recedes toward the front)
+                    let k = 0.28 * (1.0 - (q - lo) / (hi - lo)).clamp(0.0, 1.0);
+                    base.x_m += k * face.cos();
+                    base.y_m += k * face.sin();
+                    base = clamp_to_free(env, base);
+                }
                 self.base_to(env, base, 0.3, &mut a);
                 let (qc, pb) = if open {
                     ((q + 0.15).min(hi + 0.1), back_b)
+                } else if over {
+                    ((q - 0.15).max(lo - 0.1), over_b)
                 } else {
                     ((q - 0.15).max(lo - 0.1), front_b)
                 };
                 let target = Self::door_point(st, sa, qc, pb);
                 let g = ArmGoal {
                     ee: env.to_base(target),
-                    pitch: 0.0,
-                    roll: 0.0,
+                    pitch: push_pitch,
+                    roll: push_roll,
                     grip: -1.0,
-                    torso: torso_for(GraspMode::Side, target[2]),
+                    torso: torso_for(push_mode, target[2]),
                 };
                 self.arm(env, &g, 0.5, &mut a);
                 let done = if open { qn >= 0.975 } else { qn <= 0.01 };
@@ -1320,11 +1359,12 @@ impl Expert {
                     env.to_base(add(env.ee_world(), [p1[0] - p0[0], p1[1] - p0[1], 0.0]))
                 };
                 let _ = n;
-                let goal = add(self.mem.hold_ee, [-0.10, 0.0, 0.0]);
+                let back = if over { [0.0, 0.0, 0.12] } else { [-0.10, 0.0, 0.0] };
+                let goal = add(self.mem.hold_ee, back);
                 let g = ArmGoal {
                     ee: goal,
-                    pitch: 0.0,
-                    roll: 0.0,
+                    pitch: env.targets.hand_pitch,
+                    roll: env.targets.wrist_roll,
                     grip: 1.0,
                     torso: env.targets.torso,
                 };

@@ -348,7 +348,11 @@ fn padded_range(values: impl Iterator<Item = f64>, log: bool) -> Option<(f64, f6
         return Some((10f64.powf(a - pad), 10f64.powf(b + pad)));
     }
     if hi - lo < 1e-12 {
-        let d = if lo.abs() > 1e-12 { lo.abs() * 0.1 } else { 0.5 };
+        let d = if lo.abs() > 1e-12 {
+            lo.abs() * 0.1
+        } else {
+            0.5
+        };
         return Some((lo - d, hi + d));
     }
     let pad = (hi - lo) * 0.05;
@@ -462,7 +466,8 @@ fn draw_frame(
     let left = (16 + text_height(s) + 12 + widest + 10) as i64;
     let top = (16 + text_height(TITLE_SCALE) + 16) as i64;
     let right = c.width as i64 - 24;
-    let bottom = c.height as i64 - (12 + text_height(s) + 14 + text_height(s) + 10 + extra_bottom) as i64;
+    let bottom =
+        c.height as i64 - (12 + text_height(s) + 14 + text_height(s) + 10 + extra_bottom) as i64;
     let tw = text_width(title, TITLE_SCALE) as i64;
     c.text(
         ((c.width as i64 - tw) / 2).max(4),
@@ -480,7 +485,13 @@ fn draw_frame(
         BLACK,
     );
     let yw = text_width(y_label, s) as i64;
-    c.text_vertical(16, top + ((bottom - top - yw) / 2).max(0), y_label, s, BLACK);
+    c.text_vertical(
+        16,
+        top + ((bottom - top - yw) / 2).max(0),
+        y_label,
+        s,
+        BLACK,
+    );
     Frame {
         left,
         top,
@@ -499,7 +510,13 @@ fn draw_y_ticks(c: &mut Canvas, f: &Frame, ax: &Axis, ticks: &[(f64, String)]) {
         c.line(f.left + 1, y, f.right - 1, y, 1, GRID);
         c.line(f.left - 6, y, f.left, y, 1, BLACK);
         let w = text_width(label, s) as i64;
-        c.text(f.left - 10 - w, y - (text_height(s) / 2) as i64, label, s, BLACK);
+        c.text(
+            f.left - 10 - w,
+            y - (text_height(s) / 2) as i64,
+            label,
+            s,
+            BLACK,
+        );
     }
 }
 
@@ -646,7 +663,12 @@ pub fn render_line_plot(p: &LinePlot) -> Result<Canvas> {
 }
 
 /// Legend box in the plot corner that covers the fewest data points.
-fn draw_legend(c: &mut Canvas, f: &Frame, items: &[(String, Rgb, bool, SeriesStyle)], data: &[(i64, i64)]) {
+fn draw_legend(
+    c: &mut Canvas,
+    f: &Frame,
+    items: &[(String, Rgb, bool, SeriesStyle)],
+    data: &[(i64, i64)],
+) {
     if items.is_empty() {
         return;
     }
@@ -686,7 +708,16 @@ fn draw_legend(c: &mut Canvas, f: &Frame, items: &[(String, Rgb, bool, SeriesSty
             c.fill_rect(cx - 4, mid - 4, cx + 5, mid + 5, *color);
         } else {
             let dash = dashed.then_some((8.0, 5.0));
-            c.dashed_line(x0 + 10, mid, x0 + 10 + swatch, mid, 3, *color, dash, &mut 0.0);
+            c.dashed_line(
+                x0 + 10,
+                mid,
+                x0 + 10 + swatch,
+                mid,
+                3,
+                *color,
+                dash,
+                &mut 0.0,
+            );
         }
         c.text(x0 + 20 + swatch, y, label, s, BLACK);
     }
@@ -759,6 +790,12 @@ impl CategoryPlot {
             width: 960,
             height: 600,
         }
+    }
+
+    /// Sets the y range (builder style).
+    pub fn with_range(mut self, range: (f64, f64)) -> CategoryPlot {
+        self.y_range = Some(range);
+        self
     }
 }
 
@@ -854,7 +891,14 @@ pub fn render_category_plot(p: &CategoryPlot) -> Result<Canvas> {
             let y = f.bottom + 10 + (li * (text_height(s) + 4)) as i64;
             c.text(cx.round() as i64 - w / 2, y, line, s, BLACK);
         }
-        c.line(cx.round() as i64, f.bottom, cx.round() as i64, f.bottom + 6, 1, BLACK);
+        c.line(
+            cx.round() as i64,
+            f.bottom,
+            cx.round() as i64,
+            f.bottom + 6,
+            1,
+            BLACK,
+        );
         for (gi, g) in p.groups.iter().enumerate() {
             let Some(e) = g.values[ci] else { continue };
             if !e.value.is_finite() {
