@@ -134,7 +134,10 @@ pub fn loop_vs_physics(
     }
     Ok(LoopBench {
         task: specs.first().map(|s| s.task.clone()).unwrap_or_default(),
-        mode: specs.first().map(|s| crate::experiments::run::mode_name(s.mode).to_string()).unwrap_or_default(),
+        mode: specs
+            .first()
+            .map(|s| crate::experiments::run::mode_name(s.mode).to_string())
+            .unwrap_or_default(),
         episodes: specs.len(),
         ticks,
         physics_steps: steps,

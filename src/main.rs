@@ -285,12 +285,30 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
         }
-        Command::Expert { task, episodes, seed, noise, json } => {
+        Command::Expert {
+            task,
+            episodes,
+            seed,
+            noise,
+            json,
+        } => {
             use checkvla::kitchen::expert::{run_expert_episodes, ExpertConfig};
             let def = checkvla::kitchen::tasks::task(&task)?;
-            let kitchens = checkvla::experiments::run::host_kitchens(&def, checkvla::kitchen::Split::Test, episodes);
-            let seeds: Vec<u64> = (0..episodes).map(|i| kitchens[i % kitchens.len()]).collect();
-            let (rows, summary) = run_expert_episodes(&task, &seeds, parse_seed(&seed)?, noise, &ExpertConfig::default())?;
+            let kitchens = checkvla::experiments::run::host_kitchens(
+                &def,
+                checkvla::kitchen::Split::Test,
+                episodes,
+            );
+            let seeds: Vec<u64> = (0..episodes)
+                .map(|i| kitchens[i % kitchens.len()])
+                .collect();
+            let (rows, summary) = run_expert_episodes(
+                &task,
+                &seeds,
+                parse_seed(&seed)?,
+                noise,
+                &ExpertConfig::default(),
+            )?;
             for r in &rows {
                 if json {
                     println!("{}", serde_json::to_string(r)?);
@@ -301,7 +319,10 @@ fn run(cli: Cli) -> Result<()> {
                         r.episode_seed,
                         r.status,
                         r.ticks,
-                        r.skipped.as_ref().map(|s| format!(" (skipped: {s})")).unwrap_or_default()
+                        r.skipped
+                            .as_ref()
+                            .map(|s| format!(" (skipped: {s})"))
+                            .unwrap_or_default()
                     );
                 }
             }
@@ -321,14 +342,26 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
         }
-        Command::Collect { out, task, demos, seed, noise } => {
+        Command::Collect {
+            out,
+            task,
+            demos,
+            seed,
+            noise,
+        } => {
             use checkvla::experiments::collect::{collect, training_tasks, CollectConfig};
             let tasks = if task.is_empty() {
                 training_tasks()
             } else {
-                task.iter().map(|t| checkvla::kitchen::tasks::task(t)).collect::<Result<Vec<_>>>()?
+                task.iter()
+                    .map(|t| checkvla::kitchen::tasks::task(t))
+                    .collect::<Result<Vec<_>>>()?
             };
-            let cfg = CollectConfig { demos_per_task: demos, noise_std: noise, ..Default::default() };
+            let cfg = CollectConfig {
+                demos_per_task: demos,
+                noise_std: noise,
+                ..Default::default()
+            };
             let settings = checkvla::settings::Settings::default();
             let report = collect(&out, &tasks, parse_seed(&seed)?, &cfg, &settings.env)?;
             let manifest = checkvla::dataset::Manifest {
@@ -341,17 +374,31 @@ fn run(cli: Cli) -> Result<()> {
             };
             checkvla::dataset::write_manifest(&out, &manifest)?;
             for (t, n) in &report.kept {
-                println!("{t}: {n} demonstrations ({} attempts)", report.attempts.get(t).copied().unwrap_or(*n));
+                println!(
+                    "{t}: {n} demonstrations ({} attempts)",
+                    report.attempts.get(t).copied().unwrap_or(*n)
+                );
             }
         }
-        Command::Train { stage, preset, out, work, seed, config, sets } => {
+        Command::Train {
+            stage,
+            preset,
+            out,
+            work,
+            seed,
+            config,
+            sets,
+        } => {
             use checkvla::experiments::{assets::AssetPaths, pipeline};
             let preset_path = match preset.as_str() {
-                "smoke" | "full" => std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("configs/presets/{preset}.toml")),
+                "smoke" | "full" => std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join(format!("configs/presets/{preset}.toml")),
                 p => PathBuf::from(p),
             };
             if !preset_path.exists() {
-                anyhow::bail!("unknown preset `{preset}`: use smoke, full, or a path to a preset TOML");
+                anyhow::bail!(
+                    "unknown preset `{preset}`: use smoke, full, or a path to a preset TOML"
+                );
             }
             let p: pipeline::Preset = checkvla::config::resolve(Some(&preset_path), &[])?;
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
@@ -359,7 +406,8 @@ fn run(cli: Cli) -> Result<()> {
             let seed = parse_seed(&seed)?;
             match stage {
                 Some(TrainStage::Policy { data }) => {
-                    let (_, hash, losses) = pipeline::train_policy_stage(&data, &out, &p.policy, seed)?;
+                    let (_, hash, losses) =
+                        pipeline::train_policy_stage(&data, &out, &p.policy, seed)?;
                     println!(
                         "policy {} written to {}: loss {:.4} -> {:.4}",
                         hash,
@@ -374,14 +422,29 @@ fn run(cli: Cli) -> Result<()> {
                     for l in m.calibration.lines() {
                         println!("{l}");
                     }
-                    println!("assets written to {} (manifest {})", out.root.display(), out.manifest().display());
+                    println!(
+                        "assets written to {} (manifest {})",
+                        out.root.display(),
+                        out.manifest().display()
+                    );
                 }
             }
         }
-        Command::Calibrate { alpha, fit, cal, holdout, task, assets, config, sets } => {
+        Command::Calibrate {
+            alpha,
+            fit,
+            cal,
+            holdout,
+            task,
+            assets,
+            config,
+            sets,
+        } => {
             use checkvla::experiments::{assets as a, pipeline};
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
-            let paths = assets.map(|p| a::AssetPaths::new(&p)).unwrap_or_else(a::AssetPaths::shipped);
+            let paths = assets
+                .map(|p| a::AssetPaths::new(&p))
+                .unwrap_or_else(a::AssetPaths::shipped);
             let (ckpt, hash) = a::load_policy(&paths)?;
             let monitor = a::load_monitor(&paths)?;
             let tasks = if task.is_empty() {
@@ -389,17 +452,36 @@ fn run(cli: Cli) -> Result<()> {
                     .ok()
                     .and_then(|t| serde_json::from_str(&t).ok())
                     .unwrap_or_default();
-                let names: Vec<String> = m["preset"]["tasks"].as_array().map(|v| v.iter().filter_map(|x| x.as_str().map(String::from)).collect()).unwrap_or_default();
+                let names: Vec<String> = m["preset"]["tasks"]
+                    .as_array()
+                    .map(|v| {
+                        v.iter()
+                            .filter_map(|x| x.as_str().map(String::from))
+                            .collect()
+                    })
+                    .unwrap_or_default();
                 if names.is_empty() {
                     checkvla::experiments::collect::training_tasks()
                 } else {
-                    names.iter().map(|t| checkvla::kitchen::tasks::task(t)).collect::<Result<Vec<_>>>()?
+                    names
+                        .iter()
+                        .map(|t| checkvla::kitchen::tasks::task(t))
+                        .collect::<Result<Vec<_>>>()?
                 }
             } else {
-                task.iter().map(|t| checkvla::kitchen::tasks::task(t)).collect::<Result<Vec<_>>>()?
+                task.iter()
+                    .map(|t| checkvla::kitchen::tasks::task(t))
+                    .collect::<Result<Vec<_>>>()?
             };
-            let cfg = pipeline::CalibrateConfig { alpha, n_fit: fit, n_cal: cal, n_holdout: holdout, ..Default::default() };
-            let report = pipeline::calibrate_stage(&paths, &ckpt, &hash, &monitor, &tasks, &settings, &cfg)?;
+            let cfg = pipeline::CalibrateConfig {
+                alpha,
+                n_fit: fit,
+                n_cal: cal,
+                n_holdout: holdout,
+                ..Default::default()
+            };
+            let report =
+                pipeline::calibrate_stage(&paths, &ckpt, &hash, &monitor, &tasks, &settings, &cfg)?;
             for l in report.lines() {
                 println!("{l}");
             }
@@ -478,12 +560,30 @@ fn run(cli: Cli) -> Result<()> {
                 checkvla::mujoco::HEADER_VERSION
             );
         }
-        Command::Bench { what: BenchCommand::Loop { task, mode, episodes, assets, json } } => {
+        Command::Bench {
+            what:
+                BenchCommand::Loop {
+                    task,
+                    mode,
+                    episodes,
+                    assets,
+                    json,
+                },
+        } => {
             use checkvla::experiments::{assets::AssetPaths, run};
             let settings = checkvla::settings::Settings::default();
             let mode = run::parse_mode(&mode)?;
-            let specs = run::episode_specs(&task, mode, episodes, 0, None, checkvla::kitchen::Split::Test)?;
-            let paths = assets.map(|p| AssetPaths::new(&p)).unwrap_or_else(AssetPaths::shipped);
+            let specs = run::episode_specs(
+                &task,
+                mode,
+                episodes,
+                0,
+                None,
+                checkvla::kitchen::Split::Test,
+            )?;
+            let paths = assets
+                .map(|p| AssetPaths::new(&p))
+                .unwrap_or_else(AssetPaths::shipped);
             let models = run::Models::load(&paths, mode, &settings)?;
             let r = checkvla::bench::loop_vs_physics(&specs, &settings, &models)?;
             if json {

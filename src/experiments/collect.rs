@@ -36,13 +36,22 @@ pub struct CollectConfig {
 
 impl Default for CollectConfig {
     fn default() -> Self {
-        CollectConfig { demos_per_task: 20, noise_std: 0.1, max_attempts_factor: 3, kitchens_per_task: 20, chunk_len: 50 }
+        CollectConfig {
+            demos_per_task: 20,
+            noise_std: 0.1,
+            max_attempts_factor: 3,
+            kitchens_per_task: 20,
+            chunk_len: 50,
+        }
     }
 }
 
 /// The tasks policies train on: atomic and composite-seen (composite-unseen are held out).
 pub fn training_tasks() -> Vec<TaskDef> {
-    crate::kitchen::tasks::registry().into_iter().filter(|t| t.kind != TaskKind::CompositeUnseen).collect()
+    crate::kitchen::tasks::registry()
+        .into_iter()
+        .filter(|t| t.kind != TaskKind::CompositeUnseen)
+        .collect()
 }
 
 /// One expert demonstration with observations, or None when the expert failed.
@@ -94,7 +103,13 @@ pub struct CollectReport {
 
 /// Collect `cfg.demos_per_task` demonstrations of every task into `dir` (appending; tasks
 /// that already have enough are skipped, so an interrupted collection resumes).
-pub fn collect(dir: &Path, tasks: &[TaskDef], seed: u64, cfg: &CollectConfig, env_cfg: &EnvConfig) -> Result<CollectReport> {
+pub fn collect(
+    dir: &Path,
+    tasks: &[TaskDef],
+    seed: u64,
+    cfg: &CollectConfig,
+    env_cfg: &EnvConfig,
+) -> Result<CollectReport> {
     use rayon::prelude::*;
     let cache = WorldCache::default();
     let mut report = CollectReport::default();
@@ -102,7 +117,8 @@ pub fn collect(dir: &Path, tasks: &[TaskDef], seed: u64, cfg: &CollectConfig, en
     for task in tasks {
         let existing = crate::dataset::read_task(dir, task.name)?;
         let have = existing.len();
-        let done_seeds: std::collections::BTreeSet<u64> = existing.iter().map(|t| t.episode_seed).collect();
+        let done_seeds: std::collections::BTreeSet<u64> =
+            existing.iter().map(|t| t.episode_seed).collect();
         let need = cfg.demos_per_task.saturating_sub(have);
         progress.inc(have.min(cfg.demos_per_task));
         let kitchens = host_kitchens(task, Split::Train, cfg.kitchens_per_task);
@@ -115,7 +131,9 @@ pub fn collect(dir: &Path, tasks: &[TaskDef], seed: u64, cfg: &CollectConfig, en
         let max_attempts = (cfg.demos_per_task * cfg.max_attempts_factor + have) as u64;
         while kept < cfg.demos_per_task && attempt < max_attempts {
             // a batch of attempts in parallel, kept in attempt order (deterministic)
-            let batch: Vec<u64> = (attempt..(attempt + (cfg.demos_per_task - kept) as u64).min(max_attempts)).collect();
+            let batch: Vec<u64> = (attempt
+                ..(attempt + (cfg.demos_per_task - kept) as u64).min(max_attempts))
+                .collect();
             let results: Vec<Result<Option<Trajectory>>> = batch
                 .par_iter()
                 .map(|&a| {
@@ -142,7 +160,9 @@ pub fn collect(dir: &Path, tasks: &[TaskDef], seed: u64, cfg: &CollectConfig, en
             crate::dataset::append(dir, task.name, &fresh)?;
         }
         report.kept.insert(task.name.to_string(), kept);
-        report.attempts.insert(task.name.to_string(), attempt as usize);
+        report
+            .attempts
+            .insert(task.name.to_string(), attempt as usize);
     }
     Ok(report)
 }

@@ -670,7 +670,9 @@ where
 
 /// Kitchens built on first use and shared across threads.
 #[derive(Default)]
-pub struct WorldCache(Mutex<BTreeMap<u64, Arc<Mutex<Option<Arc<KitchenWorld>>>>>>);
+pub struct WorldCache(Mutex<BTreeMap<u64, WorldSlot>>);
+
+type WorldSlot = Arc<Mutex<Option<Arc<KitchenWorld>>>>;
 
 impl WorldCache {
     /// The kitchen of `seed` (built once; concurrent callers of other seeds do not wait).

@@ -125,17 +125,27 @@ where
     run_episode_with(world, spec, settings, policy, monitor, log, false)
 }
 
-/// [`run_episode`] that can also keep the per-tick trace (risk, threshold, actions) in the
-/// record without writing a log.
-pub fn run_episode_with<P, M>(
+/// What to keep while an episode runs.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Recording {
+    /// the per-tick trace in the record (risk, threshold, executed action)
+    pub trace: bool,
+    /// body poses and the scene (for MCAP logs)
+    pub poses: bool,
+    /// every observation and executed action (for training rollouts)
+    pub trajectory: bool,
+}
+
+/// Run one episode of `spec` in a fresh kitchen env and hand back the env and the loop's
+/// events with the result, for callers that need more than the row.
+pub fn run_in_env<P, M>(
     world: &Arc<KitchenWorld>,
     spec: &EpisodeSpec,
     settings: &Settings,
     policy: &mut P,
     monitor: &mut M,
-    log: Option<&Path>,
-    trace: bool,
-) -> Result<(EpisodeResult, EpisodeRecord)>
+    recording: Recording,
+) -> Result<(EpisodeResult, EpisodeRecord, KitchenLoopEnv, VecSink)>
 where
     P: ChunkPolicy<Observation>,
     M: Monitor<Observation>,
@@ -152,13 +162,14 @@ where
         settings.env.clone(),
         perturbation,
     );
-    env.record_poses = log.is_some();
+    env.record_poses = recording.poses;
+    env.record_trajectory = recording.trajectory;
     let mut sink = VecSink::default();
     let opts = RunOptions {
         seed: spec.episode_seed,
         mode: spec.mode,
         max_ticks: task.horizon_ticks() + 5,
-        trace: trace || log.is_some(),
+        trace: recording.trace,
         capture_first_trigger: false,
     };
     let outcome = {
@@ -173,11 +184,43 @@ where
         runner.run(&opts)?
     };
     let result = EpisodeResult::from_record(spec, &outcome.record, &env, settings);
+    Ok((result, outcome.record, env, sink))
+}
+
+/// [`run_episode`] that can also keep the per-tick trace (risk, threshold, actions) in the
+/// record without writing a log.
+pub fn run_episode_with<P, M>(
+    world: &Arc<KitchenWorld>,
+    spec: &EpisodeSpec,
+    settings: &Settings,
+    policy: &mut P,
+    monitor: &mut M,
+    log: Option<&Path>,
+    trace: bool,
+) -> Result<(EpisodeResult, EpisodeRecord)>
+where
+    P: ChunkPolicy<Observation>,
+    M: Monitor<Observation>,
+{
+    let (result, record, env, sink) = run_in_env(
+        world,
+        spec,
+        settings,
+        policy,
+        monitor,
+        Recording {
+            trace: trace || log.is_some(),
+            poses: log.is_some(),
+            trajectory: false,
+        },
+    )?;
+    let outcome_record = record;
+
     if let Some(path) = log {
-        write_log(path, spec, settings, &env, &outcome.record, &sink)
+        write_log(path, spec, settings, &env, &outcome_record, &sink)
             .with_context(|| format!("writing episode log {}", path.display()))?;
     }
-    Ok((result, outcome.record))
+    Ok((result, outcome_record))
 }
 
 fn quat_from_mat(m: &[f64; 9]) -> [f64; 4] {

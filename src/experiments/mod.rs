@@ -4,8 +4,8 @@
 pub mod assets;
 pub mod batch;
 pub mod calibrate;
-pub mod compare;
 pub mod collect;
+pub mod compare;
 pub mod episode;
 pub mod kitchen_env;
 pub mod paired;

@@ -43,7 +43,12 @@ pub struct RolloutConfig {
 
 impl Default for RolloutConfig {
     fn default() -> Self {
-        RolloutConfig { unperturbed: 240, perturbed: 120, heldout: 40, kitchens: 40 }
+        RolloutConfig {
+            unperturbed: 240,
+            perturbed: 120,
+            heldout: 40,
+            kitchens: 40,
+        }
     }
 }
 
@@ -59,7 +64,13 @@ pub struct CalibrateConfig {
 
 impl Default for CalibrateConfig {
     fn default() -> Self {
-        CalibrateConfig { alpha: 0.05, n_fit: 200, n_cal: 400, n_holdout: 200, kitchens: 40 }
+        CalibrateConfig {
+            alpha: 0.05,
+            n_fit: 200,
+            n_cal: 400,
+            n_holdout: 200,
+            kitchens: 40,
+        }
     }
 }
 
@@ -81,7 +92,10 @@ impl Preset {
         if self.tasks.is_empty() {
             Ok(training_tasks())
         } else {
-            self.tasks.iter().map(|t| crate::kitchen::tasks::task(t)).collect()
+            self.tasks
+                .iter()
+                .map(|t| crate::kitchen::tasks::task(t))
+                .collect()
         }
     }
 }
@@ -99,10 +113,18 @@ fn stage_progress(label: &str, total: usize) -> impl FnMut(usize) {
 }
 
 /// Train the policy on the demonstrations in `data`; writes the checkpoint and its loss curve.
-pub fn train_policy_stage(data: &Path, out: &AssetPaths, cfg: &PolicyTrainConfig, seed: u64) -> Result<(PolicyCheckpoint, String, Vec<f64>)> {
+pub fn train_policy_stage(
+    data: &Path,
+    out: &AssetPaths,
+    cfg: &PolicyTrainConfig,
+    seed: u64,
+) -> Result<(PolicyCheckpoint, String, Vec<f64>)> {
     let demos = crate::dataset::read_all(data)?;
     if demos.is_empty() {
-        anyhow::bail!("no demonstrations in {}: run `checkvla collect` first", data.display());
+        anyhow::bail!(
+            "no demonstrations in {}: run `checkvla collect` first",
+            data.display()
+        );
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut bar = stage_progress("train policy", cfg.steps);
@@ -110,7 +132,10 @@ pub fn train_policy_stage(data: &Path, out: &AssetPaths, cfg: &PolicyTrainConfig
     let path = out.policy();
     std::fs::create_dir_all(path.parent().unwrap())?;
     let hash = ckpt.save(&path)?;
-    std::fs::write(out.root.join("checkpoints/policy_loss.json"), serde_json::to_string(&losses)?)?;
+    std::fs::write(
+        out.root.join("checkpoints/policy_loss.json"),
+        serde_json::to_string(&losses)?,
+    )?;
     Ok((ckpt, hash, losses))
 }
 
@@ -124,7 +149,10 @@ pub fn rollouts_stage(
     seed: u64,
 ) -> Result<Vec<Trajectory>> {
     let cache = WorldCache::default();
-    let runtime = PolicyRuntimeConfig { detector_samples: 0, ..Default::default() };
+    let runtime = PolicyRuntimeConfig {
+        detector_samples: 0,
+        ..Default::default()
+    };
     let phases = ["navigation", "pre-contact", "transport", "appliance"];
     let total = cfg.unperturbed + cfg.perturbed + cfg.heldout;
     let specs: Vec<EpisodeSpec> = (0..total)
@@ -134,7 +162,11 @@ pub fn rollouts_stage(
             let perturbation = (i >= cfg.unperturbed + cfg.heldout).then(|| {
                 let j = i - cfg.unperturbed - cfg.heldout;
                 let fam = Family::ALL[j % Family::ALL.len()];
-                format!("{}:medium@{}", fam.as_str(), phases[(j / Family::ALL.len()) % phases.len()])
+                format!(
+                    "{}:medium@{}",
+                    fam.as_str(),
+                    phases[(j / Family::ALL.len()) % phases.len()]
+                )
             });
             EpisodeSpec {
                 task: task.name.to_string(),
@@ -157,7 +189,10 @@ pub fn rollouts_stage(
 }
 
 /// Split rollouts into the verifier's training set and held-out nominal successes.
-pub fn split_rollouts(all: Vec<Trajectory>, cfg: &RolloutConfig) -> (Vec<Trajectory>, Vec<Trajectory>) {
+pub fn split_rollouts(
+    all: Vec<Trajectory>,
+    cfg: &RolloutConfig,
+) -> (Vec<Trajectory>, Vec<Trajectory>) {
     let mut train = Vec::new();
     let mut held = Vec::new();
     for (i, t) in all.into_iter().enumerate() {
@@ -185,7 +220,10 @@ pub fn shadow_pool(
     label: &str,
 ) -> Result<Vec<ShadowEpisode>> {
     let cache = WorldCache::default();
-    let runtime = PolicyRuntimeConfig { detector_samples: 0, ..Default::default() };
+    let runtime = PolicyRuntimeConfig {
+        detector_samples: 0,
+        ..Default::default()
+    };
     let jobs: Vec<u64> = (0..n as u64).collect();
     let out = run_jobs(label, &jobs, None, |j| {
         let task = &tasks[j as usize % tasks.len()];
@@ -205,7 +243,13 @@ pub fn shadow_pool(
         if let Some(trace) = &rec.trace {
             risks = trace.iter().map(|t| t.risk as f64).collect();
         }
-        Ok(ShadowEpisode { task: spec.task.clone(), kitchen_seed: spec.kitchen_seed, episode_seed: spec.episode_seed, success: r.success, risks })
+        Ok(ShadowEpisode {
+            task: spec.task.clone(),
+            kitchen_seed: spec.kitchen_seed,
+            episode_seed: spec.episode_seed,
+            success: r.success,
+            risks,
+        })
     })?;
     Ok(out.into_values().collect())
 }
@@ -216,14 +260,21 @@ fn run_episode_traced(
     settings: &Settings,
     policy: &mut CheckVlaPolicy,
     monitor: &mut CheckVlaMonitor,
-) -> Result<(super::episode::EpisodeResult, checkvla_control::EpisodeRecord)> {
+) -> Result<(
+    super::episode::EpisodeResult,
+    checkvla_control::EpisodeRecord,
+)> {
     super::episode::run_episode_with(world, spec, settings, policy, monitor, None, true)
 }
 
 /// Seeds of the three calibration pools: disjoint, documented ranges.
 pub fn pool_seeds(cfg: &CalibrateConfig) -> [(u64, usize); 3] {
     let base = 1_000_000u64;
-    [(base, cfg.n_fit), (base + 100_000, cfg.n_cal), (base + 200_000, cfg.n_holdout)]
+    [
+        (base, cfg.n_fit),
+        (base + 100_000, cfg.n_cal),
+        (base + 200_000, cfg.n_holdout),
+    ]
 }
 
 /// Calibrate the monitor for the policy; writes `calibration.json` into `out`.
@@ -237,9 +288,36 @@ pub fn calibrate_stage(
     cfg: &CalibrateConfig,
 ) -> Result<CalibrationReport> {
     let seeds = pool_seeds(cfg);
-    let fit = shadow_pool(ckpt, monitor, tasks, settings, seeds[0].1, cfg.kitchens, seeds[0].0, "fit pool")?;
-    let cal = shadow_pool(ckpt, monitor, tasks, settings, seeds[1].1, cfg.kitchens, seeds[1].0, "calibration pool")?;
-    let hold = shadow_pool(ckpt, monitor, tasks, settings, seeds[2].1, cfg.kitchens, seeds[2].0, "held-out pool")?;
+    let fit = shadow_pool(
+        ckpt,
+        monitor,
+        tasks,
+        settings,
+        seeds[0].1,
+        cfg.kitchens,
+        seeds[0].0,
+        "fit pool",
+    )?;
+    let cal = shadow_pool(
+        ckpt,
+        monitor,
+        tasks,
+        settings,
+        seeds[1].1,
+        cfg.kitchens,
+        seeds[1].0,
+        "calibration pool",
+    )?;
+    let hold = shadow_pool(
+        ckpt,
+        monitor,
+        tasks,
+        settings,
+        seeds[2].1,
+        cfg.kitchens,
+        seeds[2].0,
+        "held-out pool",
+    )?;
     let mut prov = assets::provenance(policy_hash, monitor, &settings.hash());
     prov.insert(
         "seed_ranges".into(),
@@ -253,7 +331,10 @@ pub fn calibrate_stage(
             seeds[2].0 + seeds[2].1 as u64
         ),
     );
-    prov.insert("tasks".into(), tasks.iter().map(|t| t.name).collect::<Vec<_>>().join(","));
+    prov.insert(
+        "tasks".into(),
+        tasks.iter().map(|t| t.name).collect::<Vec<_>>().join(","),
+    );
     let (calibration, report) = calibrate_pools(
         &fit,
         &cal,
@@ -264,7 +345,10 @@ pub fn calibrate_stage(
         prov,
     )?;
     calibration.save(&out.calibration())?;
-    std::fs::write(out.root.join("calibration_report.json"), serde_json::to_string_pretty(&report)?)?;
+    std::fs::write(
+        out.root.join("calibration_report.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
     Ok(report)
 }
 
@@ -283,12 +367,22 @@ pub struct PipelineManifest {
 }
 
 /// Run the whole pipeline into `out`, using `work` for the datasets.
-pub fn pipeline(out: &AssetPaths, work: &Path, preset: &Preset, settings: &Settings, seed: u64, command: &str) -> Result<PipelineManifest> {
+pub fn pipeline(
+    out: &AssetPaths,
+    work: &Path,
+    preset: &Preset,
+    settings: &Settings,
+    seed: u64,
+    command: &str,
+) -> Result<PipelineManifest> {
     let tasks = preset.task_defs()?;
     let demos_dir: PathBuf = work.join("demos");
-    let creport = collect(&demos_dir, &tasks, seed, &preset.collect, &settings.env).context("collecting demonstrations")?;
-    let (ckpt, policy_hash, _losses) = train_policy_stage(&demos_dir, out, &preset.policy, seed).context("training the policy")?;
-    let all = rollouts_stage(&ckpt, &tasks, settings, &preset.rollouts, seed).context("rolling the policy out")?;
+    let creport = collect(&demos_dir, &tasks, seed, &preset.collect, &settings.env)
+        .context("collecting demonstrations")?;
+    let (ckpt, policy_hash, _losses) =
+        train_policy_stage(&demos_dir, out, &preset.policy, seed).context("training the policy")?;
+    let all = rollouts_stage(&ckpt, &tasks, settings, &preset.rollouts, seed)
+        .context("rolling the policy out")?;
     let mut counts = BTreeMap::new();
     for t in &all {
         let k = match &t.label {
@@ -305,13 +399,29 @@ pub fn pipeline(out: &AssetPaths, work: &Path, preset: &Preset, settings: &Setti
         + preset.verifier.world_model.self_rollout_steps
         + preset.verifier.risk_head.steps;
     let mut bar = Progress::new("train verifier", total);
-    let (models, _vrep) = train_verifier(&train, &held, &settings.verifier, settings.control.chunk_len, &preset.verifier, &mut |_| {
-        bar.inc(1);
-    })
+    let (models, _vrep) = train_verifier(
+        &train,
+        &held,
+        &settings.verifier,
+        settings.control.chunk_len,
+        &preset.verifier,
+        &mut |_| {
+            bar.inc(1);
+        },
+    )
     .context("training the verifier")?;
     save_bundle(&models, &out.monitor())?;
     let models = Arc::new(models);
-    let report = calibrate_stage(out, &ckpt, &policy_hash, &models, &tasks, settings, &preset.calibrate).context("calibrating")?;
+    let report = calibrate_stage(
+        out,
+        &ckpt,
+        &policy_hash,
+        &models,
+        &tasks,
+        settings,
+        &preset.calibrate,
+    )
+    .context("calibrating")?;
     let manifest = PipelineManifest {
         command: command.to_string(),
         preset: preset.clone(),
@@ -324,6 +434,9 @@ pub fn pipeline(out: &AssetPaths, work: &Path, preset: &Preset, settings: &Setti
         calibration: report,
     };
     std::fs::write(out.manifest(), serde_json::to_string_pretty(&manifest)?)?;
-    std::fs::write(out.root.join("config.toml"), crate::config::to_toml(settings)?)?;
+    std::fs::write(
+        out.root.join("config.toml"),
+        crate::config::to_toml(settings)?,
+    )?;
     Ok(manifest)
 }

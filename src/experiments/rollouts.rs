@@ -5,11 +5,10 @@
 use std::sync::Arc;
 
 use anyhow::Result;
-use checkvla_control::{ChunkPolicy, LoopEvent, Monitor, RunOptions, Runner, VecSink};
+use checkvla_control::{ChunkPolicy, LoopEvent, Monitor};
 use checkvla_obs::{Observation, Trajectory, TrajectoryLabel};
 
-use super::episode::{EpisodeResult, EpisodeSpec};
-use super::kitchen_env::KitchenLoopEnv;
+use super::episode::{run_in_env, EpisodeResult, EpisodeSpec, Recording};
 use crate::kitchen::env::KitchenEvent;
 use crate::kitchen::perturb::Perturbation;
 use crate::kitchen::world::KitchenWorld;
@@ -41,39 +40,22 @@ where
     P: ChunkPolicy<Observation>,
     M: Monitor<Observation>,
 {
-    let task = crate::kitchen::tasks::task(&spec.task)?;
+    let (result, _record, env, sink) = run_in_env(
+        world,
+        spec,
+        settings,
+        policy,
+        monitor,
+        Recording {
+            trajectory: true,
+            ..Default::default()
+        },
+    )?;
     let perturbation = spec
         .perturbation
         .as_deref()
         .map(|p| Perturbation::parse(p, spec.episode_seed))
         .transpose()?;
-    let mut env = KitchenLoopEnv::new(
-        Arc::clone(world),
-        task.clone(),
-        settings.env.clone(),
-        perturbation,
-    );
-    env.record_trajectory = true;
-    let mut sink = VecSink::default();
-    let opts = RunOptions {
-        seed: spec.episode_seed,
-        mode: spec.mode,
-        max_ticks: task.horizon_ticks() + 5,
-        trace: false,
-        capture_first_trigger: false,
-    };
-    let outcome = {
-        let mut runner = Runner::new(
-            &mut env,
-            policy,
-            monitor,
-            &mut sink,
-            settings.control.clone(),
-            settings.memory.clone(),
-        )?;
-        runner.run(&opts)?
-    };
-    let result = EpisodeResult::from_record(spec, &outcome.record, &env, settings);
     let mut chunk_starts: Vec<u64> = sink
         .0
         .iter()

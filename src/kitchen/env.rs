@@ -385,6 +385,17 @@ impl KitchenEnv {
             .filter(|o| o.name != object)
             .map(|o| self.data.xpos(o.body))
             .collect();
+        // counter starts: the point of the counter nearest the destination (first candidates
+        // step away from it), so the object and the destination fit in one head-camera view
+        let fy_toward_dest = match (place, dest) {
+            (Place::Counter, Some(d)) => super::tasks::station_for(&w.spec, d).ok().map(|st| {
+                let a = st.world_from_station.apply([0.0; 3]);
+                let local = mat_t_vec(&mat, [a[0] - pos[0], a[1] - pos[1], 0.0]);
+                let span = (r.half_size_m[1] - half[1] - 0.03).max(1e-6);
+                ((local[1] - r.center_in_body[1]) / span).clamp(-0.8, 0.8)
+            }),
+            _ => None,
+        };
         let mut best = None;
         for attempt in 0..60 {
             let fx = if attempt == 0 {
@@ -392,10 +403,10 @@ impl KitchenEnv {
             } else {
                 rng.gen_range(-0.6..=0.6)
             };
-            let fy = if attempt == 0 {
-                0.0
-            } else {
-                rng.gen_range(-0.8..=0.8)
+            let fy = match fy_toward_dest {
+                Some(f) if attempt < 8 => f - f.signum() * 0.1 * attempt as f64,
+                _ if attempt == 0 => 0.0,
+                _ => rng.gen_range(-0.8..=0.8),
             };
             let mut local = [
                 r.center_in_body[0] + fx * (r.half_size_m[0] - half[0] - 0.03).max(0.0),
@@ -430,7 +441,20 @@ impl KitchenEnv {
         q[oid.qadr] = p[0];
         q[oid.qadr + 1] = p[1];
         q[oid.qadr + 2] = z;
-        let yq = yaw_quat(spec_o.yaw_rad);
+        // objects stored inside a fixture start squared up with it (their station's heading
+        // plus a little jitter); on open surfaces they keep their random heading
+        let yaw = if matches!(place, Place::Microwave | Place::Cabinet | Place::Drawers) {
+            w.spec
+                .stations
+                .iter()
+                .find(|s| s.regions.iter().any(|rr| rr.name == region_name))
+                .map_or(spec_o.yaw_rad, |s| {
+                    s.world_from_station.yaw_rad + rng.gen_range(-0.15..=0.15)
+                })
+        } else {
+            spec_o.yaw_rad
+        };
+        let yq = yaw_quat(yaw);
         q[oid.qadr + 3..oid.qadr + 7].copy_from_slice(&yq);
         let v = self.data.qvel_mut();
         v[oid.dadr..oid.dadr + 6].fill(0.0);

@@ -188,14 +188,18 @@ fn mat_t_vec(m: &[f64; 9], v: [f64; 3]) -> [f64; 3] {
     ]
 }
 
-/// Torso lift for an ee height: top-down keeps the shoulder ~0.25 m above the wrist, side
-/// grasps keep it ~0.12 m above the hand.
+/// Torso lift for an ee height: top-down keeps the shoulder ~0.25 m above the wrist; side
+/// grasps keep it ~2 cm below the hand, so the forearm enters enclosures at a shallow slope.
 fn torso_for(mode: GraspMode, ee_z: f64) -> f64 {
     match mode {
         GraspMode::TopDown => (ee_z - 0.335).clamp(0.0, 0.6),
-        GraspMode::Side => (ee_z - 0.58).clamp(0.0, 0.6),
+        GraspMode::Side => (ee_z - 0.72).clamp(0.0, 0.6),
     }
 }
+
+/// Side grasps: horizontal distance from the shoulder axis to the grasp point (a fairly
+/// extended arm keeps the forearm shallow).
+const SIDE_REACH_M: f64 = 0.74;
 
 /// Height of the object's centre above its support when resting upright.
 fn rest_half_height(shape: &Shape) -> f64 {
@@ -556,6 +560,14 @@ impl Expert {
                 let hh = rest_half_height(&ospec.shape);
                 let gz = grasp_height(mode, o[2], hh, support, &ospec.shape);
                 self.mem.grasp_ee = [o[0], o[1], gz];
+                if self.cfg.trace {
+                    eprintln!(
+                        "    pick plan: {obj} {:?} at {:?} (base frame {:?}) mode {mode:?} base {base:?}",
+                        ospec.shape,
+                        o,
+                        env.to_base(o)
+                    );
+                }
                 self.goto(Stage::Drive);
             }
             Stage::Drive => {
@@ -628,6 +640,20 @@ impl Expert {
                         }
                     }
                     Stage::Approach => {
+                        if self.cfg.trace && self.stage_ticks % 5 == 0 {
+                            eprintln!(
+                                "    approach: yaxis {:?} grip {:.3} ee {:?} goal {:?} obj {:?} pads {:?}",
+                                {
+                                    let m = env.data.site_xmat(env.world.robot.ee_site);
+                                    [m[1], m[4], m[7]]
+                                },
+                                env.gripper_opening(),
+                                env.ee_in_base(),
+                                g.ee,
+                                env.to_base(o),
+                                env.pad_forces(None)
+                            );
+                        }
                         if Self::ee_at(env, g.ee, 0.008) || self.stage_ticks > 30 {
                             self.goto(Stage::Close);
                         }
@@ -1103,7 +1129,11 @@ impl Expert {
             (p1[1] - p0[1]).atan2(p1[0] - p0[0])
         };
         let (push_pitch, push_roll, push_mode) = if over {
-            (-FRAC_PI_2, self.topdown_roll(env, tangent_yaw), GraspMode::TopDown)
+            (
+                -FRAC_PI_2,
+                self.topdown_roll(env, tangent_yaw),
+                GraspMode::TopDown,
+            )
         } else {
             (0.0, 0.0, GraspMode::Side)
         };
@@ -1359,7 +1389,11 @@ impl Expert {
                     env.to_base(add(env.ee_world(), [p1[0] - p0[0], p1[1] - p0[1], 0.0]))
                 };
                 let _ = n;
-                let back = if over { [0.0, 0.0, 0.12] } else { [-0.10, 0.0, 0.0] };
+                let back = if over {
+                    [0.0, 0.0, 0.12]
+                } else {
+                    [-0.10, 0.0, 0.0]
+                };
                 let goal = add(self.mem.hold_ee, back);
                 let g = ArmGoal {
                     ee: goal,
@@ -1779,7 +1813,7 @@ fn pick_pose(
             // shoulder on the approach line through the object, 0.58 m from it
             let local = st.world_from_station.apply_inverse(o);
             let delta = wrap(approach - face);
-            let mut r: f64 = 0.58;
+            let mut r: f64 = SIDE_REACH_M;
             // base standoff = local.x + r cos δ + 0.1 ≥ ms
             let need = (ms - 0.10 - local[0]) / delta.cos().max(0.5);
             r = r.max(need);
@@ -1813,7 +1847,7 @@ fn place_pose(env: &KitchenEnv, region: &str, spot: [f64; 3], mode: GraspMode) -
     let ms = min_standoff(env, st);
     let reach = match mode {
         GraspMode::TopDown => 0.55,
-        GraspMode::Side => 0.10 + 0.60,
+        GraspMode::Side => super::robot::SHOULDER_X_M + SIDE_REACH_M,
     };
     (facing_pose(env, st, spot, reach, ms), face)
 }

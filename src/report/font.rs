@@ -1,10 +1,19 @@
-//! A built-in 5x7 bitmap font for plot labels, so PNGs render the same on every machine
+//! A built-in 5x7 bitmap font (descenders drop 2 rows) for plot labels, so PNGs render the same on every machine
 //! without system fonts. Printable ASCII plus a few symbols the reports use (δ α λ ± ≤ ≥ −);
 //! anything else draws as a hollow box. Not a text shaper: one glyph per char, fixed advance.
 
 /// Glyph width and height in font pixels.
 pub const GLYPH_W: usize = 5;
 pub const GLYPH_H: usize = 7;
+
+/// Font rows a glyph is drawn below the cell top: descender letters (g p q y) are designed
+/// with their x-height in rows 0..5 and are drawn two rows lower, below the baseline.
+pub fn glyph_offset(c: char) -> usize {
+    match c {
+        'g' | 'p' | 'q' | 'y' => 2,
+        _ => 0,
+    }
+}
 
 /// Rows top to bottom, `#` = ink.
 pub fn glyph(c: char) -> [&'static str; GLYPH_H] {
@@ -223,7 +232,7 @@ pub fn glyph(c: char) -> [&'static str; GLYPH_H] {
             "..##.", ".#..#", ".#...", "###..", ".#...", ".#...", ".#...",
         ],
         'g' => [
-            ".....", ".####", "#...#", "#...#", ".####", "....#", ".###.",
+            ".####", "#...#", "#...#", "#...#", ".####", "....#", ".###.",
         ],
         'h' => [
             "#....", "#....", "#.##.", "##..#", "#...#", "#...#", "#...#",
@@ -250,10 +259,10 @@ pub fn glyph(c: char) -> [&'static str; GLYPH_H] {
             ".....", ".....", ".###.", "#...#", "#...#", "#...#", ".###.",
         ],
         'p' => [
-            ".....", ".....", "####.", "#...#", "####.", "#....", "#....",
+            "####.", "#...#", "#...#", "#...#", "####.", "#....", "#....",
         ],
         'q' => [
-            ".....", ".....", ".##.#", "#..##", ".####", "....#", "....#",
+            ".####", "#...#", "#...#", "#...#", ".####", "....#", "....#",
         ],
         'r' => [
             ".....", ".....", "#.##.", "##..#", "#....", "#....", "#....",
@@ -277,7 +286,7 @@ pub fn glyph(c: char) -> [&'static str; GLYPH_H] {
             ".....", ".....", "#...#", ".#.#.", "..#..", ".#.#.", "#...#",
         ],
         'y' => [
-            ".....", ".....", "#...#", "#...#", ".####", "....#", ".###.",
+            "#...#", "#...#", "#...#", "#...#", ".####", "....#", ".###.",
         ],
         'z' => [
             ".....", ".....", "#####", "...#.", "..#..", ".#...", "#####",

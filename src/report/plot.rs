@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use checkvla_control::TickTrace;
 use serde::{Deserialize, Serialize};
 
-use super::font::{glyph, GLYPH_H, GLYPH_W};
+use super::font::{glyph, glyph_offset, GLYPH_H, GLYPH_W};
 
 /// An sRGB colour.
 pub type Rgb = [u8; 3];
@@ -138,6 +138,7 @@ impl Canvas {
         let mut cx = x;
         for ch in s.chars() {
             for (row, bits) in glyph(ch).iter().enumerate() {
+                let row = row + glyph_offset(ch);
                 for (col, b) in bits.bytes().enumerate() {
                     if b == b'#' {
                         let px = cx + (col * scale) as i64;
@@ -157,6 +158,7 @@ impl Canvas {
         let mut cy = y + len;
         for ch in s.chars() {
             for (row, bits) in glyph(ch).iter().enumerate() {
+                let row = row + glyph_offset(ch);
                 for (col, b) in bits.bytes().enumerate() {
                     if b == b'#' {
                         let px = x + (row * scale) as i64;
@@ -240,7 +242,9 @@ pub fn nice_ticks(lo: f64, hi: f64, target: usize) -> Vec<f64> {
     let mut out = Vec::new();
     let mut k = first;
     while k * step <= hi + step * 1e-9 && out.len() < 100 {
-        let v = k * step;
+        // snap to the step's decimal grid so labels and positions are exact decimals
+        let scale = 10f64.powi((2 - step.log10().floor() as i32).clamp(0, 300));
+        let v = (k * step * scale).round() / scale;
         out.push(if v.abs() < step * 1e-9 { 0.0 } else { v });
         k += 1.0;
     }
@@ -271,10 +275,10 @@ pub fn format_tick(v: f64, step: f64) -> String {
 fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
     let (a, b) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
     let mut out = Vec::new();
-    let decades = (b - a).max(1);
+    let span = (hi / lo).log10();
     for e in a..=b {
         let base = 10f64.powi(e);
-        let mults: &[f64] = if decades <= 2 {
+        let mults: &[f64] = if span <= 2.5 {
             &[1.0, 2.0, 5.0]
         } else {
             &[1.0]
@@ -583,7 +587,7 @@ pub fn render_line_plot(p: &LinePlot) -> Result<Canvas> {
             y.clamp(f.top as f64 - 2.0, f.bottom as f64 + 2.0).round() as i64,
         )
     };
-    let mut legend: Vec<(String, Rgb, bool, SeriesStyle)> = Vec::new();
+    let mut legend: Vec<LegendItem> = Vec::new();
     for m in &p.markers {
         let x = x_axis.map(m.x).round() as i64;
         if x >= f.left && x <= f.right {
@@ -591,7 +595,15 @@ pub fn render_line_plot(p: &LinePlot) -> Result<Canvas> {
             c.dashed_line(x, f.top, x, f.bottom, 2, m.color, dash, &mut 0.0);
         }
         if !m.label.is_empty() {
-            legend.push((m.label.clone(), m.color, m.dashed, SeriesStyle::Line));
+            legend.push((
+                m.label.clone(),
+                m.color,
+                if m.dashed {
+                    Swatch::Dashed
+                } else {
+                    Swatch::Line
+                },
+            ));
         }
     }
     for (i, sr) in p.series.iter().enumerate() {
@@ -647,7 +659,12 @@ pub fn render_line_plot(p: &LinePlot) -> Result<Canvas> {
             }
         }
         if !sr.label.is_empty() {
-            legend.push((sr.label.clone(), color, sr.dashed, sr.style));
+            let swatch = match (sr.style, sr.dashed) {
+                (SeriesStyle::Points, _) => Swatch::Point,
+                (_, true) => Swatch::Dashed,
+                (_, false) => Swatch::Line,
+            };
+            legend.push((sr.label.clone(), color, swatch));
         }
     }
     c.rect(f.left, f.top, f.right, f.bottom, BLACK);
@@ -662,13 +679,18 @@ pub fn render_line_plot(p: &LinePlot) -> Result<Canvas> {
     Ok(c)
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Swatch {
+    Line,
+    Dashed,
+    Point,
+    Box,
+}
+
+type LegendItem = (String, Rgb, Swatch);
+
 /// Legend box in the plot corner that covers the fewest data points.
-fn draw_legend(
-    c: &mut Canvas,
-    f: &Frame,
-    items: &[(String, Rgb, bool, SeriesStyle)],
-    data: &[(i64, i64)],
-) {
+fn draw_legend(c: &mut Canvas, f: &Frame, items: &[LegendItem], data: &[(i64, i64)]) {
     if items.is_empty() {
         return;
     }
@@ -700,24 +722,28 @@ fn draw_legend(
         .unwrap_or(corners[0]);
     c.fill_rect(x0, y0, x0 + w, y0 + h, WHITE);
     c.rect(x0, y0, x0 + w, y0 + h, [150, 150, 150]);
-    for (i, (label, color, dashed, style)) in items.iter().enumerate() {
+    for (i, (label, color, swatch_kind)) in items.iter().enumerate() {
         let y = y0 + 6 + row_h * i as i64;
         let mid = y + (text_height(s) / 2) as i64;
-        if *style == SeriesStyle::Points {
-            let cx = x0 + 10 + swatch / 2;
-            c.fill_rect(cx - 4, mid - 4, cx + 5, mid + 5, *color);
-        } else {
-            let dash = dashed.then_some((8.0, 5.0));
-            c.dashed_line(
-                x0 + 10,
-                mid,
-                x0 + 10 + swatch,
-                mid,
-                3,
-                *color,
-                dash,
-                &mut 0.0,
-            );
+        match swatch_kind {
+            Swatch::Point => {
+                let cx = x0 + 10 + swatch / 2;
+                c.fill_rect(cx - 4, mid - 4, cx + 5, mid + 5, *color);
+            }
+            Swatch::Box => c.fill_rect(x0 + 10, mid - 7, x0 + 10 + swatch, mid + 8, *color),
+            Swatch::Line | Swatch::Dashed => {
+                let dash = (*swatch_kind == Swatch::Dashed).then_some((8.0, 5.0));
+                c.dashed_line(
+                    x0 + 10,
+                    mid,
+                    x0 + 10 + swatch,
+                    mid,
+                    3,
+                    *color,
+                    dash,
+                    &mut 0.0,
+                );
+            }
         }
         c.text(x0 + 20 + swatch, y, label, s, BLACK);
     }
@@ -825,6 +851,11 @@ fn wrap_label(s: &str, scale: usize, max_px: usize) -> Vec<String> {
     lines
 }
 
+/// Widest category label line in a slot of `slot` px (keeps a gap between neighbours).
+fn label_px(slot: f64) -> usize {
+    (slot * 0.9 - 12.0).max(24.0) as usize
+}
+
 /// Renders a category plot.
 pub fn render_category_plot(p: &CategoryPlot) -> Result<Canvas> {
     anyhow::ensure!(
@@ -851,9 +882,22 @@ pub fn render_category_plot(p: &CategoryPlot) -> Result<Canvas> {
         .collect();
     let (y_lo, y_hi) = p
         .y_range
-        .or_else(|| padded_range(vals.iter().copied(), false))
+        .or_else(|| {
+            // bars start at zero; headroom for the annotations above the error bars
+            let finite = vals.iter().copied().filter(|v| v.is_finite());
+            let lo = finite.clone().fold(0.0f64, f64::min);
+            let hi = finite.fold(0.0f64, f64::max);
+            let span = if hi - lo > 1e-12 { hi - lo } else { 1.0 };
+            Some((
+                if lo < 0.0 { lo - 0.1 * span } else { 0.0 },
+                hi + 0.15 * span,
+            ))
+        })
         .unwrap_or((0.0, 1.0));
-    anyhow::ensure!(y_hi > y_lo, "invalid y range [{y_lo}, {y_hi}]");
+    anyhow::ensure!(
+        y_hi.is_finite() && y_lo.is_finite() && y_hi > y_lo,
+        "invalid y range [{y_lo}, {y_hi}]"
+    );
     let s = TEXT_SCALE;
     let mut c = Canvas::new(p.width, p.height);
     let mut y_axis = Axis {
@@ -869,7 +913,7 @@ pub fn render_category_plot(p: &CategoryPlot) -> Result<Canvas> {
     let label_lines = p
         .categories
         .iter()
-        .map(|l| wrap_label(l, s, slot_guess.saturating_sub(8)).len())
+        .map(|l| wrap_label(l, s, label_px(slot_guess as f64)).len())
         .max()
         .unwrap_or(1)
         .max(1);
@@ -886,7 +930,7 @@ pub fn render_category_plot(p: &CategoryPlot) -> Result<Canvas> {
     let mut data_px = Vec::new();
     for (ci, label) in p.categories.iter().enumerate() {
         let cx = f.left as f64 + slot * (ci as f64 + 0.5);
-        for (li, line) in wrap_label(label, s, slot as usize - 8).iter().enumerate() {
+        for (li, line) in wrap_label(label, s, label_px(slot)).iter().enumerate() {
             let w = text_width(line, s) as i64;
             let y = f.bottom + 10 + (li * (text_height(s) + 4)) as i64;
             c.text(cx.round() as i64 - w / 2, y, line, s, BLACK);
@@ -916,6 +960,12 @@ pub fn render_category_plot(p: &CategoryPlot) -> Result<Canvas> {
                 CategoryStyle::Bars => {
                     let (a, b) = ((x0 + 2.0).round() as i64, (x0 + bar_w - 2.0).round() as i64);
                     c.fill_rect(a, yv.min(zero), b, yv.max(zero) + 1, color);
+                    // the bar's body counts as occupied for the legend placement
+                    let mut y = yv.min(zero);
+                    while y <= yv.max(zero) {
+                        data_px.extend([(a, y), (xm, y), (b, y)]);
+                        y += 8;
+                    }
                 }
                 CategoryStyle::Points => c.fill_rect(xm - 5, yv - 5, xm + 6, yv + 6, color),
             }
@@ -945,7 +995,7 @@ pub fn render_category_plot(p: &CategoryPlot) -> Result<Canvas> {
         c.line(f.left, zero, f.right, zero, 1, BLACK);
     }
     c.rect(f.left, f.top, f.right, f.bottom, BLACK);
-    let legend: Vec<(String, Rgb, bool, SeriesStyle)> = p
+    let legend: Vec<LegendItem> = p
         .groups
         .iter()
         .enumerate()
@@ -954,8 +1004,11 @@ pub fn render_category_plot(p: &CategoryPlot) -> Result<Canvas> {
             (
                 g.label.clone(),
                 g.color.unwrap_or(PALETTE[i % PALETTE.len()]),
-                false,
-                SeriesStyle::Line,
+                if p.style == CategoryStyle::Bars {
+                    Swatch::Box
+                } else {
+                    Swatch::Point
+                },
             )
         })
         .collect();
