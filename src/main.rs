@@ -175,6 +175,13 @@ enum TrainStage {
         #[arg(long, default_value = "data/demos")]
         data: PathBuf,
     },
+    /// Train the monitor's encoder on nominal rollouts of the trained policy (generated once
+    /// into the work folder).
+    Encoder,
+    /// Train the world model (needs the encoder).
+    WorldModel,
+    /// Fit span statistics and train the risk head (needs encoder and world model).
+    RiskHead,
 }
 
 #[derive(Subcommand)]
@@ -416,6 +423,9 @@ fn run(cli: Cli) -> Result<()> {
                         losses.last().copied().unwrap_or(f64::NAN)
                     );
                 }
+                Some(TrainStage::Encoder) => println!("{}", pipeline::verifier_stage("encoder", &out, &work, &p, &settings, seed)?),
+                Some(TrainStage::WorldModel) => println!("{}", pipeline::verifier_stage("world-model", &out, &work, &p, &settings, seed)?),
+                Some(TrainStage::RiskHead) => println!("{}", pipeline::verifier_stage("risk-head", &out, &work, &p, &settings, seed)?),
                 None => {
                     let cmd = std::env::args().collect::<Vec<_>>().join(" ");
                     let m = pipeline::pipeline(&out, &work, &p, &settings, seed, &cmd)?;

@@ -132,6 +132,7 @@ pub struct KitchenEnv {
     /// normal force of each finger pad on every non-robot body it touches, N (computed once
     /// per tick from the contacts of the last physics step; see [`KitchenEnv::pad_forces`])
     pad_touch: Vec<(BodyId, [f64; 2])>,
+    warmstart_scratch: Vec<f64>,
 }
 
 fn rot2(yaw: f64, v: [f64; 2]) -> [f64; 2] {
@@ -241,6 +242,7 @@ impl KitchenEnv {
             jacr: vec![0.0; 3 * nv],
             prev_grasped: false,
             pad_touch: Vec::new(),
+            warmstart_scratch: Vec::new(),
             world,
         };
         env.initialise(task, &mut rng)?;
@@ -702,6 +704,17 @@ impl KitchenEnv {
         if self.status != Status::Running {
             return Ok(events);
         }
+        // Fresh kinematics for the controllers: after mj_step, positions-derived quantities
+        // (site poses, Jacobians) lag one substep behind qpos, while after a restore they are
+        // current. One mj_forward per tick makes a restored episode replay bit-identically.
+        // (mj_forward touches the warm start; keep the stepped one.)
+        self.warmstart_scratch.clear();
+        self.warmstart_scratch
+            .extend_from_slice(self.data.qacc_warmstart());
+        self.data.forward()?;
+        self.data
+            .qacc_warmstart_mut()
+            .copy_from_slice(&self.warmstart_scratch);
         if self
             .perturb
             .as_ref()

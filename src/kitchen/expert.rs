@@ -2132,3 +2132,214 @@ pub fn run_expert_episodes(
     };
     Ok((out, summary))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kitchen::perturb::{Family, Onset, Perturbation, Severity};
+    use crate::kitchen::tasks::{self, Predicate};
+
+    fn world(seed: u64) -> Arc<KitchenWorld> {
+        Arc::new(KitchenWorld::build(seed).expect("kitchen builds"))
+    }
+
+    #[test]
+    fn the_expert_solves_a_few_tasks() {
+        let w = world(3);
+        for name in [
+            "navigate-to-sink",
+            "pick-counter-to-sink",
+            "open-drawer",
+            "turn-on-stove",
+            "press-microwave-button",
+        ] {
+            let t = tasks::task(name).unwrap();
+            let (o, _) = run_expert_episode(Arc::clone(&w), &t, 1, 0.0, &ExpertConfig::default())
+                .unwrap();
+            assert!(o.success, "{name} in kitchen 3: {o:?}");
+        }
+    }
+
+    #[test]
+    fn an_expert_episode_is_bit_identical_for_the_same_seed() {
+        let w = world(3);
+        let t = tasks::task("pick-counter-to-sink").unwrap();
+        let run = || {
+            let mut env = KitchenEnv::new(Arc::clone(&w), &t, 5, EnvConfig::default()).unwrap();
+            let mut ex = Expert::new(ExpertConfig::default());
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            let mut trace = Vec::new();
+            for _ in 0..80 {
+                let (clean, noisy) = ex.act_noisy(&env, &mut rng, 0.1);
+                env.step(&noisy).unwrap();
+                trace.push((clean, noisy, env.data.qpos().to_vec()));
+            }
+            trace
+        };
+        let (a, b) = (run(), run());
+        for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert_eq!(x.0, y.0, "clean action at tick {k}");
+            assert_eq!(x.1, y.1, "executed action at tick {k}");
+            let same = x.2.iter().zip(&y.2).all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same, "state differs at tick {k}");
+        }
+        assert!(a.iter().any(|x| x.0 != x.1), "noise was injected");
+    }
+
+    #[test]
+    fn snapshot_diverge_restore_replays_bit_identically() {
+        let w = world(3);
+        let t = tasks::task("pick-counter-to-sink").unwrap();
+        let mut env = KitchenEnv::new(Arc::clone(&w), &t, 2, EnvConfig::default()).unwrap();
+        let mut ex = Expert::new(ExpertConfig::default());
+        for _ in 0..40 {
+            let a = ex.act(&env);
+            env.step(&a).unwrap();
+        }
+        let snap = env.snapshot();
+        let mut actions = Vec::new();
+        let mut states = Vec::new();
+        let mut grasps = Vec::new();
+        for _ in 0..25 {
+            let a = ex.act(&env);
+            env.step(&a).unwrap();
+            actions.push(a);
+            states.push(env.data.qpos().to_vec());
+            grasps.push(env.pad_forces(None));
+        }
+        // restore twice: the restored path must be self-consistent
+        env.restore(&snap).unwrap();
+        env.step(&actions[0]).unwrap();
+        let once = env.data.qpos().to_vec();
+        env.restore(&snap).unwrap();
+        env.step(&actions[0]).unwrap();
+        assert_eq!(once, env.data.qpos().to_vec(), "restore is not self-consistent");
+        let d: f64 = once.iter().zip(&states[0]).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        eprintln!("max |restored - original| after one tick: {d:e}");
+        // diverge
+        env.restore(&snap).unwrap();
+        for k in 0..10 {
+            let mut a = [0.0f32; action::DIM];
+            a[k % action::DIM] = 1.0;
+            env.step(&a).unwrap();
+        }
+        env.restore(&snap).unwrap();
+        for (k, a) in actions.iter().enumerate() {
+            env.step(a).unwrap();
+            let same = env
+                .data
+                .qpos()
+                .iter()
+                .zip(&states[k])
+                .all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same, "replay differs at tick {k}");
+            assert_eq!(env.pad_forces(None), grasps[k]);
+        }
+    }
+
+    #[test]
+    fn every_perturbation_family_acts_at_its_onset_and_records_it() {
+        let w = world(3);
+        let t = tasks::task("pick-counter-to-sink").unwrap();
+        let onset = 6u64;
+        let hold = [0.0f32; action::DIM];
+        let mut nominal = KitchenEnv::new(Arc::clone(&w), &t, 4, EnvConfig::default()).unwrap();
+        let mut nom_states = Vec::new();
+        let mut nom_obs = Vec::new();
+        for _ in 0..onset + 2 {
+            nominal.step(&hold).unwrap();
+            nom_states.push((nominal.data.qpos().to_vec(), nominal.data.qvel().to_vec()));
+            nom_obs.push(nominal.observe());
+        }
+        for f in Family::ALL {
+            let mut env = KitchenEnv::new(Arc::clone(&w), &t, 4, EnvConfig::default()).unwrap();
+            env.set_perturbation(Perturbation {
+                family: f,
+                severity: Severity::Medium,
+                onset: Onset::Tick { tick: onset },
+                seed: 3,
+            });
+            let mut onset_event = None;
+            let mut changed = false;
+            for k in 0..onset + 2 {
+                let ev = env.step(&hold).unwrap();
+                if ev
+                    .iter()
+                    .any(|e| matches!(e, crate::kitchen::env::KitchenEvent::PerturbationOnset { .. }))
+                {
+                    onset_event = Some(env.tick - 1);
+                }
+                let (q, v) = &nom_states[k as usize];
+                let differs = env.data.qpos() != q.as_slice() || env.data.qvel() != v.as_slice();
+                if (k as u64) < onset {
+                    assert!(!differs, "{f:?} changed the state before its onset");
+                }
+                if f.is_benign() && matches!(f, Family::CameraJitter | Family::BriefOcclusion) {
+                    changed |= env.observe() != nom_obs[k as usize];
+                } else {
+                    changed |= differs;
+                }
+            }
+            let rec = env.perturb.as_ref().and_then(|p| p.onset_tick);
+            assert_eq!(rec, Some(onset), "{f:?} onset tick recorded");
+            assert_eq!(onset_event, Some(onset), "{f:?} onset event");
+            assert!(changed, "{f:?} had no effect");
+        }
+    }
+
+    #[test]
+    fn predicates_hold_on_a_real_scene() {
+        let w = world(3);
+        let t = tasks::task("pick-counter-to-sink").unwrap();
+        let mut env = KitchenEnv::new(Arc::clone(&w), &t, 1, EnvConfig::default()).unwrap();
+        let sg = env.task.subgoals[0].clone();
+        let obj = env.task.object.clone().unwrap();
+        assert!(!sg.predicate.holds(&env), "starts outside the sink");
+        // put the object in the middle of the basin, resting
+        let region = sg.region.clone().unwrap();
+        let r = w.region(&region).unwrap().clone();
+        let bp = env.data.xpos(r.body);
+        let bm = env.data.xmat(r.body);
+        let c = mat_vec(&bm, r.center_in_body);
+        let floor = bp[2] + c[2] - r.half_size_m[2];
+        let o = w.object(&obj).unwrap().clone();
+        let hh = w.spec.object(&obj).unwrap().shape.half_height_m();
+        {
+            let q = env.data.qpos_mut();
+            q[o.qadr] = bp[0] + c[0];
+            q[o.qadr + 1] = bp[1] + c[1];
+            q[o.qadr + 2] = floor + hh + 0.003;
+        }
+        env.data.forward().unwrap();
+        for _ in 0..5 {
+            env.step(&[0.0f32; action::DIM]).unwrap();
+        }
+        assert!(env.in_region(&region, env.object_pos(&obj), 0.005));
+        assert!(sg.predicate.holds(&env), "object in the sink, gripper far");
+        assert_eq!(env.status, Status::Success);
+        // articulation predicate on a real drawer
+        let d = w
+            .articulations
+            .iter()
+            .find(|a| a.kind == ArticulationKind::Drawer)
+            .unwrap()
+            .clone();
+        let open = Predicate::Articulation {
+            name: d.name.clone(),
+            at_least: Some(tasks::OPEN_AT_LEAST),
+            at_most: None,
+        };
+        assert!(!open.holds(&env));
+        env.data.qpos_mut()[d.dof.qadr] = d.range.1;
+        env.data.forward().unwrap();
+        assert!(open.holds(&env));
+        // base-at predicate
+        let nav = w.spec.station_of_kind(StationKind::Sink).unwrap().nav_pose_in_world;
+        let at = Predicate::BaseAt {
+            pose: nav,
+            tol_m: 0.15,
+            tol_yaw_rad: 0.3,
+        };
+        assert!(at.holds(&env), "the sink task starts at the sink");
+    }
+}
