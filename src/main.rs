@@ -128,6 +128,47 @@ enum Command {
         #[arg(long = "set")]
         sets: Vec<String>,
     },
+    /// Paired comparison of execution modes (CheckVLA vs invocation-matched periodic
+    /// replanning vs open loop) on the same clean and perturbed episodes.
+    Compare {
+        #[arg(long, required = true)]
+        task: Vec<String>,
+        /// kitchens (test split) and episodes per kitchen
+        #[arg(long, default_value_t = 5)]
+        kitchens: usize,
+        #[arg(long, default_value_t = 2)]
+        episodes: usize,
+        /// perturbations, each adds a perturbed copy of every clean episode
+        #[arg(long)]
+        perturb: Vec<String>,
+        #[arg(long, default_value = "0")]
+        seed: String,
+        #[arg(long, default_value = "runs/compare")]
+        out: PathBuf,
+        #[arg(long)]
+        assets: Option<PathBuf>,
+    },
+    /// Fixed-trigger repair across scheduled latencies d_lat, from identical first-trigger
+    /// snapshots.
+    SweepLatency {
+        #[arg(long, required = true)]
+        task: Vec<String>,
+        #[arg(long, default_value_t = 5)]
+        kitchens: usize,
+        #[arg(long, default_value_t = 2)]
+        episodes: usize,
+        #[arg(long)]
+        perturb: Vec<String>,
+        /// comma-separated d_lat values
+        #[arg(long, default_value = "0,1,2,3,5,8,10")]
+        d_lat: String,
+        #[arg(long, default_value = "0")]
+        seed: String,
+        #[arg(long, default_value = "runs/sweep-latency")]
+        out: PathBuf,
+        #[arg(long)]
+        assets: Option<PathBuf>,
+    },
     /// Throughput benchmarks.
     Bench {
         #[command(subcommand)]
@@ -423,9 +464,18 @@ fn run(cli: Cli) -> Result<()> {
                         losses.last().copied().unwrap_or(f64::NAN)
                     );
                 }
-                Some(TrainStage::Encoder) => println!("{}", pipeline::verifier_stage("encoder", &out, &work, &p, &settings, seed)?),
-                Some(TrainStage::WorldModel) => println!("{}", pipeline::verifier_stage("world-model", &out, &work, &p, &settings, seed)?),
-                Some(TrainStage::RiskHead) => println!("{}", pipeline::verifier_stage("risk-head", &out, &work, &p, &settings, seed)?),
+                Some(TrainStage::Encoder) => println!(
+                    "{}",
+                    pipeline::verifier_stage("encoder", &out, &work, &p, &settings, seed)?
+                ),
+                Some(TrainStage::WorldModel) => println!(
+                    "{}",
+                    pipeline::verifier_stage("world-model", &out, &work, &p, &settings, seed)?
+                ),
+                Some(TrainStage::RiskHead) => println!(
+                    "{}",
+                    pipeline::verifier_stage("risk-head", &out, &work, &p, &settings, seed)?
+                ),
                 None => {
                     let cmd = std::env::args().collect::<Vec<_>>().join(" ");
                     let m = pipeline::pipeline(&out, &work, &p, &settings, seed, &cmd)?;
@@ -496,6 +546,81 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{l}");
             }
             println!("calibration written to {}", paths.calibration().display());
+        }
+        Command::Compare {
+            task,
+            kitchens,
+            episodes,
+            perturb,
+            seed,
+            out,
+            assets,
+        } => {
+            use checkvla::experiments::{assets::AssetPaths, compare, run};
+            let settings = checkvla::settings::Settings::default();
+            let paths = assets
+                .map(|p| AssetPaths::new(&p))
+                .unwrap_or_else(AssetPaths::shipped);
+            let models =
+                run::Models::load(&paths, checkvla_control::ExecutionMode::CheckVla, &settings)?;
+            let def = checkvla::kitchen::tasks::task(&task[0])?;
+            let ks = run::host_kitchens(&def, checkvla::kitchen::Split::Test, kitchens);
+            let units = compare::paired_specs(&task, &ks, episodes, parse_seed(&seed)?, &perturb)?;
+            let (make_policy, make_monitor) = factories(&models)?;
+            std::fs::create_dir_all(&out)?;
+            let c = compare::run_kitchen_comparison(
+                &units,
+                &compare::CompareOptions::default(),
+                &settings,
+                Some(&out.join("episodes.jsonl")),
+                make_policy,
+                make_monitor,
+            )?;
+            for p in c.write(&out)? {
+                println!("wrote {}", p.display());
+            }
+        }
+        Command::SweepLatency {
+            task,
+            kitchens,
+            episodes,
+            perturb,
+            d_lat,
+            seed,
+            out,
+            assets,
+        } => {
+            use checkvla::experiments::{assets::AssetPaths, compare, paired, run};
+            let settings = checkvla::settings::Settings::default();
+            let d_lats: Vec<u32> = d_lat
+                .split(',')
+                .map(|x| {
+                    x.trim().parse::<u32>().map_err(|_| {
+                        anyhow::anyhow!("--d-lat expects comma-separated integers, got `{x}`")
+                    })
+                })
+                .collect::<Result<_>>()?;
+            let paths = assets
+                .map(|p| AssetPaths::new(&p))
+                .unwrap_or_else(AssetPaths::shipped);
+            let models =
+                run::Models::load(&paths, checkvla_control::ExecutionMode::CheckVla, &settings)?;
+            let def = checkvla::kitchen::tasks::task(&task[0])?;
+            let ks = run::host_kitchens(&def, checkvla::kitchen::Split::Test, kitchens);
+            let units = compare::paired_specs(&task, &ks, episodes, parse_seed(&seed)?, &perturb)?;
+            let (make_policy, make_monitor) = factories(&models)?;
+            std::fs::create_dir_all(&out)?;
+            let study = paired::run_kitchen_branch_study(
+                &units,
+                &paired::BranchStudyOptions::latency_sweep(&d_lats),
+                &settings,
+                Some(&out.join("branches.jsonl")),
+                make_policy,
+                make_monitor,
+            )?;
+            for p in study.write(&out)? {
+                println!("wrote {}", p.display());
+            }
         }
         Command::Kitchen { seed, out, spec } => {
             let seed = parse_seed(&seed)?;
@@ -628,4 +753,31 @@ fn parse_seed(s: &str) -> Result<u64> {
     s.trim().parse::<u64>().map_err(|_| {
         anyhow::anyhow!("malformed seed `{s}`: a seed is a non-negative integer such as 0 or 1234")
     })
+}
+
+/// Per-episode policy and monitor factories over loaded models (validated once here, so the
+/// factories cannot fail later).
+#[allow(clippy::type_complexity)]
+fn factories(
+    models: &checkvla::experiments::run::Models,
+) -> Result<(
+    impl Fn() -> checkvla_policy::CheckVlaPolicy + Sync + '_,
+    impl Fn() -> checkvla_verifier::monitor::CheckVlaMonitor + Sync + '_,
+)> {
+    use checkvla_verifier::monitor::CheckVlaMonitor;
+    let monitor = models
+        .monitor
+        .clone()
+        .context("these modes need the verifier's monitor bundle")?;
+    checkvla_policy::CheckVlaPolicy::new(models.policy.clone(), models.runtime.clone())?;
+    CheckVlaMonitor::new(std::sync::Arc::clone(&monitor), models.trigger.clone())?;
+    let make_policy = move || {
+        checkvla_policy::CheckVlaPolicy::new(models.policy.clone(), models.runtime.clone())
+            .expect("validated above")
+    };
+    let make_monitor = move || {
+        CheckVlaMonitor::new(std::sync::Arc::clone(&monitor), models.trigger.clone())
+            .expect("validated above")
+    };
+    Ok((make_policy, make_monitor))
 }

@@ -443,11 +443,20 @@ pub fn pipeline(
 
 /// Rollouts of the policy in `out`, generated once and kept in `work/rollouts` (training set)
 /// and `work/rollouts-heldout` (nominal successes for the span statistics).
-pub fn cached_rollouts(out: &AssetPaths, work: &Path, preset: &Preset, settings: &Settings, seed: u64) -> Result<(Vec<Trajectory>, Vec<Trajectory>)> {
+pub fn cached_rollouts(
+    out: &AssetPaths,
+    work: &Path,
+    preset: &Preset,
+    settings: &Settings,
+    seed: u64,
+) -> Result<(Vec<Trajectory>, Vec<Trajectory>)> {
     let train_dir = work.join("rollouts");
     let held_dir = work.join("rollouts-heldout");
     if train_dir.join("manifest.json").exists() {
-        return Ok((crate::dataset::read_all(&train_dir)?, crate::dataset::read_all(&held_dir).unwrap_or_default()));
+        return Ok((
+            crate::dataset::read_all(&train_dir)?,
+            crate::dataset::read_all(&held_dir).unwrap_or_default(),
+        ));
     }
     let (ckpt, hash) = assets::load_policy(out)?;
     let tasks = preset.task_defs()?;
@@ -478,11 +487,22 @@ pub fn cached_rollouts(out: &AssetPaths, work: &Path, preset: &Preset, settings:
 
 /// One verifier stage: `encoder`, `world-model` or `risk-head` (each loads the earlier ones
 /// from the bundle folder and writes its own checkpoint; `risk-head` completes the bundle).
-pub fn verifier_stage(stage: &str, out: &AssetPaths, work: &Path, preset: &Preset, settings: &Settings, seed: u64) -> Result<String> {
+pub fn verifier_stage(
+    stage: &str,
+    out: &AssetPaths,
+    work: &Path,
+    preset: &Preset,
+    settings: &Settings,
+    seed: u64,
+) -> Result<String> {
     use checkvla_verifier::encoder::Encoder;
     use checkvla_verifier::world_model::WorldModel;
     let (train, held) = cached_rollouts(out, work, preset, settings, seed)?;
-    let nominal: Vec<Trajectory> = train.iter().filter(|t| t.success && matches!(t.label, TrajectoryLabel::Nominal)).cloned().collect();
+    let nominal: Vec<Trajectory> = train
+        .iter()
+        .filter(|t| t.success && matches!(t.label, TrajectoryLabel::Nominal))
+        .cloned()
+        .collect();
     if nominal.is_empty() {
         anyhow::bail!("none of the {} rollouts is a nominal success: the policy must succeed sometimes to train the verifier", train.len());
     }
@@ -492,21 +512,39 @@ pub fn verifier_stage(stage: &str, out: &AssetPaths, work: &Path, preset: &Prese
     let mut bar = Progress::new(stage, 1);
     let read = |name: &str| -> Result<Vec<u8>> {
         let p = dir.join(name);
-        std::fs::read(&p).with_context(|| format!("reading {} (train the earlier verifier stage first)", p.display()))
+        std::fs::read(&p).with_context(|| {
+            format!(
+                "reading {} (train the earlier verifier stage first)",
+                p.display()
+            )
+        })
     };
     let msg = match stage {
         "encoder" => {
-            let (enc, rep) = checkvla_verifier::train::train_encoder(&nominal, &cfg.encoder, &mut |_| {})?;
+            let (enc, rep) =
+                checkvla_verifier::train::train_encoder(&nominal, &cfg.encoder, &mut |_| {})?;
             std::fs::write(dir.join("encoder.safetensors"), enc.to_bytes())?;
-            format!("encoder {}: loss {:.4} -> {:.4}", rep.version, rep.losses.first().unwrap_or(&f64::NAN), rep.losses.last().unwrap_or(&f64::NAN))
+            format!(
+                "encoder {}: loss {:.4} -> {:.4}",
+                rep.version,
+                rep.losses.first().unwrap_or(&f64::NAN),
+                rep.losses.last().unwrap_or(&f64::NAN)
+            )
         }
         "world-model" => {
             let enc = Encoder::from_bytes(&read("encoder.safetensors")?)?;
             let mut wm_cfg = cfg.world_model.clone();
-            wm_cfg.shuffle_actions = cfg.variant == checkvla_verifier::monitor::MonitorVariant::ActionShuffled;
-            let (wm, rep) = checkvla_verifier::train::train_world_model(&nominal, &enc, &wm_cfg, &mut |_| {})?;
+            wm_cfg.shuffle_actions =
+                cfg.variant == checkvla_verifier::monitor::MonitorVariant::ActionShuffled;
+            let (wm, rep) =
+                checkvla_verifier::train::train_world_model(&nominal, &enc, &wm_cfg, &mut |_| {})?;
             std::fs::write(dir.join("world_model.safetensors"), wm.to_bytes())?;
-            format!("world model {}: loss {:.4} -> {:.4}", rep.version, rep.losses.first().unwrap_or(&f64::NAN), rep.losses.last().unwrap_or(&f64::NAN))
+            format!(
+                "world model {}: loss {:.4} -> {:.4}",
+                rep.version,
+                rep.losses.first().unwrap_or(&f64::NAN),
+                rep.losses.last().unwrap_or(&f64::NAN)
+            )
         }
         "risk-head" => {
             let encoder = Encoder::from_bytes(&read("encoder.safetensors")?)?;
@@ -521,14 +559,31 @@ pub fn verifier_stage(stage: &str, out: &AssetPaths, work: &Path, preset: &Prese
                 variant: cfg.variant,
             };
             let span_source = if held.is_empty() { &nominal } else { &held };
-            models.span_stats = Some(checkvla_verifier::train::fit_span_stats(&models, span_source)?);
-            let episodes = checkvla_verifier::train::risk_episodes(&models, &train, None, &cfg.risk_head.onset)?;
-            let (risk, rep) = checkvla_verifier::train::train_risk_head(&episodes, &cfg.risk_head, &mut |_| {})?;
+            models.span_stats = Some(checkvla_verifier::train::fit_span_stats(
+                &models,
+                span_source,
+            )?);
+            let episodes = checkvla_verifier::train::risk_episodes(
+                &models,
+                &train,
+                None,
+                &cfg.risk_head.onset,
+            )?;
+            let (risk, rep) =
+                checkvla_verifier::train::train_risk_head(&episodes, &cfg.risk_head, &mut |_| {})?;
             models.risk_head = Some(risk);
             save_bundle(&models, &dir)?;
-            format!("risk head {}: loss {:.4} -> {:.4}; monitor bundle complete in {}", rep.version, rep.losses.first().unwrap_or(&f64::NAN), rep.losses.last().unwrap_or(&f64::NAN), dir.display())
+            format!(
+                "risk head {}: loss {:.4} -> {:.4}; monitor bundle complete in {}",
+                rep.version,
+                rep.losses.first().unwrap_or(&f64::NAN),
+                rep.losses.last().unwrap_or(&f64::NAN),
+                dir.display()
+            )
         }
-        other => anyhow::bail!("unknown verifier stage `{other}`; valid: encoder, world-model, risk-head"),
+        other => anyhow::bail!(
+            "unknown verifier stage `{other}`; valid: encoder, world-model, risk-head"
+        ),
     };
     bar.inc(1);
     Ok(msg)

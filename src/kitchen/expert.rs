@@ -197,6 +197,19 @@ fn torso_for(mode: GraspMode, ee_z: f64) -> f64 {
     }
 }
 
+/// Torso lift for a horizontal hand at a fixture (handles, knob, button): shoulder ~0.14 m
+/// above the hand.
+fn torso_fixture(ee_z: f64) -> f64 {
+    (ee_z - 0.58).clamp(0.0, 0.6)
+}
+
+fn torso_for_push(mode: GraspMode, ee_z: f64) -> f64 {
+    match mode {
+        GraspMode::TopDown => torso_for(mode, ee_z),
+        GraspMode::Side => torso_fixture(ee_z),
+    }
+}
+
 /// Side grasps: horizontal distance from the shoulder axis to the grasp point (a fairly
 /// extended arm keeps the forearm shallow).
 const SIDE_REACH_M: f64 = 0.74;
@@ -957,7 +970,7 @@ impl Expert {
                     } else {
                         1.0
                     },
-                    torso: torso_for(GraspMode::Side, target[2]),
+                    torso: torso_fixture(target[2]),
                 };
                 self.arm(
                     env,
@@ -1212,7 +1225,7 @@ impl Expert {
                     } else {
                         1.0
                     },
-                    torso: torso_for(GraspMode::Side, target[2]),
+                    torso: torso_fixture(target[2]),
                 };
                 self.arm(
                     env,
@@ -1265,7 +1278,7 @@ impl Expert {
                     pitch: 0.0,
                     roll: 0.0,
                     grip: -1.0,
-                    torso: torso_for(GraspMode::Side, target[2]),
+                    torso: torso_fixture(target[2]),
                 };
                 self.arm(env, &g, 0.5, &mut a);
                 let f = env.pad_forces(Some(ids.body));
@@ -1327,7 +1340,7 @@ impl Expert {
                     pitch: push_pitch,
                     roll: push_roll,
                     grip: -1.0,
-                    torso: torso_for(push_mode, target[2]),
+                    torso: torso_for_push(push_mode, target[2]),
                 };
                 self.arm(env, &g, 0.8, &mut a);
                 if Self::ee_at(env, g.ee, 0.03) || self.stage_ticks > 40 {
@@ -1363,7 +1376,7 @@ impl Expert {
                     pitch: push_pitch,
                     roll: push_roll,
                     grip: -1.0,
-                    torso: torso_for(push_mode, target[2]),
+                    torso: torso_for_push(push_mode, target[2]),
                 };
                 self.arm(env, &g, 0.5, &mut a);
                 let done = if open { qn >= 0.975 } else { qn <= 0.01 };
@@ -1481,7 +1494,7 @@ impl Expert {
                     } else {
                         1.0
                     },
-                    torso: torso_for(GraspMode::Side, target[2]),
+                    torso: torso_fixture(target[2]),
                 };
                 self.arm(
                     env,
@@ -1635,7 +1648,7 @@ impl Expert {
                     pitch: 0.0,
                     roll: FRAC_PI_2,
                     grip: -1.0,
-                    torso: torso_for(GraspMode::Side, target[2]),
+                    torso: torso_fixture(target[2]),
                 };
                 self.arm(
                     env,
