@@ -20,7 +20,8 @@ pub enum Family {
     ObjectImpulse,
     /// a horizontal push on the base that overpowers its drive for 0.3 s
     BaseImpulse,
-    /// a torque on one arm joint for 1 s that deflects the arm, then releases
+    /// a torque on one arm joint that deflects the arm for 1 / 2.5 / 4 s (by severity), then
+    /// releases; placed by default in the first manipulation phase of any task
     JointOffset,
     /// the task object (if not held) is displaced on its support
     MovedObject,
@@ -138,6 +139,9 @@ impl Severity {
 pub enum Onset {
     /// at a fixed tick
     Tick { tick: u64 },
+    /// `delay_ticks` after the task first enters any manipulation phase (pre-contact,
+    /// transport or appliance interaction), at or after `not_before`: placeable in every task
+    Manipulation { delay_ticks: u64, not_before: u64 },
     /// `delay_ticks` after the task first enters `phase` (at or after `not_before`)
     Phase {
         phase: Phase,
@@ -173,6 +177,10 @@ impl Perturbation {
             .transpose()?
             .unwrap_or(Severity::Medium);
         let onset = match at {
+            None if family == Family::JointOffset => Onset::Manipulation {
+                delay_ticks: 3,
+                not_before: 5,
+            },
             None => Onset::Phase {
                 phase: family.default_phase(),
                 delay_ticks: 3,
@@ -186,8 +194,16 @@ impl Perturbation {
                         "pre-contact" | "precontact" => Phase::PreContact,
                         "transport" => Phase::Transport,
                         "appliance" => Phase::ApplianceInteraction,
+                        "manipulation" => {
+                            return Ok(Perturbation {
+                                family,
+                                severity,
+                                onset: Onset::Manipulation { delay_ticks: 3, not_before: 5 },
+                                seed,
+                            })
+                        }
                         _ => anyhow::bail!(
-                            "unknown onset `{a}`: give a tick number or a phase (navigation, pre-contact, transport, appliance)"
+                            "unknown onset `{a}`: give a tick number or a phase (navigation, pre-contact, transport, appliance, manipulation)"
                         ),
                     };
                     Onset::Phase {
@@ -267,6 +283,20 @@ impl PerturbState {
         }
         let due = match self.spec.onset {
             Onset::Tick { tick: t } => tick >= t,
+            Onset::Manipulation {
+                delay_ticks,
+                not_before,
+            } => {
+                let manipulating = matches!(
+                    phase,
+                    Phase::PreContact | Phase::Transport | Phase::ApplianceInteraction
+                );
+                if manipulating && tick >= not_before && self.phase_entered.is_none() {
+                    self.phase_entered = Some(tick);
+                }
+                self.phase_entered
+                    .is_some_and(|t0| tick >= t0 + delay_ticks)
+            }
             Onset::Phase {
                 phase: p,
                 delay_ticks,
@@ -319,12 +349,12 @@ impl PerturbState {
             Family::JointOffset => {
                 let k = rng.gen_range(0..3);
                 let torque =
-                    sev.scale(40.0, 90.0, 140.0) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+                    sev.scale(80.0, 160.0, 260.0) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
                 self.applied = Applied::JointTorque {
                     dof: robot.arm[k].dadr,
                     torque,
                 };
-                self.active_until = tick + 10;
+                self.active_until = tick + sev.scale(10.0, 25.0, 40.0) as u64;
             }
             Family::MovedObject => {
                 if let Some(o) = obj {
