@@ -169,6 +169,15 @@ enum Command {
         #[arg(long)]
         assets: Option<PathBuf>,
     },
+    /// Plot a loss curve (a JSON array of per-step losses, as `train` writes) to PNG.
+    PlotLoss {
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "training loss")]
+        title: String,
+    },
     /// Throughput benchmarks.
     Bench {
         #[command(subcommand)]
@@ -621,6 +630,14 @@ fn run(cli: Cli) -> Result<()> {
             for p in study.write(&out)? {
                 println!("wrote {}", p.display());
             }
+        }
+        Command::PlotLoss { input, out, title } => {
+            let text = std::fs::read_to_string(&input)
+                .with_context(|| format!("reading {}", input.display()))?;
+            let losses: Vec<f64> = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not a JSON array of losses", input.display()))?;
+            checkvla::experiments::pipeline::write_loss_plot(&out, &title, &losses)?;
+            println!("wrote {}", out.display());
         }
         Command::Kitchen { seed, out, spec } => {
             let seed = parse_seed(&seed)?;

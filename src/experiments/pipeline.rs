@@ -588,3 +588,24 @@ pub fn verifier_stage(
     bar.inc(1);
     Ok(msg)
 }
+
+/// A loss curve as PNG: the raw per-step loss and a 100-step running mean.
+pub fn write_loss_plot(path: &Path, title: &str, losses: &[f64]) -> Result<()> {
+    let raw: Vec<[f64; 2]> = losses
+        .iter()
+        .enumerate()
+        .map(|(i, &l)| [i as f64 + 1.0, l])
+        .collect();
+    let w = 100usize.min(losses.len().max(1));
+    let smooth: Vec<[f64; 2]> = (w..=losses.len())
+        .map(|i| [i as f64, losses[i - w..i].iter().sum::<f64>() / w as f64])
+        .collect();
+    let plot = crate::report::plot::loss_curves_plot(
+        title,
+        &[
+            ("per step".to_string(), raw),
+            (format!("mean of {w}"), smooth),
+        ],
+    );
+    crate::report::plot::write_line_plot(path, &plot)
+}
