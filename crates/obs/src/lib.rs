@@ -73,7 +73,12 @@ impl Proprio {
     pub fn to_vec(&self) -> Vec<f32> {
         let mut v = Vec::with_capacity(16 + self.arm_q.len());
         v.extend_from_slice(&self.base_vel);
-        v.extend_from_slice(&[self.base_odom[0], self.base_odom[1], self.base_odom[2].sin(), self.base_odom[2].cos()]);
+        v.extend_from_slice(&[
+            self.base_odom[0],
+            self.base_odom[1],
+            self.base_odom[2].sin(),
+            self.base_odom[2].cos(),
+        ]);
         v.push(self.torso_m);
         v.extend_from_slice(&self.arm_q);
         v.push(self.gripper);
@@ -146,7 +151,11 @@ pub fn nominal_step(s: &Proprio, a: &[f32]) -> Proprio {
     use action::*;
     let a = |i: usize| a.get(i).copied().unwrap_or(0.0).clamp(-1.0, 1.0);
     let mut n = s.clone();
-    let (vx, vy, wz) = (a(0) * BASE_LIN_MPS, a(1) * BASE_LIN_MPS, a(2) * BASE_YAW_RADPS);
+    let (vx, vy, wz) = (
+        a(0) * BASE_LIN_MPS,
+        a(1) * BASE_LIN_MPS,
+        a(2) * BASE_YAW_RADPS,
+    );
     let yaw = s.base_odom[2];
     n.base_vel = [vx, vy, wz];
     n.base_odom[0] += (yaw.cos() * vx - yaw.sin() * vy) * DT_S;
@@ -169,7 +178,10 @@ mod tests {
 
     #[test]
     fn nominal_rollout_integrates_base_and_end_effector_commands() {
-        let s = Proprio { arm_q: vec![0.0; 5], ..Default::default() };
+        let s = Proprio {
+            arm_q: vec![0.0; 5],
+            ..Default::default()
+        };
         let mut a = vec![0.0; action::DIM];
         a[0] = 1.0;
         a[5] = 0.5;
@@ -198,7 +210,12 @@ pub enum TrajectoryLabel {
     /// unperturbed execution that failed; `onset_tick` from the automatic onset rule
     NaturalFailure { onset_tick: Option<u64> },
     /// a physics-level perturbation with annotated onset; `benign` shifts should not matter
-    Perturbed { family: String, severity: String, onset_tick: u64, benign: bool },
+    Perturbed {
+        family: String,
+        severity: String,
+        onset_tick: u64,
+        benign: bool,
+    },
 }
 
 /// A recorded episode: what the policy, encoder, world model and risk head train on.

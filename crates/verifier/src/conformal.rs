@@ -421,7 +421,10 @@ impl Calibration {
     /// Writes [`Calibration::to_json`] to `path` atomically (a temporary file beside it,
     /// then a rename), so an interrupted write never leaves a half calibration behind.
     pub fn save(&self, path: &Path) -> Result<(), ConformalError> {
-        let io = |source| ConformalError::Io { path: path.display().to_string(), source };
+        let io = |source| ConformalError::Io {
+            path: path.display().to_string(),
+            source,
+        };
         let tmp = path.with_extension("json.tmp");
         std::fs::write(&tmp, self.to_json()?).map_err(io)?;
         std::fs::rename(&tmp, path).map_err(io)
