@@ -399,9 +399,11 @@ pub fn pipeline(
         + preset.verifier.world_model.self_rollout_steps
         + preset.verifier.risk_head.steps;
     let mut bar = Progress::new("train verifier", total);
+    let memory = memory_summaries(&ckpt, settings, &train).context("rebuilding keyframe banks")?;
     let (models, _vrep) = train_verifier(
         &train,
         &held,
+        Some(&memory),
         &settings.verifier,
         settings.control.chunk_len,
         &preset.verifier,
@@ -509,7 +511,6 @@ pub fn verifier_stage(
     let dir = out.monitor();
     std::fs::create_dir_all(&dir)?;
     let cfg = &preset.verifier;
-    let mut bar = Progress::new(stage, 1);
     let read = |name: &str| -> Result<Vec<u8>> {
         let p = dir.join(name);
         std::fs::read(&p).with_context(|| {
@@ -521,8 +522,11 @@ pub fn verifier_stage(
     };
     let msg = match stage {
         "encoder" => {
+            let mut bar = Progress::new("train encoder", cfg.encoder.steps);
             let (enc, rep) =
-                checkvla_verifier::train::train_encoder(&nominal, &cfg.encoder, &mut |_| {})?;
+                checkvla_verifier::train::train_encoder(&nominal, &cfg.encoder, &mut |_| {
+                    bar.inc(1)
+                })?;
             std::fs::write(dir.join("encoder.safetensors"), enc.to_bytes())?;
             format!(
                 "encoder {}: loss {:.4} -> {:.4}",
@@ -536,8 +540,14 @@ pub fn verifier_stage(
             let mut wm_cfg = cfg.world_model.clone();
             wm_cfg.shuffle_actions =
                 cfg.variant == checkvla_verifier::monitor::MonitorVariant::ActionShuffled;
+            let mut bar = Progress::new(
+                "train world model",
+                wm_cfg.teacher_forcing_steps + wm_cfg.self_rollout_steps,
+            );
             let (wm, rep) =
-                checkvla_verifier::train::train_world_model(&nominal, &enc, &wm_cfg, &mut |_| {})?;
+                checkvla_verifier::train::train_world_model(&nominal, &enc, &wm_cfg, &mut |_| {
+                    bar.inc(1)
+                })?;
             std::fs::write(dir.join("world_model.safetensors"), wm.to_bytes())?;
             format!(
                 "world model {}: loss {:.4} -> {:.4}",
@@ -563,14 +573,21 @@ pub fn verifier_stage(
                 &models,
                 span_source,
             )?);
+            let (ckpt, _) = assets::load_policy(out)?;
+            let memory = memory_summaries(&ckpt, settings, &train)?;
             let episodes = checkvla_verifier::train::risk_episodes(
                 &models,
                 &train,
-                None,
+                Some(&memory),
                 &cfg.risk_head.onset,
             )?;
+            let mut risk_cfg = cfg.risk_head.clone();
+            risk_cfg.model.memory_dim = memory.iter().flatten().next().map_or(0, |m| m.len());
+            let mut bar = Progress::new("train risk head", risk_cfg.steps);
             let (risk, rep) =
-                checkvla_verifier::train::train_risk_head(&episodes, &cfg.risk_head, &mut |_| {})?;
+                checkvla_verifier::train::train_risk_head(&episodes, &risk_cfg, &mut |_| {
+                    bar.inc(1)
+                })?;
             models.risk_head = Some(risk);
             save_bundle(&models, &dir)?;
             format!(
@@ -585,7 +602,6 @@ pub fn verifier_stage(
             "unknown verifier stage `{other}`; valid: encoder, world-model, risk-head"
         ),
     };
-    bar.inc(1);
     Ok(msg)
 }
 
@@ -608,4 +624,43 @@ pub fn write_loss_plot(path: &Path, title: &str, losses: &[f64]) -> Result<()> {
         ],
     );
     crate::report::plot::write_line_plot(path, &plot)
+}
+
+/// m(ρ_t) for every tick of every trajectory: the policy's pooled features F_t written into a
+/// keyframe bank by the same filter the loop runs online, summarised per tick.
+pub fn memory_summaries(
+    ckpt: &PolicyCheckpoint,
+    settings: &Settings,
+    trajs: &[Trajectory],
+) -> Result<Vec<Vec<Vec<f32>>>> {
+    use checkvla_control::ChunkPolicy;
+    use rayon::prelude::*;
+    let runtime = PolicyRuntimeConfig {
+        detector_samples: 0,
+        ..Default::default()
+    };
+    trajs
+        .par_iter()
+        .map(|t| -> Result<Vec<Vec<f32>>> {
+            let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
+            let mut bank =
+                checkvla_memory::KeyframeBank::new(settings.memory.clone(), policy.token_dim())?;
+            let mut feature = Vec::new();
+            let mut out = Vec::with_capacity(t.observations.len());
+            for obs in &t.observations {
+                policy
+                    .features(obs, &mut feature)
+                    .map_err(|e| anyhow::anyhow!("policy features: {e}"))?;
+                let q =
+                    <checkvla_obs::Observation as checkvla_control::Observation>::joint_positions(
+                        obs,
+                    );
+                bank.observe(obs.tick, q, &feature)?;
+                let mut m = Vec::new();
+                bank.summary_vec(obs.tick, &mut m);
+                out.push(m);
+            }
+            Ok(out)
+        })
+        .collect()
 }

@@ -54,10 +54,12 @@ pub struct VerifierTrainReport {
 }
 
 /// Train φ, Ψ, span statistics and R. `train` holds every class of rollout; `heldout` holds
-/// nominal successes not used for Ψ (the span statistics are fitted on them).
+/// nominal successes not used for Ψ (the span statistics are fitted on them); `memory` holds
+/// m(ρ_t) per tick of every `train` trajectory (R then reads it; None: R ignores memory).
 pub fn train_verifier(
     train: &[Trajectory],
     heldout: &[Trajectory],
+    memory: Option<&[Vec<Vec<f32>>]>,
     verifier: &VerifierConfig,
     chunk_len: usize,
     cfg: &VerifierTrainConfig,
@@ -90,8 +92,11 @@ pub fn train_verifier(
     let held: Vec<Trajectory> = heldout.iter().filter(|t| t.success).cloned().collect();
     let span_source = if held.is_empty() { &nominal } else { &held };
     models.span_stats = Some(fit_span_stats(&models, span_source)?);
-    let episodes = risk_episodes(&models, train, None, &cfg.risk_head.onset)?;
+    let episodes = risk_episodes(&models, train, memory, &cfg.risk_head.onset)?;
     let mut risk_cfg = cfg.risk_head.clone();
+    risk_cfg.model.memory_dim = memory
+        .and_then(|m| m.iter().flatten().next())
+        .map_or(0, |m| m.len());
     if cfg.variant == MonitorVariant::Instantaneous {
         risk_cfg.model.window = 1;
     }
