@@ -2,9 +2,8 @@
 //! execution mode, in parallel, with the trained policy and the calibrated verifier. Each
 //! episode's row is appended to `--out` as it finishes (resumable); the summary follows.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use checkvla_control::toy::ScriptedMonitor;
@@ -44,21 +43,7 @@ pub fn mode_name(m: ExecutionMode) -> &'static str {
 }
 
 /// Kitchen worlds compiled once and shared by every episode that uses them.
-#[derive(Default)]
-pub struct WorldCache {
-    worlds: Mutex<HashMap<u64, Arc<KitchenWorld>>>,
-}
-
-impl WorldCache {
-    pub fn get(&self, seed: u64) -> Result<Arc<KitchenWorld>> {
-        if let Some(w) = self.worlds.lock().unwrap().get(&seed) {
-            return Ok(Arc::clone(w));
-        }
-        let w = Arc::new(KitchenWorld::build(seed)?);
-        self.worlds.lock().unwrap().insert(seed, Arc::clone(&w));
-        Ok(w)
-    }
-}
+pub use super::compare::WorldCache;
 
 /// Kitchens of `split` that can host `task` (the task object exists there), in seed order.
 pub fn host_kitchens(task: &crate::kitchen::tasks::TaskDef, split: Split, n: usize) -> Vec<u64> {
