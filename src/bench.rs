@@ -102,9 +102,9 @@ pub struct LoopBench {
     pub throughput_ratio: f64,
 }
 
-/// Run `specs` one after another on this thread with the full loop, then step each episode's
-/// kitchen raw for as many physics steps as that episode used (controls held at the home
-/// posture), and compare.
+/// Run `specs` one after another on this thread with the full loop, recording every physics
+/// substep's controls; then restore each episode's initial state and replay exactly those
+/// controls through raw mj_step (the same trajectory, the same contacts), and compare.
 pub fn loop_vs_physics(
     specs: &[crate::experiments::episode::EpisodeSpec],
     settings: &crate::settings::Settings,
@@ -118,16 +118,19 @@ pub fn loop_vs_physics(
     for spec in specs {
         let world = cache.get(spec.kitchen_seed)?;
         let t0 = Instant::now();
-        let r = crate::experiments::run::run_spec(&world, spec, settings, models, None)?;
+        let (r, env) =
+            crate::experiments::run::run_spec_recording_ctrl(&world, spec, settings, models)?;
         loop_s += t0.elapsed().as_secs_f64();
         ticks += r.ticks;
-        let n = r.ticks * world.substeps as u64;
-        steps += n;
+        let kitchen = env.env.as_ref().context("episode env")?;
+        let ctrls = kitchen.ctrl_log.as_ref().context("control log")?;
+        let initial = env.initial_physics.as_ref().context("initial state")?;
+        steps += ctrls.len() as u64;
         let mut data = Data::new(&world.model)?;
-        let home = world.spec.robot.home_ctrl();
-        data.ctrl_mut().copy_from_slice(&home);
+        data.restore(initial)?;
         let t1 = Instant::now();
-        for _ in 0..n {
+        for c in ctrls {
+            data.ctrl_mut().copy_from_slice(c);
             data.step()?;
         }
         raw_s += t1.elapsed().as_secs_f64();

@@ -134,6 +134,8 @@ pub struct Recording {
     pub poses: bool,
     /// every observation and executed action (for training rollouts)
     pub trajectory: bool,
+    /// the state after reset and every substep's controls (for benchmarks)
+    pub ctrl: bool,
 }
 
 /// Run one episode of `spec` in a fresh kitchen env and hand back the env and the loop's
@@ -164,6 +166,7 @@ where
     );
     env.record_poses = recording.poses;
     env.record_trajectory = recording.trajectory;
+    env.record_ctrl = recording.ctrl;
     let mut sink = VecSink::default();
     let opts = RunOptions {
         seed: spec.episode_seed,
@@ -211,7 +214,7 @@ where
         Recording {
             trace: trace || log.is_some(),
             poses: log.is_some(),
-            trajectory: false,
+            ..Default::default()
         },
     )?;
     let outcome_record = record;

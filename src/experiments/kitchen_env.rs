@@ -52,6 +52,9 @@ pub struct KitchenLoopEnv {
     pub scene: Vec<crate::log::GeomPrimitive>,
     /// record every observation and executed action (for training rollouts)
     pub record_trajectory: bool,
+    /// record the physics state after reset and every substep's controls (for benchmarks)
+    pub record_ctrl: bool,
+    pub initial_physics: Option<crate::mujoco::Snapshot>,
     pub observations: Vec<Observation>,
     pub actions: Vec<Vec<f32>>,
     groups: Vec<ChannelGroup>,
@@ -75,6 +78,8 @@ impl KitchenLoopEnv {
             poses: Vec::new(),
             scene: Vec::new(),
             record_trajectory: false,
+            record_ctrl: false,
+            initial_physics: None,
             observations: Vec::new(),
             actions: Vec::new(),
             groups: channel_groups(),
@@ -116,6 +121,10 @@ impl Env for KitchenLoopEnv {
         self.poses.clear();
         self.observations.clear();
         self.actions.clear();
+        if self.record_ctrl {
+            env.ctrl_log = Some(Vec::new());
+            self.initial_physics = Some(env.data.snapshot());
+        }
         if self.record_poses {
             self.scene = super::episode::scene_geoms(&self.world, &env.data);
             self.poses

@@ -152,6 +152,32 @@ pub fn run_spec(
     Ok(r)
 }
 
+/// [`run_spec`] keeping the initial physics state and every substep's controls (benchmarks).
+pub fn run_spec_recording_ctrl(
+    world: &Arc<KitchenWorld>,
+    spec: &EpisodeSpec,
+    settings: &Settings,
+    models: &Models,
+) -> Result<(EpisodeResult, super::kitchen_env::KitchenLoopEnv)> {
+    use super::episode::{run_in_env, Recording};
+    let mut policy = CheckVlaPolicy::new(models.policy.clone(), models.runtime.clone())?;
+    let rec = Recording {
+        ctrl: true,
+        ..Default::default()
+    };
+    let (r, _, env, _) = match &models.monitor {
+        Some(m) => {
+            let mut monitor = CheckVlaMonitor::new(Arc::clone(m), models.trigger.clone())?;
+            run_in_env(world, spec, settings, &mut policy, &mut monitor, rec)?
+        }
+        None => {
+            let mut monitor = ScriptedMonitor::new([], 0.0);
+            run_in_env(world, spec, settings, &mut policy, &mut monitor, rec)?
+        }
+    };
+    Ok((r, env))
+}
+
 /// The summary line(s) of a run.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RunSummary {

@@ -124,6 +124,9 @@ pub struct KitchenEnv {
     pub targets: ArmTargets,
     pub start_pose: Pose2,
     pub perturb: Option<PerturbState>,
+    /// when set, the controls of every physics substep are appended here (benchmarks replay
+    /// them through raw mj_step); not part of snapshots
+    pub ctrl_log: Option<Vec<Vec<f64>>>,
     head_cam: RayCamera,
     wrist_cam: RayCamera,
     jacp: Vec<f64>,
@@ -236,6 +239,7 @@ impl KitchenEnv {
                 yaw_rad: 0.0,
             },
             perturb: None,
+            ctrl_log: None,
             head_cam,
             wrist_cam,
             jacp: vec![0.0; 3 * nv],
@@ -689,6 +693,9 @@ impl KitchenEnv {
             }
             if let Some(p) = self.perturb.as_mut() {
                 p.before_substep(&mut self.data, self.tick);
+            }
+            if let Some(log) = self.ctrl_log.as_mut() {
+                log.push(self.data.ctrl().to_vec());
             }
             let r = self.data.step()?;
             if r.is_unstable() {
