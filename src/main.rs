@@ -488,8 +488,16 @@ fn run(cli: Cli) -> Result<()> {
                 None => {
                     let cmd = std::env::args().collect::<Vec<_>>().join(" ");
                     let m = pipeline::pipeline(&out, &work, &p, &settings, seed, &cmd)?;
-                    for l in m.calibration.lines() {
-                        println!("{l}");
+                    match (&m.calibration, &m.calibration_error) {
+                        (Some(c), _) => {
+                            for l in c.lines() {
+                                println!("{l}");
+                            }
+                        }
+                        (None, Some(e)) => eprintln!(
+                            "warning: no calibration was made ({e}); open-loop, periodic and shadow runs work, checkvla mode needs `checkvla calibrate` with a policy that succeeds"
+                        ),
+                        (None, None) => {}
                     }
                     println!(
                         "assets written to {} (manifest {})",

@@ -136,6 +136,11 @@ pub fn train_policy_stage(
         out.root.join("checkpoints/policy_loss.json"),
         serde_json::to_string(&losses)?,
     )?;
+    write_loss_plot(
+        &out.root.join("checkpoints/policy_loss.png"),
+        "policy flow-matching loss",
+        &losses,
+    )?;
     Ok((ckpt, hash, losses))
 }
 
@@ -363,7 +368,9 @@ pub struct PipelineManifest {
     pub monitor: BTreeMap<String, String>,
     pub demonstrations: BTreeMap<String, usize>,
     pub rollouts: BTreeMap<String, usize>,
-    pub calibration: CalibrationReport,
+    /// None when no calibration could be made (see `calibration_error`)
+    pub calibration: Option<CalibrationReport>,
+    pub calibration_error: Option<String>,
 }
 
 /// Run the whole pipeline into `out`, using `work` for the datasets.
@@ -414,7 +421,9 @@ pub fn pipeline(
     .context("training the verifier")?;
     save_bundle(&models, &out.monitor())?;
     let models = Arc::new(models);
-    let report = calibrate_stage(
+    // a policy that never succeeds leaves nothing to calibrate on: the assets are still
+    // written, the manifest says why there is no calibration, and `run` refuses checkvla mode
+    let (report, calibration_error) = match calibrate_stage(
         out,
         &ckpt,
         &policy_hash,
@@ -422,8 +431,10 @@ pub fn pipeline(
         &tasks,
         settings,
         &preset.calibrate,
-    )
-    .context("calibrating")?;
+    ) {
+        Ok(r) => (Some(r), None),
+        Err(e) => (None, Some(format!("{e:#}"))),
+    };
     let manifest = PipelineManifest {
         command: command.to_string(),
         preset: preset.clone(),
@@ -434,6 +445,7 @@ pub fn pipeline(
         demonstrations: creport.kept,
         rollouts: counts,
         calibration: report,
+        calibration_error,
     };
     std::fs::write(out.manifest(), serde_json::to_string_pretty(&manifest)?)?;
     std::fs::write(

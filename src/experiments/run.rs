@@ -109,6 +109,8 @@ impl Models {
             let m = assets::load_monitor(paths)?;
             let trigger = match mode {
                 ExecutionMode::Periodic => Trigger::Shadow,
+                // shadow runs log risk; with a calibration they also log would-be alarms
+                ExecutionMode::Shadow if !paths.calibration().exists() => Trigger::Shadow,
                 _ => {
                     let expected = assets::provenance(&policy_hash, &m, &settings.hash());
                     Trigger::Conformal(assets::load_calibration(paths, &expected)?)
