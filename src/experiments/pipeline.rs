@@ -406,6 +406,11 @@ pub fn pipeline(
         + preset.verifier.world_model.self_rollout_steps
         + preset.verifier.risk_head.steps;
     let mut bar = Progress::new("train verifier", total);
+    // The policy's nominal successes are few at CPU scale, so the expert demonstrations (also
+    // nominal successes in training kitchens) join them as nominal data for φ, Ψ and as
+    // negatives for R. Span statistics and calibration still use policy episodes only.
+    let mut train = train;
+    train.extend(crate::dataset::read_all(&demos_dir)?);
     let memory = memory_summaries(&ckpt, settings, &train).context("rebuilding keyframe banks")?;
     let (models, _vrep) = train_verifier(
         &train,

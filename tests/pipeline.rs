@@ -1,0 +1,56 @@
+//! The whole training pipeline at smoke size: collect → policy → rollouts → verifier →
+//! calibration attempt, into a fresh assets folder that `run` can load.
+
+use std::path::Path;
+
+use checkvla::experiments::assets::{self, AssetPaths};
+use checkvla::experiments::pipeline::{pipeline, Preset};
+use checkvla::experiments::run::{episode_specs, run_spec, Models, WorldCache};
+use checkvla::settings::Settings;
+use checkvla_control::ExecutionMode;
+
+#[test]
+fn the_smoke_pipeline_writes_assets_that_load_and_run() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut preset: Preset =
+        checkvla::config::resolve(Some(&root.join("configs/presets/smoke.toml")), &[]).unwrap();
+    preset.tasks = vec!["press-microwave-button".into()];
+    preset.collect.demos_per_task = 3;
+    preset.policy.steps = 60;
+    preset.rollouts.unperturbed = 4;
+    preset.rollouts.perturbed = 2;
+    preset.rollouts.heldout = 2;
+    preset.calibrate.n_fit = 3;
+    preset.calibrate.n_cal = 3;
+    preset.calibrate.n_holdout = 2;
+    let dir = std::env::temp_dir().join(format!("checkvla-pipeline-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = AssetPaths::new(&dir.join("assets"));
+    let settings = Settings::default();
+    let m = pipeline(&out, &dir.join("work"), &preset, &settings, 3, "test").unwrap();
+    assert_eq!(m.demonstrations.get("press-microwave-button"), Some(&3));
+    assert_eq!(m.rollouts.values().sum::<usize>(), 8);
+    assert!(m.calibration.is_some() || m.calibration_error.is_some());
+    assert!(out.manifest().exists() && out.policy().exists());
+    assert!(dir.join("assets/checkpoints/policy_loss.png").exists());
+    // the checkpoints load, and a calibration (if one was made) matches them
+    let (_, hash) = assets::load_policy(&out).unwrap();
+    let monitor = assets::load_monitor(&out).unwrap();
+    if m.calibration.is_some() {
+        assets::load_calibration(&out, &assets::provenance(&hash, &monitor, &settings.hash()))
+            .unwrap();
+    }
+    let models = Models::load(&out, ExecutionMode::Shadow, &settings).unwrap();
+    let spec = &episode_specs(
+        "press-microwave-button",
+        ExecutionMode::Shadow,
+        1,
+        0,
+        None,
+        checkvla::kitchen::Split::Test,
+    )
+    .unwrap()[0];
+    let world = WorldCache::default().get(spec.kitchen_seed).unwrap();
+    let r = run_spec(&world, spec, &settings, &models, None).unwrap();
+    assert!(r.ticks > 0 && r.policy_calls >= 1);
+}
