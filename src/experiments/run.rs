@@ -240,6 +240,14 @@ pub fn run(args: &RunArgs, settings: &Settings) -> Result<(Vec<EpisodeResult>, R
         Split::Test,
     )?;
     let models = Models::load(&args.assets, args.mode, settings)?;
+    if let Trigger::Conformal(c) = &models.trigger {
+        if c.quantile.infinite {
+            eprintln!(
+                "note: the calibration's q̂_α is +∞ (index {} > n = {}): the verifier runs but cannot trigger; recalibrate with a policy that succeeds more often",
+                c.quantile.index, c.quantile.n
+            );
+        }
+    }
     let cache = WorldCache::default();
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
