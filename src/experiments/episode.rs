@@ -158,6 +158,9 @@ where
         .as_deref()
         .map(|p| Perturbation::parse(p, spec.episode_seed))
         .transpose()?;
+    if let Some(p) = &perturbation {
+        p.check_applicable(&task)?;
+    }
     let mut env = KitchenLoopEnv::new(
         Arc::clone(world),
         task.clone(),

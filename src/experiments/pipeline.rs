@@ -166,11 +166,17 @@ pub fn rollouts_stage(
             let kitchens = host_kitchens(task, Split::Train, cfg.kitchens.max(1));
             let perturbation = (i >= cfg.unperturbed + cfg.heldout).then(|| {
                 let j = i - cfg.unperturbed - cfg.heldout;
-                let fam = Family::ALL[j % Family::ALL.len()];
+                // families balanced by index among those that make sense for the task
+                let fams: Vec<Family> = Family::ALL
+                    .iter()
+                    .copied()
+                    .filter(|f| task.needs_object() || !f.needs_task_object())
+                    .collect();
+                let fam = fams[j % fams.len()];
                 format!(
                     "{}:medium@{}",
                     fam.as_str(),
-                    phases[(j / Family::ALL.len()) % phases.len()]
+                    phases[(j / fams.len()) % phases.len()]
                 )
             });
             EpisodeSpec {

@@ -229,7 +229,9 @@ pub struct RunArgs {
 
 pub fn run(args: &RunArgs, settings: &Settings) -> Result<(Vec<EpisodeResult>, RunSummary)> {
     if let Some(p) = &args.perturb {
-        crate::kitchen::perturb::Perturbation::parse(p, 0)?; // validate before loading anything
+        // validate before loading anything
+        let p = crate::kitchen::perturb::Perturbation::parse(p, 0)?;
+        p.check_applicable(&crate::kitchen::tasks::task(&args.task)?)?;
     }
     let specs = episode_specs(
         &args.task,

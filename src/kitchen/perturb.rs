@@ -50,6 +50,13 @@ impl Family {
         Family::IrrelevantObject,
         Family::SmallDisplacement,
     ];
+    /// Families that act on the task object (meaningless for tasks without one).
+    pub fn needs_task_object(self) -> bool {
+        matches!(
+            self,
+            Family::ObjectImpulse | Family::MovedObject | Family::GraspSlip
+        )
+    }
     pub fn is_benign(self) -> bool {
         matches!(
             self,
@@ -220,6 +227,18 @@ impl Perturbation {
             onset,
             seed,
         })
+    }
+
+    /// Refuse families that act on the task object for tasks without one.
+    pub fn check_applicable(&self, task: &super::tasks::TaskDef) -> anyhow::Result<()> {
+        if self.family.needs_task_object() && !task.needs_object() {
+            anyhow::bail!(
+                "perturbation family {} acts on the task object, and task {} has none; use base-impulse, joint-offset or a benign family",
+                self.family.as_str(),
+                task.name
+            );
+        }
+        Ok(())
     }
 
     pub fn label(&self) -> String {
