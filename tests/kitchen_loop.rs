@@ -121,7 +121,7 @@ fn a_rollout_is_recorded_as_a_labelled_trajectory() {
     assert_eq!(t.chunk_starts[0], 0);
     assert!(matches!(t.label, TrajectoryLabel::NaturalFailure { .. }));
     let mut p = spec(ExecutionMode::OpenLoop);
-    p.perturbation = Some("moved-object:heavy@15".into());
+    p.perturbation = Some("base-impulse:heavy@15".into());
     let (t, _) = rollout(&world, &p, &settings, &mut policy, &mut monitor).unwrap();
     assert!(
         matches!(
