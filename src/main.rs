@@ -573,16 +573,11 @@ fn run(cli: Cli) -> Result<()> {
             out,
             assets,
         } => {
-            use checkvla::experiments::{assets::AssetPaths, compare, run};
+            use checkvla::experiments::compare;
             let settings = checkvla::settings::Settings::default();
-            let paths = assets
-                .map(|p| AssetPaths::new(&p))
-                .unwrap_or_else(AssetPaths::shipped);
-            let models =
-                run::Models::load(&paths, checkvla_control::ExecutionMode::CheckVla, &settings)?;
-            let def = checkvla::kitchen::tasks::task(&task[0])?;
-            let ks = run::host_kitchens(&def, checkvla::kitchen::Split::Test, kitchens);
-            let units = compare::paired_specs(&task, &ks, episodes, parse_seed(&seed)?, &perturb)?;
+            let (models, units) = paired_units(
+                assets, &settings, &task, kitchens, episodes, &seed, &perturb,
+            )?;
             let (make_policy, make_monitor) = factories(&models)?;
             std::fs::create_dir_all(&out)?;
             let c = compare::run_kitchen_comparison(
@@ -607,7 +602,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
             assets,
         } => {
-            use checkvla::experiments::{assets::AssetPaths, compare, paired, run};
+            use checkvla::experiments::paired;
             let settings = checkvla::settings::Settings::default();
             let d_lats: Vec<u32> = d_lat
                 .split(',')
@@ -617,14 +612,9 @@ fn run(cli: Cli) -> Result<()> {
                     })
                 })
                 .collect::<Result<_>>()?;
-            let paths = assets
-                .map(|p| AssetPaths::new(&p))
-                .unwrap_or_else(AssetPaths::shipped);
-            let models =
-                run::Models::load(&paths, checkvla_control::ExecutionMode::CheckVla, &settings)?;
-            let def = checkvla::kitchen::tasks::task(&task[0])?;
-            let ks = run::host_kitchens(&def, checkvla::kitchen::Split::Test, kitchens);
-            let units = compare::paired_specs(&task, &ks, episodes, parse_seed(&seed)?, &perturb)?;
+            let (models, units) = paired_units(
+                assets, &settings, &task, kitchens, episodes, &seed, &perturb,
+            )?;
             let (make_policy, make_monitor) = factories(&models)?;
             std::fs::create_dir_all(&out)?;
             let study = paired::run_kitchen_branch_study(
@@ -805,4 +795,29 @@ fn factories(
             .expect("validated above")
     };
     Ok((make_policy, make_monitor))
+}
+
+/// The checkpoints and the paired units (test-split kitchens that host the first task) of a
+/// `compare` or `sweep-latency` run.
+fn paired_units(
+    assets: Option<PathBuf>,
+    settings: &checkvla::settings::Settings,
+    tasks: &[String],
+    kitchens: usize,
+    episodes: usize,
+    seed: &str,
+    perturb: &[String],
+) -> Result<(
+    checkvla::experiments::run::Models,
+    Vec<checkvla::experiments::compare::PairedSpec>,
+)> {
+    use checkvla::experiments::{assets::AssetPaths, compare, run};
+    let paths = assets
+        .map(|p| AssetPaths::new(&p))
+        .unwrap_or_else(AssetPaths::shipped);
+    let models = run::Models::load(&paths, checkvla_control::ExecutionMode::CheckVla, settings)?;
+    let def = checkvla::kitchen::tasks::task(&tasks[0])?;
+    let ks = run::host_kitchens(&def, checkvla::kitchen::Split::Test, kitchens);
+    let units = compare::paired_specs(tasks, &ks, episodes, parse_seed(seed)?, perturb)?;
+    Ok((models, units))
 }
