@@ -4,12 +4,9 @@
 //! Trained once by denoising reconstruction (see [`crate::train::train_encoder`]), then frozen;
 //! its checkpoint hash is its version. It is not the policy's encoder and shares no weights.
 
-use std::collections::BTreeMap;
-
 use checkvla_nn::{
-    content_hash, gelu_backward, gelu_forward, load_safetensors_bytes, mse_loss,
-    to_safetensors_bytes, BlockActs, BlockConfig, Buf, Grads, LayerNorm, Linear, LnCache, Mask,
-    ParamStore, Params, Scalar, TransformerBlock,
+    content_hash, gelu_backward, gelu_forward, mse_loss, BlockActs, BlockConfig, Buf, Grads,
+    LayerNorm, Linear, LnCache, Mask, ParamStore, Params, Scalar, TransformerBlock,
 };
 use checkvla_obs::{EntityKind, Observation, Seen};
 use faer::prelude::ReborrowMut;
@@ -19,7 +16,7 @@ use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{bad_config, VerifierError};
-use crate::util::{col, col_mut, config_from_metadata, hash_text, mean_cols, proprio_features};
+use crate::util::{col, col_mut, hash_text, mean_cols, proprio_features};
 
 /// Numeric features of one entity token besides its category code:
 /// kind one-hot (2), seen one-hot (3), p_in_base (3), sin/cos yaw (2), 5·half_size (3),
@@ -603,22 +600,17 @@ impl<T: Scalar> Encoder<T> {
 
     /// Serialises the parameters with the config as metadata (`model` = "encoder").
     pub fn to_bytes(&self) -> Vec<u8> {
-        let mut meta = BTreeMap::new();
-        meta.insert("model".into(), "encoder".into());
-        meta.insert(
-            "config".into(),
-            serde_json::to_string(&self.cfg).expect("config serialises"),
-        );
-        to_safetensors_bytes(&self.store, &meta)
+        crate::util::model_to_bytes(&self.store, "encoder", &self.cfg)
     }
 
     /// Rebuilds an encoder from [`Encoder::to_bytes`] output; `version` is its content hash.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, VerifierError> {
-        let cfg: EncoderConfig = config_from_metadata(bytes, "encoder")?;
-        let mut e = Encoder::new(cfg)?;
-        let loaded = load_safetensors_bytes(&mut e.store, bytes)?;
-        e.version = Some(loaded.hash);
-        Ok(e)
+        let (mut m, hash) =
+            crate::util::model_from_bytes(bytes, "encoder", Encoder::new, |m: &mut Self| {
+                &mut m.store
+            })?;
+        m.version = Some(hash);
+        Ok(m)
     }
 
     /// Writes the checkpoint; sets and returns the version hash.

@@ -4,12 +4,9 @@
 //! r_t reads only tuples τ ≤ t. Training objective and data live in `train`; thresholds in
 //! `conformal`.
 
-use std::collections::BTreeMap;
-
 use checkvla_nn::{
-    content_hash, load_safetensors_bytes, to_safetensors_bytes, BlockActs, BlockConfig, Buf,
-    Embedding, Grads, Init, LayerNorm, Linear, LnCache, Mask, ParamStore, Params, Scalar,
-    TransformerBlock,
+    content_hash, BlockActs, BlockConfig, Buf, Embedding, Grads, Init, LayerNorm, Linear, LnCache,
+    Mask, ParamStore, Params, Scalar, TransformerBlock,
 };
 use faer::MatRef;
 use rand::Rng;
@@ -17,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::discrepancy::{MonitorTuple, TupleWindow};
 use crate::error::{bad_config, VerifierError};
-use crate::util::{col, col_mut, config_from_metadata};
+use crate::util::{col, col_mut};
 
 /// Features per window token: x_τ (4) and a flag that is 1 on real tuples, 0 on padding.
 pub const TOKEN_FEATURES: usize = 5;
@@ -408,20 +405,15 @@ impl<T: Scalar> RiskHead<T> {
     }
 
     pub fn to_bytes(&self) -> Vec<u8> {
-        let mut meta = BTreeMap::new();
-        meta.insert("model".into(), "risk_head".into());
-        meta.insert(
-            "config".into(),
-            serde_json::to_string(&self.cfg).expect("config serialises"),
-        );
-        to_safetensors_bytes(&self.store, &meta)
+        crate::util::model_to_bytes(&self.store, "risk_head", &self.cfg)
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, VerifierError> {
-        let cfg: RiskHeadConfig = config_from_metadata(bytes, "risk_head")?;
-        let mut m = RiskHead::new(cfg)?;
-        let loaded = load_safetensors_bytes(&mut m.store, bytes)?;
-        m.version = Some(loaded.hash);
+        let (mut m, hash) =
+            crate::util::model_from_bytes(bytes, "risk_head", RiskHead::new, |m: &mut Self| {
+                &mut m.store
+            })?;
+        m.version = Some(hash);
         Ok(m)
     }
 

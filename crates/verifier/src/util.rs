@@ -108,6 +108,37 @@ pub(crate) fn safetensors_metadata(
 }
 
 /// The model config stored under `config` in a checkpoint's metadata, checked against `kind`.
+/// Checkpoint bytes of a model: its parameters with `model` = `kind` and the serialised
+/// config as metadata (what [`config_from_metadata`] reads back).
+pub(crate) fn model_to_bytes<T: Scalar, C: serde::Serialize>(
+    store: &checkvla_nn::ParamStore<T>,
+    kind: &str,
+    cfg: &C,
+) -> Vec<u8> {
+    let mut meta = BTreeMap::new();
+    meta.insert("model".into(), kind.to_string());
+    meta.insert(
+        "config".into(),
+        serde_json::to_string(cfg).expect("config serialises"),
+    );
+    checkvla_nn::to_safetensors_bytes(store, &meta)
+}
+
+/// Rebuild a model from [`model_to_bytes`] output: read its config, build it with `build`,
+/// load the parameters into the store `store_of` points at; returns the model and the
+/// checkpoint's content hash (its version).
+pub(crate) fn model_from_bytes<T: Scalar, C: serde::de::DeserializeOwned, M>(
+    bytes: &[u8],
+    kind: &str,
+    build: impl FnOnce(C) -> Result<M, VerifierError>,
+    store_of: impl FnOnce(&mut M) -> &mut checkvla_nn::ParamStore<T>,
+) -> Result<(M, String), VerifierError> {
+    let cfg: C = config_from_metadata(bytes, kind)?;
+    let mut m = build(cfg)?;
+    let loaded = checkvla_nn::load_safetensors_bytes(store_of(&mut m), bytes)?;
+    Ok((m, loaded.hash))
+}
+
 pub(crate) fn config_from_metadata<C: serde::de::DeserializeOwned>(
     bytes: &[u8],
     kind: &str,

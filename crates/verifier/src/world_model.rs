@@ -4,19 +4,17 @@
 //! self-rollout (context detached), and a KV-cached rollout for run time. It does not know
 //! about chunks or the prediction store (the monitor decides what to roll out).
 
-use std::collections::BTreeMap;
-
 use checkvla_nn::{
-    attention_forward, content_hash, gelu_forward, huber_loss, load_safetensors_bytes,
-    to_safetensors_bytes, AttnDims, BlockActs, BlockConfig, BlockNorm, Buf, Embedding, Grads, Init,
-    LayerNorm, Linear, LnCache, Mask, ParamStore, Params, Scalar, TransformerBlock,
+    attention_forward, content_hash, gelu_forward, huber_loss, AttnDims, BlockActs, BlockConfig,
+    BlockNorm, Buf, Embedding, Grads, Init, LayerNorm, Linear, LnCache, Mask, ParamStore, Params,
+    Scalar, TransformerBlock,
 };
 use faer::MatRef;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{bad_config, VerifierError};
-use crate::util::{col, col_mut, config_from_metadata};
+use crate::util::{col, col_mut};
 
 /// What Ψ is conditioned on besides the anchor feature.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -668,20 +666,17 @@ impl<T: Scalar> WorldModel<T> {
 
     /// Checkpoint bytes with the config as metadata (`model` = "world_model").
     pub fn to_bytes(&self) -> Vec<u8> {
-        let mut meta = BTreeMap::new();
-        meta.insert("model".into(), "world_model".into());
-        meta.insert(
-            "config".into(),
-            serde_json::to_string(&self.cfg).expect("config serialises"),
-        );
-        to_safetensors_bytes(&self.store, &meta)
+        crate::util::model_to_bytes(&self.store, "world_model", &self.cfg)
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, VerifierError> {
-        let cfg: WorldModelConfig = config_from_metadata(bytes, "world_model")?;
-        let mut m = WorldModel::new(cfg)?;
-        let loaded = load_safetensors_bytes(&mut m.store, bytes)?;
-        m.version = Some(loaded.hash);
+        let (mut m, hash) = crate::util::model_from_bytes(
+            bytes,
+            "world_model",
+            WorldModel::new,
+            |m: &mut Self| &mut m.store,
+        )?;
+        m.version = Some(hash);
         Ok(m)
     }
 
