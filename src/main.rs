@@ -55,6 +55,9 @@ enum Command {
         /// override one config key, e.g. --set control.s_min_ticks=4 (repeatable)
         #[arg(long = "set")]
         sets: Vec<String>,
+        /// kitchen split the episodes run on: test (held out), train, val or calib
+        #[arg(long, default_value = "test")]
+        split: String,
     },
     /// Run the scripted expert (privileged state) on test-split kitchens.
     Expert {
@@ -83,8 +86,13 @@ enum Command {
         demos: usize,
         #[arg(long, default_value = "0")]
         seed: String,
-        #[arg(long, default_value_t = 0.1)]
+        /// std of the per-tick noise on executed actions; labels stay the expert's clean
+        /// actions, so any noise makes 50-step chunk targets partly unpredictable (see README)
+        #[arg(long, default_value_t = 0.0)]
         noise: f64,
+        /// distinct training kitchens per task
+        #[arg(long, default_value_t = 70)]
+        kitchens: usize,
     },
     /// Train: the whole pipeline (collect, policy, verifier, calibration) with a preset, or
     /// one stage.
@@ -287,8 +295,10 @@ fn run(cli: Cli) -> Result<()> {
             assets,
             config,
             sets,
+            split,
         } => {
             use checkvla::experiments::{assets::AssetPaths, run};
+            let split = checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
             let mut settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
             if let Some(d) = d_lat {
                 settings.control.d_lat_ticks = d;
@@ -306,6 +316,7 @@ fn run(cli: Cli) -> Result<()> {
                 assets: assets
                     .map(|p| AssetPaths::new(&p))
                     .unwrap_or_else(AssetPaths::shipped),
+                split,
             };
             let (rows, summary) = run::run(&args, &settings)?;
             for r in &rows {
@@ -405,6 +416,7 @@ fn run(cli: Cli) -> Result<()> {
             demos,
             seed,
             noise,
+            kitchens,
         } => {
             use checkvla::experiments::collect::{collect, training_tasks, CollectConfig};
             let tasks = if task.is_empty() {
@@ -417,6 +429,7 @@ fn run(cli: Cli) -> Result<()> {
             let cfg = CollectConfig {
                 demos_per_task: demos,
                 noise_std: noise,
+                kitchens_per_task: kitchens,
                 ..Default::default()
             };
             let settings = checkvla::settings::Settings::default();

@@ -38,9 +38,9 @@ impl Default for CollectConfig {
     fn default() -> Self {
         CollectConfig {
             demos_per_task: 20,
-            noise_std: 0.1,
+            noise_std: 0.0,
             max_attempts_factor: 3,
-            kitchens_per_task: 20,
+            kitchens_per_task: 70,
             chunk_len: 50,
         }
     }

@@ -225,6 +225,8 @@ pub struct RunArgs {
     pub log: Option<PathBuf>,
     pub out: Option<PathBuf>,
     pub assets: AssetPaths,
+    /// Kitchens the episodes run on (test by default; train shows how well the policy fits).
+    pub split: Split,
 }
 
 pub fn run(args: &RunArgs, settings: &Settings) -> Result<(Vec<EpisodeResult>, RunSummary)> {
@@ -239,7 +241,7 @@ pub fn run(args: &RunArgs, settings: &Settings) -> Result<(Vec<EpisodeResult>, R
         args.episodes,
         args.seed,
         args.perturb.as_deref(),
-        Split::Test,
+        args.split,
     )?;
     let models = Models::load(&args.assets, args.mode, settings)?;
     if let Trigger::Conformal(c) = &models.trigger {

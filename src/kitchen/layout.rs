@@ -59,6 +59,14 @@ impl Split {
             Split::Test => "test",
         }
     }
+
+    /// Parses `train`, `val`, `calib` or `test`; the error lists the valid names.
+    pub fn parse(name: &str) -> Result<Split, String> {
+        Split::ALL
+            .into_iter()
+            .find(|s| s.as_str() == name)
+            .ok_or_else(|| format!("unknown split `{name}`: valid splits are train, val, calib, test"))
+    }
 }
 
 /// splitmix64 finaliser: a fixed, well-mixed 64-bit hash.
