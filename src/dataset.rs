@@ -151,6 +151,7 @@ mod tests {
             success: true,
             label: TrajectoryLabel::Nominal,
             failure_tick: None,
+            off_label_ticks: Vec::new(),
         }
     }
 

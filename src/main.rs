@@ -86,10 +86,13 @@ enum Command {
         demos: usize,
         #[arg(long, default_value = "0")]
         seed: String,
-        /// std of the per-tick noise on executed actions; labels stay the expert's clean
-        /// actions, so any noise makes 50-step chunk targets partly unpredictable (see README)
-        #[arg(long, default_value_t = 0.0)]
+        /// std of the executed-action noise during a burst (labels stay the expert's clean
+        /// actions; training skips chunk windows that contain burst ticks)
+        #[arg(long, default_value_t = 0.4)]
         noise: f64,
+        /// probability per tick that a noise burst starts (0: noise-free demonstrations)
+        #[arg(long, default_value_t = 0.0)]
+        burst_rate: f64,
         /// distinct training kitchens per task
         #[arg(long, default_value_t = 70)]
         kitchens: usize,
@@ -416,6 +419,7 @@ fn run(cli: Cli) -> Result<()> {
             demos,
             seed,
             noise,
+            burst_rate,
             kitchens,
         } => {
             use checkvla::experiments::collect::{collect, training_tasks, CollectConfig};
@@ -429,6 +433,7 @@ fn run(cli: Cli) -> Result<()> {
             let cfg = CollectConfig {
                 demos_per_task: demos,
                 noise_std: noise,
+                burst_rate_per_tick: burst_rate,
                 kitchens_per_task: kitchens,
                 ..Default::default()
             };

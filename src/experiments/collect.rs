@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use anyhow::Result;
 use checkvla_obs::{Trajectory, TrajectoryLabel};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -24,8 +24,16 @@ use crate::kitchen::tasks::{TaskDef, TaskKind};
 pub struct CollectConfig {
     /// demonstrations kept per task
     pub demos_per_task: usize,
-    /// std of the DART noise on executed actions (normalised units)
+    /// std of the noise on executed actions during a noise burst (normalised units; the
+    /// gripper channel is never perturbed). Labels stay the expert's clean actions.
     pub noise_std: f64,
+    /// Probability per tick that a noise burst starts (1 = noise on every tick, classic DART).
+    /// Bursts put the expert into states off its nominal path so the demonstrations show
+    /// recoveries; the burst ticks are recorded as off-label and policy training uses only
+    /// chunk windows free of them, so every chunk target is what the expert really did.
+    pub burst_rate_per_tick: f64,
+    /// Ticks per burst.
+    pub burst_ticks: usize,
     /// give up on a task after this many attempts per kept demonstration
     pub max_attempts_factor: usize,
     /// distinct training kitchens to draw from per task
@@ -38,7 +46,9 @@ impl Default for CollectConfig {
     fn default() -> Self {
         CollectConfig {
             demos_per_task: 20,
-            noise_std: 0.0,
+            noise_std: 0.4,
+            burst_rate_per_tick: 0.0,
+            burst_ticks: 5,
             max_attempts_factor: 3,
             kitchens_per_task: 70,
             chunk_len: 50,
@@ -68,9 +78,19 @@ pub fn demonstrate(
     let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x6465_6d6f_6e73_7472);
     let mut observations = Vec::new();
     let mut actions = Vec::new();
+    let mut off_label_ticks = Vec::new();
+    let mut burst_left = 0usize;
     while env.status == Status::Running {
         observations.push(env.observe());
-        let (clean, noisy) = expert.act_noisy(&env, &mut rng, cfg.noise_std);
+        if burst_left == 0 && cfg.noise_std > 0.0 && rng.gen_bool(cfg.burst_rate_per_tick.clamp(0.0, 1.0)) {
+            burst_left = cfg.burst_ticks.max(1);
+        }
+        let std = if burst_left > 0 { cfg.noise_std } else { 0.0 };
+        let (clean, noisy) = expert.act_noisy(&env, &mut rng, std);
+        if noisy != clean {
+            off_label_ticks.push(observations.len() as u64 - 1);
+        }
+        burst_left = burst_left.saturating_sub(1);
         env.step(&noisy)?;
         actions.push(clean.to_vec());
     }
@@ -90,6 +110,7 @@ pub fn demonstrate(
             success: true,
             label: TrajectoryLabel::Nominal,
             failure_tick: None,
+            off_label_ticks,
         }),
         ticks,
     ))

@@ -91,6 +91,7 @@ where
         success: result.success,
         label,
         failure_tick: (!result.success).then_some(result.ticks),
+        off_label_ticks: Vec::new(),
     };
     Ok((traj, result))
 }

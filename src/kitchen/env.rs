@@ -200,10 +200,12 @@ impl KitchenEnv {
         let cam = |site| {
             RayCamera::new(
                 site,
+                // wide head camera (2:1, 100° vertical, ~134° horizontal): a station beside
+                // the robot is in view without a search behaviour the expert does not have
                 Intrinsics {
-                    width_px: 64,
+                    width_px: 96,
                     height_px: 48,
-                    fovy_rad: 70f64.to_radians(),
+                    fovy_rad: 100f64.to_radians(),
                     max_range_m: 6.0,
                 },
             )

@@ -192,6 +192,31 @@ mod tests {
         assert_eq!(n.gripper, 0.0);
         assert_eq!(n.proprio_dim_check(), n.to_vec().len());
     }
+
+    #[test]
+    fn a_window_is_on_label_only_without_off_label_ticks() {
+        let t = Trajectory {
+            task: "t".into(),
+            kitchen_seed: 0,
+            episode_seed: 0,
+            observations: vec![],
+            actions: vec![],
+            chunk_starts: vec![0],
+            success: true,
+            label: TrajectoryLabel::Nominal,
+            failure_tick: None,
+            off_label_ticks: vec![10, 11, 12],
+        };
+        assert!(t.window_on_label(0, 10));
+        assert!(!t.window_on_label(0, 11));
+        assert!(!t.window_on_label(12, 5));
+        assert!(t.window_on_label(13, 50));
+        // the field is optional on disk: older files without it read as all on-label
+        let mut v = serde_json::to_value(&t).unwrap();
+        v.as_object_mut().unwrap().remove("off_label_ticks");
+        let back: Trajectory = serde_json::from_value(v).unwrap();
+        assert!(back.window_on_label(0, 100));
+    }
 }
 
 impl Proprio {
@@ -234,4 +259,18 @@ pub struct Trajectory {
     pub label: TrajectoryLabel,
     /// tick at which the task became unrecoverable or the episode ended in failure, if it failed
     pub failure_tick: Option<u64>,
+    /// Ticks whose executed action differed from `actions[t]` (demonstrations record the
+    /// expert's clean action while a noise burst executes a perturbed one). A chunk target
+    /// `actions[t..t + H]` reproduces the recorded states only if it contains none of them,
+    /// so policy training samples only such windows. Sorted; empty for most trajectories.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub off_label_ticks: Vec<u64>,
+}
+
+impl Trajectory {
+    /// Whether `actions[t..t + len]` contains no off-label tick.
+    pub fn window_on_label(&self, t: u64, len: u64) -> bool {
+        let i = self.off_label_ticks.partition_point(|&x| x < t);
+        self.off_label_ticks.get(i).map_or(true, |&x| x >= t + len)
+    }
 }

@@ -153,6 +153,7 @@ fn main() {
                 success: true,
                 label: TrajectoryLabel::Nominal,
                 failure_tick: None,
+                off_label_ticks: Vec::new(),
             }
         })
         .collect();

@@ -152,6 +152,9 @@ pub struct PolicyTrainConfig {
     /// clean actions without loss, as the hard prefix does at inference (0 disables).
     pub clean_prefix_prob: f64,
     pub clean_prefix_max_rows: usize,
+    /// Draw each sample's task uniformly first (then a chunk window of it uniformly); off:
+    /// windows uniformly over all demonstrations, which favours long tasks.
+    pub task_balanced: bool,
     /// Worker threads for the per-sample forward/backward (results do not depend on it).
     pub threads: usize,
 }
@@ -180,6 +183,7 @@ impl Default for PolicyTrainConfig {
             normalizer_min_std: 1e-2,
             clean_prefix_prob: 0.3,
             clean_prefix_max_rows: 8,
+            task_balanced: true,
             threads: 2,
         }
     }

@@ -402,6 +402,7 @@ mod tests {
             success,
             label,
             failure_tick: (!success).then_some(9),
+            off_label_ticks: Vec::new(),
         };
         let perturbed = |benign| TrajectoryLabel::Perturbed {
             family: "impulse".into(),

@@ -285,13 +285,33 @@ pub fn train_policy(
         .map(|_| ckpt.store.new_grad_slab())
         .collect();
     let mut history = Vec::with_capacity(cfg.steps);
-    let cum: Vec<usize> = lens
+    // (trajectory, tick) pairs whose chunk window holds only on-label actions
+    let windows: Vec<(usize, usize)> = demos
         .iter()
-        .scan(0, |s, &n| {
-            *s += n;
-            Some(*s)
+        .zip(&lens)
+        .enumerate()
+        .flat_map(|(i, (d, &n))| {
+            (0..n)
+                .filter(move |&t| d.window_on_label(t as u64, h as u64))
+                .map(move |t| (i, t))
         })
         .collect();
+    if windows.is_empty() {
+        return Err(PolicyError::Data(
+            "every chunk window of the demos contains off-label (noise-burst) ticks; collect with a lower burst rate".into(),
+        ));
+    }
+    // Task-balanced sampling: a task uniformly, then one of its windows uniformly, so long
+    // composite demonstrations do not crowd out short atomic ones. Tasks in name order.
+    let by_task: Vec<Vec<(usize, usize)>> = if cfg.task_balanced {
+        let mut m: std::collections::BTreeMap<&str, Vec<(usize, usize)>> = Default::default();
+        for &(i, t) in &windows {
+            m.entry(demos[i].task.as_str()).or_default().push((i, t));
+        }
+        m.into_values().collect()
+    } else {
+        vec![windows]
+    };
 
     let mut step = 0;
     while step < cfg.steps {
@@ -308,9 +328,8 @@ pub fn train_policy(
         let mut samples = Vec::with_capacity(round_steps * cfg.batch_size);
         let mut wanted: Vec<Vec<u64>> = vec![Vec::new(); demos.len()];
         for _ in 0..round_steps * cfg.batch_size {
-            let k = rng.gen_range(0..total);
-            let traj = cum.partition_point(|&c| c <= k);
-            let tick = k - if traj == 0 { 0 } else { cum[traj - 1] };
+            let group = &by_task[rng.gen_range(0..by_task.len())];
+            let (traj, tick) = group[rng.gen_range(0..group.len())];
             let u: f32 = rng.gen_range(0.0..1.0);
             let noise: Vec<f32> = (0..h * m)
                 .map(|_| StandardNormal.sample(&mut *rng))

@@ -98,6 +98,7 @@ fn synthetic_demo(seed: u64, t_len: usize) -> Trajectory {
         success: true,
         label: TrajectoryLabel::Nominal,
         failure_tick: None,
+        off_label_ticks: Vec::new(),
     }
 }
 

@@ -147,6 +147,7 @@ mod tests {
             success,
             label,
             failure_tick,
+            off_label_ticks: Vec::new(),
         }
     }
 

@@ -293,6 +293,7 @@ pub fn generate(cfg: &SyntheticConfig, kind: SyntheticKind, seed: u64) -> Trajec
         success,
         label,
         failure_tick,
+        off_label_ticks: Vec::new(),
     }
 }
 
