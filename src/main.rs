@@ -59,6 +59,32 @@ enum Command {
         #[arg(long, default_value = "test")]
         split: String,
     },
+    /// Perturbation replay study: nominal expert actions replayed open loop with one
+    /// perturbation injected; per-family fail rates (disruptive should fail, benign should not).
+    PerturbStudy {
+        /// tasks (default: every atomic and composite-seen task)
+        #[arg(long)]
+        task: Vec<String>,
+        /// families (default: all nine)
+        #[arg(long)]
+        family: Vec<String>,
+        #[arg(long, default_value = "medium")]
+        severity: String,
+        /// kitchens (episodes) per task
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        #[arg(long, default_value = "0")]
+        seed: String,
+        /// kitchen split: test (default), train, val or calib
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// JSON lines (one per replay, then one per family)
+        #[arg(long)]
+        json: bool,
+        /// folder for per-replay results (JSONL, resumable) and the summary
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Run the scripted expert (privileged state) on test-split kitchens.
     Expert {
         #[arg(long)]
@@ -411,6 +437,70 @@ fn run(cli: Cli) -> Result<()> {
                     summary.skipped,
                     summary.ticks_per_s
                 );
+            }
+        }
+        Command::PerturbStudy {
+            task,
+            family,
+            severity,
+            episodes,
+            seed,
+            split,
+            json,
+            out,
+        } => {
+            use checkvla::experiments::perturb_study::perturbation_replays;
+            use checkvla::kitchen::perturb::{Family, Severity};
+            let tasks = if task.is_empty() {
+                checkvla::experiments::collect::training_tasks()
+            } else {
+                task.iter()
+                    .map(|t| checkvla::kitchen::tasks::task(t))
+                    .collect::<Result<Vec<_>>>()?
+            };
+            let families = if family.is_empty() {
+                Family::ALL.to_vec()
+            } else {
+                family.iter().map(|f| Family::parse(f)).collect::<Result<Vec<_>>>()?
+            };
+            let severity = Severity::parse(&severity)?;
+            let split = checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
+            if let Some(d) = &out {
+                std::fs::create_dir_all(d)?;
+            }
+            let results = out.as_ref().map(|d| d.join("replays.jsonl"));
+            let (rows, summary) = perturbation_replays(
+                &tasks,
+                &families,
+                severity,
+                episodes,
+                parse_seed(&seed)?,
+                split,
+                results.as_deref(),
+            )?;
+            if let Some(d) = &out {
+                std::fs::write(d.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+            }
+            for r in &rows {
+                if json {
+                    println!("{}", serde_json::to_string(r)?);
+                }
+            }
+            for s in &summary {
+                if json {
+                    println!("{}", serde_json::to_string(s)?);
+                } else {
+                    println!(
+                        "{:<18} {:<9} fail {:>3}/{:<3} = {:>5.1}%  ({} not fired)  {}",
+                        s.family,
+                        if s.benign { "benign" } else { "disrupt" },
+                        s.failures,
+                        s.replays,
+                        100.0 * s.fail_rate,
+                        s.not_fired,
+                        if s.meets_target { "meets target" } else { "below target" }
+                    );
+                }
             }
         }
         Command::Collect {

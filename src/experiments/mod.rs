@@ -9,6 +9,7 @@ pub mod compare;
 pub mod episode;
 pub mod kitchen_env;
 pub mod paired;
+pub mod perturb_study;
 pub mod pipeline;
 pub mod rollouts;
 pub mod run;
