@@ -1,7 +1,7 @@
 //! Diagnostic: how well a policy checkpoint reproduces its demonstrations' chunks.
 //! `cargo run --release --example policy_fit -- ASSETS_DIR DEMOS_DIR TASK`
 use checkvla::experiments::assets::AssetPaths;
-use checkvla_policy::{BankTokens, ChunkRequest, CheckVlaPolicy, PolicyRuntimeConfig};
+use checkvla_policy::{BankTokens, CheckVlaPolicy, ChunkRequest, PolicyRuntimeConfig};
 use rand::SeedableRng;
 
 fn main() -> anyhow::Result<()> {
@@ -20,7 +20,13 @@ fn main() -> anyhow::Result<()> {
     for d in demos.iter().take(10) {
         let len = d.actions.len();
         for t in (0..len).step_by(25) {
-            let s = pol.sample(&d.observations[t], &BankTokens::empty(), &ChunkRequest::unguided(10), 0, &mut rng)?;
+            let s = pol.sample(
+                &d.observations[t],
+                &BankTokens::empty(),
+                &ChunkRequest::unguided(10),
+                0,
+                &mut rng,
+            )?;
             for hh in 0..h {
                 let r = &d.actions[(t + hh).min(len - 1)];
                 for c in 0..m {
@@ -32,18 +38,36 @@ fn main() -> anyhow::Result<()> {
             }
             n += h;
             if t == 0 {
-                println!("demo seed {} kitchen {} len {len}", d.episode_seed, d.kitchen_seed);
+                println!(
+                    "demo seed {} kitchen {} len {len}",
+                    d.episode_seed, d.kitchen_seed
+                );
                 for hh in [0usize, 10, 20, 40] {
                     let r = &d.actions[hh.min(len - 1)];
-                    println!("  h{hh:02} policy {:?}", &s.actions[hh * m..hh * m + m].iter().map(|x| (x * 100.0).round() / 100.0).collect::<Vec<_>>());
-                    println!("      expert {:?}", r.iter().map(|x| (x * 100.0).round() / 100.0).collect::<Vec<_>>());
+                    println!(
+                        "  h{hh:02} policy {:?}",
+                        &s.actions[hh * m..hh * m + m]
+                            .iter()
+                            .map(|x| (x * 100.0).round() / 100.0)
+                            .collect::<Vec<_>>()
+                    );
+                    println!(
+                        "      expert {:?}",
+                        r.iter()
+                            .map(|x| (x * 100.0).round() / 100.0)
+                            .collect::<Vec<_>>()
+                    );
                 }
             }
         }
     }
     let _ = var;
     for c in 0..m {
-        println!("ch{c}: rmse {:.3}  rms(expert) {:.3}", (se[c] / n as f64).sqrt(), (se0[c] / n as f64).sqrt());
+        println!(
+            "ch{c}: rmse {:.3}  rms(expert) {:.3}",
+            (se[c] / n as f64).sqrt(),
+            (se0[c] / n as f64).sqrt()
+        );
     }
     Ok(())
 }

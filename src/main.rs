@@ -327,7 +327,8 @@ fn run(cli: Cli) -> Result<()> {
             split,
         } => {
             use checkvla::experiments::{assets::AssetPaths, run};
-            let split = checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
+            let split =
+                checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
             let mut settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
             if let Some(d) = d_lat {
                 settings.control.d_lat_ticks = d;
@@ -461,10 +462,14 @@ fn run(cli: Cli) -> Result<()> {
             let families = if family.is_empty() {
                 Family::ALL.to_vec()
             } else {
-                family.iter().map(|f| Family::parse(f)).collect::<Result<Vec<_>>>()?
+                family
+                    .iter()
+                    .map(|f| Family::parse(f))
+                    .collect::<Result<Vec<_>>>()?
             };
             let severity = Severity::parse(&severity)?;
-            let split = checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
+            let split =
+                checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
             if let Some(d) = &out {
                 std::fs::create_dir_all(d)?;
             }
@@ -479,7 +484,10 @@ fn run(cli: Cli) -> Result<()> {
                 results.as_deref(),
             )?;
             if let Some(d) = &out {
-                std::fs::write(d.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+                std::fs::write(
+                    d.join("summary.json"),
+                    serde_json::to_string_pretty(&summary)?,
+                )?;
             }
             for r in &rows {
                 if json {
@@ -498,7 +506,11 @@ fn run(cli: Cli) -> Result<()> {
                         s.replays,
                         100.0 * s.fail_rate,
                         s.not_fired,
-                        if s.meets_target { "meets target" } else { "below target" }
+                        if s.meets_target {
+                            "meets target"
+                        } else {
+                            "below target"
+                        }
                     );
                 }
             }

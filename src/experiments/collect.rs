@@ -82,7 +82,10 @@ pub fn demonstrate(
     let mut burst_left = 0usize;
     while env.status == Status::Running {
         observations.push(env.observe());
-        if burst_left == 0 && cfg.noise_std > 0.0 && rng.gen_bool(cfg.burst_rate_per_tick.clamp(0.0, 1.0)) {
+        if burst_left == 0
+            && cfg.noise_std > 0.0
+            && rng.gen_bool(cfg.burst_rate_per_tick.clamp(0.0, 1.0))
+        {
             burst_left = cfg.burst_ticks.max(1);
         }
         let std = if burst_left > 0 { cfg.noise_std } else { 0.0 };

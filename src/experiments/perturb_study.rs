@@ -207,7 +207,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(rows.len(), 2);
-        assert!(rows.iter().all(|r| r.nominal_success), "expert solves open-drawer");
+        assert!(
+            rows.iter().all(|r| r.nominal_success),
+            "expert solves open-drawer"
+        );
         assert!(rows.iter().all(|r| r.onset_tick.is_some()), "{rows:?}");
         let jitter = rows.iter().find(|r| r.family == "camera-jitter").unwrap();
         assert!(jitter.replay_success);

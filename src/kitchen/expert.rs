@@ -116,6 +116,10 @@ struct Mem {
     waypoints: Vec<[f64; 3]>,
     hold_ee: [f64; 3],
     lost_ticks: u32,
+    /// side grasps: ee height (base frame) when the carry began
+    carry_from_z: f64,
+    /// clear: tick (of the stage) at which the fingers let go and the back-off began
+    released_at: Option<u64>,
 }
 
 /// Drive route state.
@@ -455,22 +459,37 @@ impl Expert {
             return true;
         }
         let ee = env.ee_in_base();
+        let touching = env.pad_forces(None).iter().any(|f| *f >= 0.1);
         if self.stage_ticks == 0 {
-            self.mem.hold_ee = [ee[0] - 0.10, ee[1], ee[2] + 0.03];
+            self.mem.hold_ee = ee;
+            self.mem.released_at = None;
         }
-        let far = ee[0] < 0.45 && env.pad_forces(None).iter().all(|f| *f < 0.1);
+        let far = ee[0] < 0.45 && !touching;
         if far && self.stage_ticks == 0 {
             return true;
         }
+        // open in place first: backing off with the fingers still closed on a handle drags
+        // the fixture along (a just-closed drawer or door would open again)
+        if self.mem.released_at.is_none() && (!touching || self.stage_ticks >= 8) {
+            self.mem.released_at = Some(self.stage_ticks);
+        }
+        let h = self.mem.hold_ee;
+        let goal = match self.mem.released_at {
+            Some(_) => [h[0] - 0.10, h[1], h[2] + 0.03],
+            None => h,
+        };
         let g = ArmGoal {
-            ee: self.mem.hold_ee,
+            ee: goal,
             pitch: env.targets.hand_pitch,
             roll: env.targets.wrist_roll,
             grip: 1.0,
             torso: env.targets.torso,
         };
         self.arm(env, &g, 0.6, a);
-        self.stage_ticks >= 4 && (Self::ee_at(env, g.ee, 0.03) || self.stage_ticks > 12)
+        let backing = self.stage_ticks - self.mem.released_at.unwrap_or(self.stage_ticks);
+        self.mem.released_at.is_some()
+            && self.stage_ticks >= 4
+            && (Self::ee_at(env, g.ee, 0.03) || backing > 12)
     }
 
     // ---- navigation ----------------------------------------------------------------------------
@@ -730,16 +749,28 @@ impl Expert {
                 let base = self.mem.base_goal.expect("planned");
                 let hh = rest_half_height(&ospec.shape);
                 let release_z = self.mem.region_floor_z + hh + 0.012 + self.ee_above(env, &obj);
+                // side grasps carry at the height the hand has when the drive starts (fixed: a
+                // height that followed the measured ee would ratchet up with the torso)
+                if self.stage_ticks == 0 {
+                    self.mem.carry_from_z = env.ee_in_base()[2].min(1.3);
+                }
                 let carry_z = match mode {
                     GraspMode::TopDown => (release_z + self.mem.preplace_clear).max(1.12),
-                    GraspMode::Side => (release_z + 0.02).max(env.ee_in_base()[2].min(1.3)),
+                    GraspMode::Side => (release_z + 0.02).max(self.mem.carry_from_z),
                 };
+                // side grasps come out of enclosures: draw the hand in at a steady height
+                // first (moving the torso meanwhile dips the hand onto the enclosure's floor)
+                let drawn_in = mode == GraspMode::TopDown || env.ee_in_base()[0] < 0.5;
                 let g = ArmGoal {
                     ee: [0.40, 0.0, carry_z],
                     pitch,
                     roll: env.targets.wrist_roll,
                     grip: -1.0,
-                    torso: torso_for(mode, carry_z),
+                    torso: if drawn_in {
+                        torso_for(mode, carry_z)
+                    } else {
+                        env.targets.torso
+                    },
                 };
                 self.arm(env, &g, 0.8, &mut a);
                 let arm_ok = Self::ee_at(env, g.ee, 0.08);
@@ -820,15 +851,22 @@ impl Expert {
                 if self.stage_ticks == 0 {
                     self.mem.hold_ee = env.ee_in_base();
                 }
+                // hold still for a moment before letting go: an object released while the hand
+                // still moves keeps the motion (balls roll on, out of the region)
+                const SETTLE_TICKS: u64 = 3;
                 let g = ArmGoal {
                     ee: self.mem.hold_ee,
                     pitch,
                     roll: env.targets.wrist_roll,
-                    grip: 1.0,
+                    grip: if self.stage_ticks < SETTLE_TICKS {
+                        -1.0
+                    } else {
+                        1.0
+                    },
                     torso: env.targets.torso,
                 };
                 self.arm(env, &g, 0.5, &mut a);
-                if self.stage_ticks >= 5 && !held {
+                if self.stage_ticks >= SETTLE_TICKS + 5 && !held {
                     self.goto(Stage::Retreat);
                 }
             }
@@ -922,9 +960,13 @@ impl Expert {
         let travel = ids.range.1 - ids.range.0;
         let face = st.nav_pose_in_world.yaw_rad;
         let out = heading(face + PI); // from the station toward the robot (drawer pull axis)
+                                      // closing pushes the handle with the closed fist (fingertips ~3 cm ahead of the ee):
+                                      // fingers closed around the handle jam against the closed stop and drag the drawer
+                                      // open again when the hand lets go and backs off
         let grip_goal = |stage: Stage, handle: [f64; 3]| -> [f64; 3] {
             match stage {
                 Stage::PreGrasp => add(handle, scale(out, 0.11)),
+                _ if !open => add(handle, scale(out, 0.045)),
                 _ => add(handle, scale(out, 0.004)),
             }
         };
@@ -965,7 +1007,7 @@ impl Expert {
                     ee: env.to_base(target),
                     pitch: 0.0,
                     roll: FRAC_PI_2,
-                    grip: if self.stage == Stage::Close {
+                    grip: if self.stage == Stage::Close || !open {
                         -1.0
                     } else {
                         1.0
@@ -993,7 +1035,13 @@ impl Expert {
                     }
                     Stage::Approach => {
                         if Self::ee_at(env, g.ee, 0.008) || self.stage_ticks > 30 {
-                            self.goto(Stage::Close);
+                            if open {
+                                self.goto(Stage::Close);
+                            } else {
+                                self.mem.q_start = qn;
+                                self.mem.hold_ee = g.ee;
+                                self.goto(Stage::Actuate);
+                            }
                         }
                     }
                     _ => {
@@ -1009,7 +1057,8 @@ impl Expert {
                 }
             }
             Stage::Actuate => {
-                // hold the arm, drive the base along the slide axis
+                // hold the arm, drive the base along the slide axis (closing: the fist pushes
+                // the handle)
                 let g = ArmGoal {
                     ee: self.mem.hold_ee,
                     pitch: 0.0,
@@ -1036,7 +1085,7 @@ impl Expert {
                     &mut a,
                 );
                 let f = env.pad_forces(Some(ids.body));
-                let slipped = f[0] < 0.05 && f[1] < 0.05;
+                let slipped = open && f[0] < 0.05 && f[1] < 0.05;
                 let done = if open { qn >= 0.985 } else { qn <= 0.01 };
                 if done || self.stage_ticks > 80 {
                     self.goto(Stage::Release);

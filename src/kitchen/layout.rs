@@ -65,7 +65,9 @@ impl Split {
         Split::ALL
             .into_iter()
             .find(|s| s.as_str() == name)
-            .ok_or_else(|| format!("unknown split `{name}`: valid splits are train, val, calib, test"))
+            .ok_or_else(|| {
+                format!("unknown split `{name}`: valid splits are train, val, calib, test")
+            })
     }
 }
 

@@ -171,6 +171,25 @@ impl Step {
         }
     }
 
+    /// `self` (performed later in a task) deliberately reverses the effect of `earlier`: it
+    /// moves the task object away again, or drives the same fixture the other way.
+    pub fn undoes(self, earlier: Step) -> bool {
+        match (earlier, self) {
+            (Step::PickPlace { .. }, Step::PickPlace { .. }) => true,
+            (
+                Step::Articulate {
+                    fixture: f0,
+                    open: o0,
+                },
+                Step::Articulate {
+                    fixture: f1,
+                    open: o1,
+                },
+            ) => f0 == f1 && o0 != o1,
+            _ => false,
+        }
+    }
+
     pub fn prompt(self, object: &str) -> String {
         match self {
             Step::PickPlace { from, to } => format!(
@@ -639,6 +658,18 @@ impl TaskDef {
                 region,
             });
         }
+        // A subgoal that a later step of the same task deliberately undoes (the door opened
+        // to load the microwave and closed afterwards; the object placed on the counter and
+        // carried on) latches: otherwise undoing it would count as a regression and the task
+        // could never succeed.
+        for i in 0..subgoals.len() {
+            let undone_later = self.steps[i + 1..]
+                .iter()
+                .any(|&later| Step::undoes(later, self.steps[i]));
+            if undone_later {
+                subgoals[i].latching = true;
+            }
+        }
         Ok(BoundTask {
             name: self.name.to_string(),
             kind: self.kind,
@@ -1040,5 +1071,32 @@ mod tests {
                 assert!(!b.instruction.contains('{'));
             }
         }
+    }
+    /// A subgoal that a later step deliberately undoes latches (else the task could never
+    /// succeed); the others keep regression semantics.
+    #[test]
+    fn subgoals_undone_by_a_later_step_latch() {
+        let spec = crate::kitchen::generate_spec(3);
+        let obj = spec.objects.first().map(|o| (o.name.as_str(), o.category));
+        let latching = |name: &str| -> Vec<bool> {
+            task(name)
+                .unwrap()
+                .bind(&spec, obj)
+                .unwrap()
+                .subgoals
+                .iter()
+                .map(|s| s.latching)
+                .collect()
+        };
+        // open microwave (closed later), place in it, close it, press the button
+        assert_eq!(latching("heat-object"), vec![true, false, false, true]);
+        // place in microwave (taken out later), close (reopened later), press, open, place
+        assert_eq!(
+            latching("heat-and-serve"),
+            vec![true, true, true, false, false]
+        );
+        // nothing is undone
+        assert_eq!(latching("microwave-and-close"), vec![false, false]);
+        assert_eq!(latching("store-in-drawer"), vec![false, false]);
     }
 }
