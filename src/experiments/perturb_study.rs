@@ -67,23 +67,57 @@ pub fn perturbation_replays(
     for task in tasks {
         let kitchens = host_kitchens(task, split, episodes);
         for (i, &k) in kitchens.iter().enumerate().take(episodes) {
-            for &f in families {
-                if f.needs_task_object() && !task.needs_object() {
-                    continue;
-                }
-                specs.push((task.clone(), k, seed.wrapping_add(i as u64), f));
+            let fams: Vec<Family> = families
+                .iter()
+                .copied()
+                .filter(|f| !f.needs_task_object() || task.needs_object())
+                .collect();
+            if !fams.is_empty() {
+                specs.push((task.clone(), k, seed.wrapping_add(i as u64), fams));
             }
         }
     }
     let cache = WorldCache::default();
     let jobs: Vec<u64> = (0..specs.len() as u64).collect();
+    // one job per (task, kitchen): the nominal episode once, then one replay per family
     let rows = run_jobs("replays", &jobs, results, |j| {
-        let (task, kitchen, episode_seed, family) = &specs[j as usize];
+        let (task, kitchen, episode_seed, fams) = &specs[j as usize];
         let world = cache.get(*kitchen)?;
-        replay_one(&world, task, *episode_seed, *family, severity)
+        replays_of(&world, task, *episode_seed, fams, severity)
     })?;
-    let rows: Vec<ReplayRow> = rows.into_values().collect();
-    Ok((rows.clone(), summarize(&rows)))
+    let rows: Vec<ReplayRow> = rows.into_values().flatten().collect();
+    let summary = summarize(&rows);
+    Ok((rows, summary))
+}
+
+fn replays_of(
+    world: &std::sync::Arc<crate::kitchen::world::KitchenWorld>,
+    task: &TaskDef,
+    episode_seed: u64,
+    families: &[Family],
+    severity: Severity,
+) -> Result<Vec<ReplayRow>> {
+    let (nominal, actions) = run_expert_episode(
+        std::sync::Arc::clone(world),
+        task,
+        episode_seed,
+        0.0,
+        &ExpertConfig::default(),
+    )?;
+    families
+        .iter()
+        .map(|&f| {
+            replay_one(
+                world,
+                task,
+                episode_seed,
+                f,
+                severity,
+                nominal.success,
+                &actions,
+            )
+        })
+        .collect()
 }
 
 fn replay_one(
@@ -92,14 +126,9 @@ fn replay_one(
     episode_seed: u64,
     family: Family,
     severity: Severity,
+    nominal_success: bool,
+    actions: &[[f32; checkvla_obs::action::DIM]],
 ) -> Result<ReplayRow> {
-    let (nominal, actions) = run_expert_episode(
-        std::sync::Arc::clone(world),
-        task,
-        episode_seed,
-        0.0,
-        &ExpertConfig::default(),
-    )?;
     let mut row = ReplayRow {
         task: task.name.to_string(),
         kitchen_seed: world.spec.seed,
@@ -107,12 +136,12 @@ fn replay_one(
         family: family.as_str().to_string(),
         severity: severity.as_str().to_string(),
         benign: family.is_benign(),
-        nominal_success: nominal.success,
+        nominal_success,
         onset_tick: None,
         replay_success: false,
         replay_status: String::new(),
     };
-    if !nominal.success {
+    if !nominal_success {
         return Ok(row);
     }
     // the family's default onset phase; when the task never enters it (e.g. no navigation
