@@ -746,7 +746,15 @@ impl KitchenEnv {
                 obj.as_deref(),
                 held,
             ) {
+                // re-derive after a state change, keeping the solver warm start so that an
+                // observation-only shift leaves the physics bit-identical
+                self.warmstart_scratch.clear();
+                self.warmstart_scratch
+                    .extend_from_slice(self.data.qacc_warmstart());
                 self.data.forward()?;
+                self.data
+                    .qacc_warmstart_mut()
+                    .copy_from_slice(&self.warmstart_scratch);
                 events.push(ev);
             }
         }

@@ -361,7 +361,9 @@ impl PerturbState {
             Family::SmallDisplacement => {
                 self.applied = Applied::BodyForce {
                     body: robot.base_body.0,
-                    force: [150.0 * dx, 150.0 * dy, 0.0],
+                    // 60 N for 0.1 s: a few centimetres that the replay tolerates (150 N
+                    // failed 20 % of open-loop expert replays, too many for a benign shift)
+                    force: [60.0 * dx, 60.0 * dy, 0.0],
                 };
                 self.active_until = tick + 1;
             }
