@@ -164,7 +164,7 @@ pub fn kitchen_mjcf_with(spec: &KitchenSpec, opts: &MjcfOptions) -> String {
     );
     let _ = writeln!(
         out,
-        r#"<compiler autolimits="true" angle="radian" inertiafromgeom="true"/>
+        r#"<compiler autolimits="true" angle="radian" inertiafromgeom="auto"/>
 <option timestep="{}" integrator="{integrator}" cone="pyramidal" solver="Newton" iterations="50" tolerance="1e-8" noslip_iterations="{}"/>
 <size njmax="{NJMAX}" nconmax="{NCONMAX}"/>
 <visual><global offwidth="1280" offheight="960"/></visual>
@@ -749,6 +749,9 @@ fn write_articulation(out: &mut String, a: &Articulation, st: &Station) {
     out.push_str("</body>\n");
 }
 
+/// Floor of a thin capsule object's principal inertia, kg m² (see `write_object`).
+const MIN_SPIN_INERTIA: f64 = 2e-6;
+
 fn write_object(out: &mut String, o: &ObjectSpec) {
     let _ = writeln!(
         out,
@@ -786,6 +789,23 @@ fn write_object(out: &mut String, o: &ObjectSpec) {
             radius_m,
             half_length_m,
         } => {
+            // Thin capsules (straws: 6 g, 5 mm radius) have a spin inertia of ~1e-7 kg m²
+            // about their axis, and Euler at 5 ms blows up on it while they rest on a counter
+            // (the sim_unstable episodes of the sink tasks). An explicit inertia with the
+            // spin term floored at MIN_SPIN_INERTIA keeps them stable; only these bodies carry
+            // an <inertial> (inertiafromgeom="auto"), every other body's comes from its geoms.
+            let m = o.mass_kg;
+            let l = 2.0 * half_length_m;
+            let spin = (0.5 * m * radius_m * radius_m).max(MIN_SPIN_INERTIA);
+            let perp = (m * (3.0 * radius_m * radius_m + l * l) / 12.0).max(MIN_SPIN_INERTIA);
+            let _ = writeln!(
+                out,
+                r#"<inertial pos="0 0 0" mass="{}" diaginertia="{} {} {}"/>"#,
+                f(m),
+                spin,
+                perp,
+                perp
+            );
             let _ = writeln!(
                 out,
                 r#"<geom name="{}" type="capsule" fromto="{} 0 0 {} 0 0" size="{}" {common}/>"#,
