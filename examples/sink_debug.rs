@@ -25,11 +25,10 @@ fn main() -> anyhow::Result<()> {
             world.model.body_mass(o.body)
         );
     }
-    let mut prev = env.data.snapshot();
     while env.status == Status::Running {
         let (clean, noisy) = ex.act_noisy(&env, &mut rng, 0.0);
         let _ = clean;
-        prev = env.data.snapshot();
+        let prev = env.data.snapshot();
         env.step(&noisy)?;
         if env.status == Status::SimUnstable {
             println!("unstable at tick {} phase {:?}", env.tick, env.phase());
