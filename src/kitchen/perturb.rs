@@ -34,7 +34,7 @@ pub enum Family {
     BriefOcclusion,
     /// an object that the task does not use is moved
     IrrelevantObject,
-    /// a small base push that the controller corrects
+    /// a small base push and the same push back: a transient displacement that returns
     SmallDisplacement,
 }
 
@@ -262,8 +262,21 @@ pub struct PerturbState {
 #[derive(Clone, Debug, PartialEq)]
 enum Applied {
     None,
-    BodyForce { body: usize, force: [f64; 3] },
-    JointTorque { dof: usize, torque: f64 },
+    BodyForce {
+        body: usize,
+        force: [f64; 3],
+    },
+    /// `force` before tick `reverse_at`, then `−force` until the window ends: a push that the
+    /// robot is brought back from (net displacement ≈ 0)
+    BodyPushBack {
+        body: usize,
+        force: [f64; 3],
+        reverse_at: u64,
+    },
+    JointTorque {
+        dof: usize,
+        torque: f64,
+    },
 }
 
 impl PerturbState {
@@ -359,13 +372,15 @@ impl PerturbState {
                 self.active_until = tick + 3;
             }
             Family::SmallDisplacement => {
-                self.applied = Applied::BodyForce {
+                // 60 N for 0.1 s, then the same back: a transient displacement of a few
+                // centimetres that returns (a one-way push, even at 60 N, failed 16 % of
+                // open-loop expert replays, mostly door pulls, too many for a benign shift)
+                self.applied = Applied::BodyPushBack {
                     body: robot.base_body.0,
-                    // 60 N for 0.1 s: a few centimetres that the replay tolerates (150 N
-                    // failed 20 % of open-loop expert replays, too many for a benign shift)
                     force: [60.0 * dx, 60.0 * dy, 0.0],
+                    reverse_at: tick + 1,
                 };
-                self.active_until = tick + 1;
+                self.active_until = tick + 2;
             }
             Family::JointOffset => {
                 let k = rng.gen_range(0..3);
@@ -432,6 +447,20 @@ impl PerturbState {
                 let x = data.xfrc_applied_mut();
                 for i in 0..3 {
                     x[6 * body + i] = if active { force[i] } else { 0.0 };
+                }
+                if !active {
+                    self.applied = Applied::None;
+                }
+            }
+            Applied::BodyPushBack {
+                body,
+                force,
+                reverse_at,
+            } => {
+                let sign = if tick < reverse_at { 1.0 } else { -1.0 };
+                let x = data.xfrc_applied_mut();
+                for i in 0..3 {
+                    x[6 * body + i] = if active { sign * force[i] } else { 0.0 };
                 }
                 if !active {
                     self.applied = Applied::None;
