@@ -452,13 +452,7 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             use checkvla::experiments::perturb_study::perturbation_replays;
             use checkvla::kitchen::perturb::{Family, Severity};
-            let tasks = if task.is_empty() {
-                checkvla::experiments::collect::training_tasks()
-            } else {
-                task.iter()
-                    .map(|t| checkvla::kitchen::tasks::task(t))
-                    .collect::<Result<Vec<_>>>()?
-            };
+            let tasks = tasks_or_training(&task)?;
             let families = if family.is_empty() {
                 Family::ALL.to_vec()
             } else {
@@ -524,14 +518,8 @@ fn run(cli: Cli) -> Result<()> {
             burst_rate,
             kitchens,
         } => {
-            use checkvla::experiments::collect::{collect, training_tasks, CollectConfig};
-            let tasks = if task.is_empty() {
-                training_tasks()
-            } else {
-                task.iter()
-                    .map(|t| checkvla::kitchen::tasks::task(t))
-                    .collect::<Result<Vec<_>>>()?
-            };
+            use checkvla::experiments::collect::{collect, CollectConfig};
+            let tasks = tasks_or_training(&task)?;
             let cfg = CollectConfig {
                 demos_per_task: demos,
                 noise_std: noise,
@@ -884,6 +872,17 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 /// A seed given on the command line: a non-negative integer.
+/// The named tasks, or every atomic and composite-seen task when none is named.
+fn tasks_or_training(names: &[String]) -> Result<Vec<checkvla::kitchen::tasks::TaskDef>> {
+    if names.is_empty() {
+        return Ok(checkvla::experiments::collect::training_tasks());
+    }
+    names
+        .iter()
+        .map(|t| checkvla::kitchen::tasks::task(t))
+        .collect()
+}
+
 fn parse_seed(s: &str) -> Result<u64> {
     s.trim().parse::<u64>().map_err(|_| {
         anyhow::anyhow!("malformed seed `{s}`: a seed is a non-negative integer such as 0 or 1234")

@@ -707,6 +707,19 @@ impl KitchenEnv {
         Ok(false)
     }
 
+    /// mj_forward without disturbing the solver warm start (mj_forward overwrites it; the
+    /// stepped one is what the next mj_step must start from).
+    fn forward_keeping_warmstart(&mut self) -> Result<()> {
+        self.warmstart_scratch.clear();
+        self.warmstart_scratch
+            .extend_from_slice(self.data.qacc_warmstart());
+        self.data.forward()?;
+        self.data
+            .qacc_warmstart_mut()
+            .copy_from_slice(&self.warmstart_scratch);
+        Ok(())
+    }
+
     /// Execute one 100 ms tick with `action` (normalised, M = 10).
     pub fn step(&mut self, a: &[f32]) -> Result<Vec<KitchenEvent>> {
         let mut events = Vec::new();
@@ -716,14 +729,7 @@ impl KitchenEnv {
         // Fresh kinematics for the controllers: after mj_step, positions-derived quantities
         // (site poses, Jacobians) lag one substep behind qpos, while after a restore they are
         // current. One mj_forward per tick makes a restored episode replay bit-identically.
-        // (mj_forward touches the warm start; keep the stepped one.)
-        self.warmstart_scratch.clear();
-        self.warmstart_scratch
-            .extend_from_slice(self.data.qacc_warmstart());
-        self.data.forward()?;
-        self.data
-            .qacc_warmstart_mut()
-            .copy_from_slice(&self.warmstart_scratch);
+        self.forward_keeping_warmstart()?;
         if self
             .perturb
             .as_ref()
@@ -746,15 +752,9 @@ impl KitchenEnv {
                 obj.as_deref(),
                 held,
             ) {
-                // re-derive after a state change, keeping the solver warm start so that an
-                // observation-only shift leaves the physics bit-identical
-                self.warmstart_scratch.clear();
-                self.warmstart_scratch
-                    .extend_from_slice(self.data.qacc_warmstart());
-                self.data.forward()?;
-                self.data
-                    .qacc_warmstart_mut()
-                    .copy_from_slice(&self.warmstart_scratch);
+                // re-derive after a state change; an observation-only shift then leaves the
+                // physics bit-identical
+                self.forward_keeping_warmstart()?;
                 events.push(ev);
             }
         }
