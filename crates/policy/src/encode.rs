@@ -10,8 +10,11 @@ use crate::PolicyError;
 
 /// Per-entity scalar features before the category embedding: kind (2, one-hot), camera
 /// (head, wrist flags: 2), position in base (3), yaw as sin, cos (2), half-size (3),
-/// articulation state (1), in_gripper (1).
-pub const ENTITY_SCALAR_DIM: usize = 14;
+/// articulation state (1), in_gripper (1), and the entity's relevance to the language input
+/// (2): the cosine between the hashed embedding of its category name and that of the
+/// instruction, and of the subtask prompt (text-only grounding: "drawer handle" scores high
+/// for "open the drawer", a distractor cup near zero; no simulator state is involved).
+pub const ENTITY_SCALAR_DIM: usize = 16;
 
 /// What the prefix encoder reads from one observation.
 #[derive(Clone, Debug, PartialEq)]
@@ -35,6 +38,7 @@ pub fn entity_dim(cfg: &PolicyConfig) -> usize {
 pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsInputs, PolicyError> {
     let mut text_v = text::embed(&obs.instruction, cfg.text_dim);
     text_v.extend(text::embed(&obs.subtask, cfg.text_dim));
+    let (instr_v, sub_v) = text_v.split_at(cfg.text_dim);
     let proprio = obs.proprio.to_vec();
     if proprio.len() != cfg.proprio_dim {
         return Err(PolicyError::ProprioDim {
@@ -71,6 +75,9 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
         entities.extend_from_slice(&e.half_size);
         entities.push(e.state);
         entities.push(e.in_gripper as u8 as f32);
+        let cat = text::embed(&e.category, cfg.text_dim);
+        entities.push(text::dot(&cat, instr_v));
+        entities.push(text::dot(&cat, sub_v));
         entities.extend(text::embed(&e.category, cfg.category_dim));
         if entities[start..].iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFinite { what: "entity" });
@@ -82,4 +89,58 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
         entities,
         n_entities: idx.len(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use checkvla_obs::{Entity, Proprio};
+
+    fn ent(kind: EntityKind, category: &str) -> Entity {
+        Entity {
+            kind,
+            category: category.into(),
+            seen: Seen::Head,
+            p_in_base: [0.5, 0.0, 0.8],
+            yaw_in_base: 0.0,
+            half_size: [0.02, 0.06, 0.02],
+            state: 0.0,
+            in_gripper: false,
+        }
+    }
+
+    #[test]
+    fn entities_named_by_the_language_input_score_high_relevance() {
+        let obs = Observation {
+            tick: 0,
+            proprio: Proprio::default(),
+            entities: vec![
+                ent(EntityKind::FixturePart, "drawer handle"),
+                ent(EntityKind::Object, "cup"),
+                ent(EntityKind::FixturePart, "microwave button"),
+            ],
+            instruction: "open the drawer and put the cup in it".into(),
+            subtask: "open the drawer".into(),
+            head_depth: None,
+            wrist_depth: None,
+        };
+        let cfg = PolicyConfig {
+            proprio_dim: obs.proprio.to_vec().len(),
+            text_dim: 256,
+            ..Default::default()
+        };
+        let x = encode_observation(&cfg, &obs).unwrap();
+        let ed = entity_dim(&cfg);
+        let rel = |i: usize, k: usize| x.entities[i * ed + 14 + k];
+        // subtask relevance: the handle of the named fixture, not the cup or the button
+        assert!(rel(0, 1) > 0.3, "drawer handle: {}", rel(0, 1));
+        assert!(rel(0, 1) > rel(1, 1) + 0.25 && rel(0, 1) > rel(2, 1) + 0.25);
+        // the instruction names both the drawer and the cup
+        assert!(
+            rel(1, 0) > rel(2, 0) + 0.1,
+            "cup {} vs button {}",
+            rel(1, 0),
+            rel(2, 0)
+        );
+    }
 }

@@ -49,6 +49,11 @@ pub fn embed(text: &str, dim: usize) -> Vec<f32> {
     out
 }
 
+/// Dot product; the cosine of two [`embed`] vectors (both unit or zero).
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -7,7 +7,9 @@
 use std::sync::Mutex;
 
 use checkvla_control::Observation as LoopObservation;
-use checkvla_memory::{reconstruct_at, MemoryConfig, RecordedTrajectory};
+use checkvla_memory::{
+    reconstruct_at, CapacityPolicy, MemoryConfig, PauseDetector, RecordedTrajectory,
+};
 use checkvla_nn::{AdamW, ParamStore};
 use checkvla_obs::Trajectory;
 use rand::Rng;
@@ -68,28 +70,51 @@ pub fn trajectory_features(
     ticks: usize,
     feature_mean: &[f32],
 ) -> Result<Vec<f32>, PolicyError> {
+    masked_features(model, store, acts, traj, ticks, None, feature_mean)
+}
+
+/// As [`trajectory_features`], but only at the ticks where `mask` is true; the rows of the
+/// other ticks are zero (and not centred). `None` computes every tick.
+fn masked_features(
+    model: &PolicyModel,
+    store: &ParamStore<f32>,
+    acts: &mut ModelActs<f32>,
+    traj: &Trajectory,
+    ticks: usize,
+    mask: Option<&[bool]>,
+    feature_mean: &[f32],
+) -> Result<Vec<f32>, PolicyError> {
     let cfg = &model.cfg;
     let p = store.params();
-    let mut out = Vec::with_capacity(ticks * cfg.feature_len());
+    let fl = cfg.feature_len();
+    let mut out = vec![0.0f32; ticks.min(traj.observations.len()) * fl];
     let mut f = Vec::new();
-    for obs in traj.observations.iter().take(ticks) {
+    for (t, obs) in traj.observations.iter().take(ticks).enumerate() {
+        if mask.is_some_and(|m| !m.get(t).copied().unwrap_or(false)) {
+            continue;
+        }
         let inputs = encode_observation(cfg, obs)?;
         model.features_forward(&p, &mut acts.prefix, &inputs)?;
         acts.prefix.features(cfg.d_model, cfg.pooled_tokens, &mut f);
         for (x, m) in f.iter_mut().zip(feature_mean) {
             *x -= *m;
         }
-        out.extend_from_slice(&f);
+        out[t * fl..(t + 1) * fl].copy_from_slice(&f);
     }
     Ok(out)
 }
 
-/// Mean feature μ_F over every tick of every sequence `(T_i, F)`, accumulated in f64 in order.
-pub fn feature_mean(features: &[Vec<f32>], feature_len: usize) -> Vec<f32> {
+/// Every this many ticks of every demonstration enter the estimate of μ_F (tick 0 included):
+/// an unbiased subsample of all ticks at a fraction of the cost of featurising every tick.
+pub const FEATURE_MEAN_STRIDE: usize = 8;
+
+/// Mean feature μ_F over the ticks `0, stride, 2·stride, …` of every sequence `(T_i, F)`,
+/// accumulated in f64 in order (`stride` 1: every tick).
+pub fn feature_mean(features: &[Vec<f32>], feature_len: usize, stride: usize) -> Vec<f32> {
     let mut sum = vec![0.0f64; feature_len];
     let mut n = 0usize;
     for f in features {
-        for row in f.chunks_exact(feature_len) {
+        for row in f.chunks_exact(feature_len).step_by(stride.max(1)) {
             for (s, x) in sum.iter_mut().zip(row) {
                 *s += *x as f64;
             }
@@ -99,7 +124,33 @@ pub fn feature_mean(features: &[Vec<f32>], feature_len: usize) -> Vec<f32> {
     sum.iter().map(|s| (s / n.max(1) as f64) as f32).collect()
 }
 
-/// Raw features of all demos under the current weights, parallel over demos.
+/// The ticks of `traj` (first `ticks`) whose features anything reads during training: the
+/// pause candidates of the keyframe filter (its only feature reads, for the event-driven and
+/// recent-K banks; the candidates depend on joint positions alone, so they are fixed across
+/// training), every tick for the uniformly spaced bank, and the μ_F subsample.
+pub fn feature_mask(
+    memory: &MemoryConfig,
+    traj: &Trajectory,
+    ticks: usize,
+) -> Result<Vec<bool>, PolicyError> {
+    let n = ticks.min(traj.observations.len());
+    if memory.capacity_policy == CapacityPolicy::UniformSpaced {
+        return Ok(vec![true; n]);
+    }
+    let mut mask: Vec<bool> = (0..n).map(|t| t % FEATURE_MEAN_STRIDE == 0).collect();
+    let mut det = PauseDetector::new(memory.pause_window_ticks, memory.confirm_delay_ticks);
+    for (t, o) in traj.observations.iter().take(n).enumerate() {
+        if let Some(c) = det.push(t as u64, LoopObservation::joint_positions(o))? {
+            if let Some(m) = mask.get_mut(c as usize) {
+                *m = true;
+            }
+        }
+    }
+    Ok(mask)
+}
+
+/// Raw features of all demos under the current weights at their masked ticks, parallel over
+/// demos.
 fn all_features(
     pool: &rayon::ThreadPool,
     model: &PolicyModel,
@@ -107,16 +158,18 @@ fn all_features(
     acts: &[Mutex<ModelActs<f32>>],
     demos: &[Trajectory],
     lens: &[usize],
+    masks: &[Vec<bool>],
 ) -> Result<Vec<Vec<f32>>, PolicyError> {
     let threads = acts.len();
     let features: Vec<Result<Vec<f32>, PolicyError>> = pool.install(|| {
         demos
             .par_iter()
             .zip(lens.par_iter())
-            .map(|(d, &n)| {
+            .zip(masks.par_iter())
+            .map(|((d, &n), mask)| {
                 let i = rayon::current_thread_index().unwrap_or(0) % threads;
                 let mut a = acts[i].lock().expect("acts lock");
-                trajectory_features(model, store, &mut a, d, n, &[])
+                masked_features(model, store, &mut a, d, n, Some(mask), &[])
             })
             .collect()
     });
@@ -184,8 +237,10 @@ fn lr_at(cfg: &PolicyTrainConfig, step: usize) -> f64 {
 /// Trains a policy on `demos` by conditional flow matching. Returns the checkpoint and the
 /// per-step mean loss. Deterministic given `rng` (independent of `cfg.threads`).
 ///
-/// Per round of `refresh_every_steps` steps: features F_t of every demo tick are recomputed
-/// with the current weights and centred by their mean μ_F, the round's samples are drawn, and
+/// Per round of `refresh_every_steps` steps: features F_t are recomputed with the current
+/// weights at every demo tick the banks can read (the filter's pause candidates, see
+/// [`feature_mask`]) and centred by their mean μ_F (estimated on every
+/// [`FEATURE_MEAN_STRIDE`]-th tick), the round's samples are drawn, and
 /// their banks are rebuilt from those features by the online filter, so the policy trains on
 /// real banks of its own (slightly stale: up to one round old) features. The bank tokens are
 /// inputs, not differentiated through. The final μ_F is stored in the checkpoint.
@@ -313,15 +368,26 @@ pub fn train_policy(
         vec![windows]
     };
 
+    // ticks whose features the banks and μ_F read (fixed: the candidates follow the joints)
+    let masks: Vec<Vec<bool>> = demos
+        .iter()
+        .zip(&lens)
+        .map(|(d, &n)| feature_mask(&cfg.memory, d, n))
+        .collect::<Result<_, _>>()?;
+
     let mut step = 0;
     while step < cfg.steps {
         let round_steps = cfg.refresh_every_steps.min(cfg.steps - step);
         // 1. features of every demo tick under the current weights, centred by their mean
-        let mut features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens)?;
-        let mu = feature_mean(&features, mc.feature_len());
-        for f in features.iter_mut() {
-            for (i, x) in f.iter_mut().enumerate() {
-                *x -= mu[i % mu.len()];
+        let mut features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens, &masks)?;
+        let mu = feature_mean(&features, mc.feature_len(), FEATURE_MEAN_STRIDE);
+        for (f, mask) in features.iter_mut().zip(&masks) {
+            for (row, _) in f
+                .chunks_exact_mut(mu.len())
+                .zip(mask)
+                .filter(|(_, &keep)| keep)
+            {
+                row.iter_mut().zip(&mu).for_each(|(x, m)| *x -= m);
             }
         }
         // 2. the round's samples, drawn sequentially from rng
@@ -435,8 +501,8 @@ pub fn train_policy(
         }
     }
     // μ_F of the final weights: exported features are centred by it (see `PolicyCheckpoint`)
-    let features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens)?;
-    ckpt.feature_mean = feature_mean(&features, mc.feature_len());
+    let features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens, &masks)?;
+    ckpt.feature_mean = feature_mean(&features, mc.feature_len(), FEATURE_MEAN_STRIDE);
     ckpt.info.insert("steps".into(), cfg.steps.to_string());
     ckpt.info
         .insert("batch_size".into(), cfg.batch_size.to_string());

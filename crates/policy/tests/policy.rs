@@ -458,3 +458,44 @@ fn bad_requests_and_observations_are_errors_not_panics() {
         .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(1))
         .is_err());
 }
+
+#[test]
+fn banks_from_candidate_tick_features_equal_banks_from_every_tick() {
+    // training featurises only the ticks the filter can read; the banks must not change
+    use checkvla_policy::train::feature_mask;
+    let cfg = small_config(proprio_dim());
+    let normalizer = ActionNormalizer {
+        mean: vec![0.0; M],
+        std: vec![1.0; M],
+    };
+    let ckpt = PolicyCheckpoint::init(&cfg, normalizer, &mut ChaCha8Rng::seed_from_u64(5)).unwrap();
+    let model = ckpt.model().unwrap();
+    let mut acts = model.acts::<f32>(64);
+    let mem = MemoryConfig::default();
+    let d = synthetic_demo(21, 120);
+    let n = d.observations.len();
+    let full = trajectory_features(&model, &ckpt.store, &mut acts, &d, n, &[]).unwrap();
+    let mask = feature_mask(&mem, &d, n).unwrap();
+    let kept = mask.iter().filter(|&&m| m).count();
+    assert!(
+        kept < n / 2,
+        "the mask should skip most ticks: {kept} of {n}"
+    );
+    let fl = cfg.feature_len();
+    let masked: Vec<f32> = full
+        .chunks_exact(fl)
+        .zip(&mask)
+        .flat_map(|(row, &m)| row.iter().map(move |x| if m { *x } else { 0.0 }))
+        .collect();
+    let ticks: Vec<u64> = (0..n as u64).step_by(7).collect();
+    let a = banks_at(&cfg, &mem, &d, &full, &ticks).unwrap();
+    let b = banks_at(&cfg, &mem, &d, &masked, &ticks).unwrap();
+    assert!(
+        a.iter().any(|bank| !bank.is_empty()),
+        "keyframes were written"
+    );
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.tokens, y.tokens);
+        assert_eq!(x.positions, y.positions);
+    }
+}
