@@ -155,6 +155,10 @@ pub struct PolicyTrainConfig {
     /// Draw each sample's task uniformly first (then a chunk window of it uniformly); off:
     /// windows uniformly over all demonstrations, which favours long tasks.
     pub task_balanced: bool,
+    /// Exponential moving average of the weights, the checkpoint's weights: per step
+    /// `θ̄ ← d θ̄ + (1 − d) θ` with `d = min(ema_decay, (1 + step) / (10 + step))`; 0 keeps the
+    /// last iterate.
+    pub ema_decay: f64,
     /// Worker threads for the per-sample forward/backward (results do not depend on it).
     pub threads: usize,
 }
@@ -184,6 +188,7 @@ impl Default for PolicyTrainConfig {
             clean_prefix_prob: 0.3,
             clean_prefix_max_rows: 8,
             task_balanced: true,
+            ema_decay: 0.999,
             threads: 2,
         }
     }

@@ -375,6 +375,14 @@ pub fn train_policy(
         .map(|(d, &n)| feature_mask(&cfg.memory, d, n))
         .collect::<Result<_, _>>()?;
 
+    if !(0.0..1.0).contains(&cfg.ema_decay) {
+        return Err(PolicyError::InvalidConfig {
+            field: "ema_decay",
+            why: "must lie in [0, 1)",
+        });
+    }
+    let mut ema: Option<Vec<f32>> = (cfg.ema_decay > 0.0).then(|| ckpt.store.values().to_vec());
+
     let mut step = 0;
     while step < cfg.steps {
         let round_steps = cfg.refresh_every_steps.min(cfg.steps - step);
@@ -489,6 +497,12 @@ pub fn train_policy(
             let lr = lr_at(cfg, step);
             opt.cfg.lr = lr;
             let stats = opt.step(&mut ckpt.store);
+            if let Some(e) = ema.as_mut() {
+                let d = cfg.ema_decay.min((1 + step) as f64 / (10 + step) as f64) as f32;
+                for (m, &x) in e.iter_mut().zip(ckpt.store.values()) {
+                    *m = d * *m + (1.0 - d) * x;
+                }
+            }
             history.push(loss);
             step += 1;
             progress(&TrainProgress {
@@ -499,6 +513,11 @@ pub fn train_policy(
                 lr,
             });
         }
+    }
+    if let Some(e) = ema {
+        ckpt.store.values_mut().copy_from_slice(&e);
+        ckpt.info
+            .insert("ema_decay".into(), cfg.ema_decay.to_string());
     }
     // μ_F of the final weights: exported features are centred by it (see `PolicyCheckpoint`)
     let features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens, &masks)?;
