@@ -98,6 +98,12 @@ pub struct LoopBench {
     pub raw_s: f64,
     pub loop_ticks_per_s: f64,
     pub raw_steps_per_s: f64,
+    /// of `loop_s`: inside the policy (features and chunk sampling), inside the monitor, and
+    /// the rest (kitchen physics, controllers, observations, loop logic; `raw_s` of it is
+    /// mj_step)
+    pub policy_s: f64,
+    pub monitor_s: f64,
+    pub env_and_loop_s: f64,
     /// raw_s / loop_s: the fraction of raw physics throughput the loop keeps (budget ≥ 0.85)
     pub throughput_ratio: f64,
 }
@@ -115,12 +121,15 @@ pub fn loop_vs_physics(
     let mut steps = 0u64;
     let mut loop_s = 0.0;
     let mut raw_s = 0.0;
+    let (mut policy_s, mut monitor_s) = (0.0, 0.0);
     for spec in specs {
         let world = cache.get(spec.kitchen_seed)?;
         let t0 = Instant::now();
-        let (r, env) =
+        let (r, env, times) =
             crate::experiments::run::run_spec_recording_ctrl(&world, spec, settings, models)?;
         loop_s += t0.elapsed().as_secs_f64();
+        policy_s += times.policy_s;
+        monitor_s += times.monitor_s;
         ticks += r.ticks;
         let kitchen = env.env.as_ref().context("episode env")?;
         let ctrls = kitchen.ctrl_log.as_ref().context("control log")?;
@@ -148,6 +157,9 @@ pub fn loop_vs_physics(
         raw_s,
         loop_ticks_per_s: ticks as f64 / loop_s,
         raw_steps_per_s: steps as f64 / raw_s,
+        policy_s,
+        monitor_s,
+        env_and_loop_s: loop_s - policy_s - monitor_s,
         throughput_ratio: raw_s / loop_s,
     })
 }

@@ -870,6 +870,13 @@ fn run(cli: Cli) -> Result<()> {
                     "{} [{}], {} episodes, {} ticks: loop {:.2} s ({:.0} ticks/s), raw mj_step {:.2} s ({:.0} steps/s): the loop keeps {:.2} of raw physics throughput",
                     r.task, r.mode, r.episodes, r.ticks, r.loop_s, r.loop_ticks_per_s, r.raw_s, r.raw_steps_per_s, r.throughput_ratio
                 );
+                println!(
+                    "where the loop's time goes: mj_step {:.2} s, rest of the kitchen and loop {:.2} s, policy {:.2} s, monitor {:.2} s",
+                    r.raw_s,
+                    (r.env_and_loop_s - r.raw_s).max(0.0),
+                    r.policy_s,
+                    r.monitor_s
+                );
             }
         }
         Command::Bench {

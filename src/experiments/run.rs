@@ -7,10 +7,15 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use checkvla_control::toy::ScriptedMonitor;
-use checkvla_control::ExecutionMode;
+use checkvla_control::{
+    BoxError, Chunk, ChunkPolicy, ChunkSwitch, ExecutionMode, Monitor, MonitorContext,
+    MonitorOutput, SampleRequest,
+};
+use checkvla_memory::KeyframeBank;
 use checkvla_policy::{CheckVlaPolicy, PolicyCheckpoint, PolicyRuntimeConfig};
 use checkvla_stats::binomial::clopper_pearson;
 use checkvla_verifier::monitor::{CheckVlaMonitor, MonitorModels, Trigger};
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::assets::{self, AssetPaths};
@@ -160,24 +165,106 @@ pub fn run_spec_recording_ctrl(
     spec: &EpisodeSpec,
     settings: &Settings,
     models: &Models,
-) -> Result<(EpisodeResult, super::kitchen_env::KitchenLoopEnv)> {
+) -> Result<(
+    EpisodeResult,
+    super::kitchen_env::KitchenLoopEnv,
+    ComponentTimes,
+)> {
     use super::episode::{run_in_env, Recording};
-    let mut policy = CheckVlaPolicy::new(models.policy.clone(), models.runtime.clone())?;
+    let mut policy = Timed::new(CheckVlaPolicy::new(
+        models.policy.clone(),
+        models.runtime.clone(),
+    )?);
     let rec = Recording {
         ctrl: true,
         ..Default::default()
     };
-    let (r, _, env, _) = match &models.monitor {
+    let (r, env, monitor_s) = match &models.monitor {
         Some(m) => {
-            let mut monitor = CheckVlaMonitor::new(Arc::clone(m), models.trigger.clone())?;
-            run_in_env(world, spec, settings, &mut policy, &mut monitor, rec)?
+            let mut monitor =
+                Timed::new(CheckVlaMonitor::new(Arc::clone(m), models.trigger.clone())?);
+            let (r, _, env, _) = run_in_env(world, spec, settings, &mut policy, &mut monitor, rec)?;
+            (r, env, monitor.secs)
         }
         None => {
-            let mut monitor = ScriptedMonitor::new([], 0.0);
-            run_in_env(world, spec, settings, &mut policy, &mut monitor, rec)?
+            let mut monitor = Timed::new(ScriptedMonitor::new([], 0.0));
+            let (r, _, env, _) = run_in_env(world, spec, settings, &mut policy, &mut monitor, rec)?;
+            (r, env, monitor.secs)
         }
     };
-    Ok((r, env))
+    Ok((
+        r,
+        env,
+        ComponentTimes {
+            policy_s: policy.secs,
+            monitor_s,
+        },
+    ))
+}
+
+/// Wall time spent inside the policy and the monitor during one episode.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct ComponentTimes {
+    pub policy_s: f64,
+    pub monitor_s: f64,
+}
+
+/// A policy or monitor whose calls are timed (for `checkvla bench loop`); results unchanged.
+pub struct Timed<T> {
+    pub inner: T,
+    pub secs: f64,
+}
+
+impl<T> Timed<T> {
+    pub fn new(inner: T) -> Self {
+        Self { inner, secs: 0.0 }
+    }
+    fn time<R>(&mut self, f: impl FnOnce(&mut T) -> R) -> R {
+        let t0 = std::time::Instant::now();
+        let r = f(&mut self.inner);
+        self.secs += t0.elapsed().as_secs_f64();
+        r
+    }
+}
+
+impl<O, P: ChunkPolicy<O>> ChunkPolicy<O> for Timed<P> {
+    fn features(&mut self, obs: &O, out: &mut Vec<f32>) -> Result<(), BoxError> {
+        self.time(|p| p.features(obs, out))
+    }
+    fn token_dim(&self) -> usize {
+        self.inner.token_dim()
+    }
+    fn commit(
+        &mut self,
+        obs: &O,
+        bank: &KeyframeBank,
+        request: &SampleRequest,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Chunk, BoxError> {
+        self.time(|p| p.commit(obs, bank, request, rng))
+    }
+}
+
+impl<O, M: Monitor<O>> Monitor<O> for Timed<M> {
+    type Snapshot = M::Snapshot;
+    fn reset(&mut self, seed: u64) -> Result<(), BoxError> {
+        self.time(|m| m.reset(seed))
+    }
+    fn on_commit(&mut self, switch: &ChunkSwitch<'_>) -> Result<(), BoxError> {
+        self.time(|m| m.on_commit(switch))
+    }
+    fn on_rewrite_deployed(&mut self, switch: &ChunkSwitch<'_>) -> Result<(), BoxError> {
+        self.time(|m| m.on_rewrite_deployed(switch))
+    }
+    fn observe(&mut self, obs: &O, ctx: &MonitorContext<'_>) -> Result<MonitorOutput, BoxError> {
+        self.time(|m| m.observe(obs, ctx))
+    }
+    fn snapshot(&self) -> Self::Snapshot {
+        self.inner.snapshot()
+    }
+    fn restore(&mut self, snapshot: &Self::Snapshot) {
+        self.inner.restore(snapshot)
+    }
 }
 
 /// The summary line(s) of a run.
