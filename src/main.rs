@@ -85,6 +85,36 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Success of the policy over many tasks in one mode (open loop by default) on held-out
+    /// kitchens: per task, and averaged over atomic, composite-seen and composite-unseen tasks.
+    Evaluate {
+        /// tasks (default: every task, unseen composites included)
+        #[arg(long)]
+        task: Vec<String>,
+        /// open-loop, periodic, shadow, wait-for-boundary or checkvla
+        #[arg(long, default_value = "open-loop")]
+        mode: String,
+        /// episodes per task
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value = "0")]
+        seed: String,
+        /// kitchen split: test (default), train, val or calib
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// folder for per-episode results (JSONL, resumable), evaluation.json and a plot
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        assets: Option<PathBuf>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        /// print the report as JSON
+        #[arg(long)]
+        json: bool,
+    },
     /// Run the scripted expert (privileged state) on test-split kitchens.
     Expert {
         #[arg(long)]
@@ -400,6 +430,55 @@ fn run(cli: Cli) -> Result<()> {
                     summary.interventions_per_episode,
                     summary.sim_unstable
                 );
+            }
+        }
+        Command::Evaluate {
+            task,
+            mode,
+            episodes,
+            seed,
+            split,
+            out,
+            assets,
+            config,
+            sets,
+            json,
+        } => {
+            use checkvla::experiments::{assets::AssetPaths, evaluate, run};
+            let split =
+                checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
+            let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
+            let tasks = if task.is_empty() {
+                checkvla::kitchen::tasks::registry()
+            } else {
+                task.iter()
+                    .map(|t| checkvla::kitchen::tasks::task(t))
+                    .collect::<Result<Vec<_>>>()?
+            };
+            let args = evaluate::EvalArgs {
+                tasks,
+                mode: run::parse_mode(&mode)?,
+                episodes,
+                seed: parse_seed(&seed)?,
+                split,
+                out: out.clone(),
+                assets: assets
+                    .map(|p| AssetPaths::new(&p))
+                    .unwrap_or_else(AssetPaths::shipped),
+            };
+            let report = evaluate::evaluate(&args, &settings)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                for l in report.lines() {
+                    println!("{l}");
+                }
+                if let Some(dir) = &out {
+                    println!(
+                        "wrote {} and evaluation.png",
+                        dir.join("evaluation.json").display()
+                    );
+                }
             }
         }
         Command::Expert {

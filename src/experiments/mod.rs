@@ -7,6 +7,7 @@ pub mod calibrate;
 pub mod collect;
 pub mod compare;
 pub mod episode;
+pub mod evaluate;
 pub mod kitchen_env;
 pub mod paired;
 pub mod perturb_study;

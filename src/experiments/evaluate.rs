@@ -1,0 +1,229 @@
+//! `checkvla evaluate`: the policy's success over many tasks in one execution mode (open loop
+//! by default) on held-out kitchens, per task and averaged over each task kind (atomic,
+//! composite-seen, composite-unseen), with exact intervals; per-episode results are written
+//! as they finish (resumable) and the per-task rates are plotted.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use checkvla_control::ExecutionMode;
+use checkvla_stats::binomial::clopper_pearson;
+use serde::{Deserialize, Serialize};
+
+use super::assets::AssetPaths;
+use super::batch::run_jobs;
+use super::episode::EpisodeResult;
+use super::run::{episode_specs, mode_name, run_spec, summarize, Models, RunSummary, WorldCache};
+use crate::kitchen::layout::Split;
+use crate::kitchen::tasks::{registry, TaskDef};
+use crate::report::plot::{write_category_plot, CategoryGroup, CategoryPlot, Estimate};
+use crate::settings::Settings;
+
+/// Job ids: the task's index in the registry times this, plus the episode index, so a results
+/// file stays valid when the task list of a resumed run changes.
+const JOBS_PER_TASK: u64 = 1_000_000;
+
+pub struct EvalArgs {
+    pub tasks: Vec<TaskDef>,
+    pub mode: ExecutionMode,
+    pub episodes: usize,
+    pub seed: u64,
+    pub split: Split,
+    pub out: Option<PathBuf>,
+    pub assets: AssetPaths,
+}
+
+/// The macro average over the tasks of one kind (each task weighs the same) and the pooled
+/// episode count with its exact interval.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct KindSummary {
+    pub kind: String,
+    pub tasks: usize,
+    /// mean over tasks of the per-task success rate
+    pub mean_success: f64,
+    pub episodes: usize,
+    pub successes: usize,
+    /// Clopper-Pearson 95 % interval of the pooled rate successes / episodes
+    pub pooled_interval_95: (f64, f64),
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub mode: String,
+    pub split: String,
+    pub episodes_per_task: usize,
+    pub tasks: Vec<(String, RunSummary)>,
+    pub kinds: Vec<KindSummary>,
+}
+
+impl EvalReport {
+    pub fn lines(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        for (kind, s) in &self.tasks {
+            out.push(format!(
+                "{:<28} {:<17} {:>3}/{:<3} = {:>5.1}% (95% CI {:>5.1}-{:>5.1}%), {:.1} calls/episode",
+                s.task,
+                kind,
+                s.successes,
+                s.episodes,
+                100.0 * s.success_rate,
+                100.0 * s.success_interval_95.0,
+                100.0 * s.success_interval_95.1,
+                s.policy_calls_per_episode
+            ));
+        }
+        for k in &self.kinds {
+            out.push(format!(
+                "{} [{}]: mean over {} tasks {:.1}%; pooled {}/{} (95% CI {:.1}-{:.1}%)",
+                k.kind,
+                self.mode,
+                k.tasks,
+                100.0 * k.mean_success,
+                k.successes,
+                k.episodes,
+                100.0 * k.pooled_interval_95.0,
+                100.0 * k.pooled_interval_95.1
+            ));
+        }
+        out
+    }
+
+    /// Per-task success with intervals, one bar colour per task kind.
+    pub fn plot(&self) -> CategoryPlot {
+        let mut p = CategoryPlot::new(
+            &format!(
+                "{} success, {} kitchens, {} ep/task",
+                self.mode, self.split, self.episodes_per_task
+            ),
+            "task",
+            "success rate",
+        )
+        .with_range((0.0, 1.0));
+        p.categories = self.tasks.iter().map(|(_, s)| s.task.clone()).collect();
+        p.width = (160 + 48 * self.tasks.len()).max(640);
+        p.annotate = false;
+        let kinds: Vec<String> = self.kinds.iter().map(|k| k.kind.clone()).collect();
+        for kind in kinds {
+            p.groups.push(CategoryGroup {
+                label: kind.clone(),
+                values: self
+                    .tasks
+                    .iter()
+                    .map(|(k, s)| {
+                        (*k == kind).then(|| {
+                            Estimate::with_interval(
+                                s.success_rate,
+                                s.success_interval_95.0,
+                                s.success_interval_95.1,
+                            )
+                        })
+                    })
+                    .collect(),
+                color: None,
+            });
+        }
+        p
+    }
+
+    /// Writes `evaluation.json` and `evaluation.png` into `dir`.
+    pub fn write(&self, dir: &Path) -> Result<Vec<PathBuf>> {
+        let json = dir.join("evaluation.json");
+        std::fs::write(&json, serde_json::to_string_pretty(self)?)
+            .with_context(|| format!("writing {}", json.display()))?;
+        let png = dir.join("evaluation.png");
+        write_category_plot(&png, &self.plot())?;
+        Ok(vec![json, png])
+    }
+}
+
+/// Runs `episodes` episodes of every task, in parallel over all (task, episode) pairs.
+pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
+    if args.tasks.is_empty() {
+        anyhow::bail!("no tasks to evaluate");
+    }
+    let names: Vec<&str> = registry().iter().map(|t| t.name).collect();
+    let mut specs = BTreeMap::new();
+    for t in &args.tasks {
+        let ti = names
+            .iter()
+            .position(|n| *n == t.name)
+            .with_context(|| format!("task {} is not in the registry", t.name))?
+            as u64;
+        let s = episode_specs(
+            t.name,
+            args.mode,
+            args.episodes,
+            args.seed,
+            None,
+            args.split,
+        )?;
+        for (i, spec) in s.into_iter().enumerate() {
+            specs.insert(ti * JOBS_PER_TASK + i as u64, spec);
+        }
+    }
+    let models = Models::load(&args.assets, args.mode, settings)?;
+    let results_path = match &args.out {
+        Some(dir) => {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            std::fs::write(dir.join("config.toml"), crate::config::to_toml(settings)?)?;
+            Some(dir.join("episodes.jsonl"))
+        }
+        None => None,
+    };
+    let cache = WorldCache::default();
+    let jobs: Vec<u64> = specs.keys().copied().collect();
+    let rows = run_jobs("episodes", &jobs, results_path.as_deref(), |j| {
+        let spec = &specs[&j];
+        let world = cache.get(spec.kitchen_seed)?;
+        run_spec(&world, spec, settings, &models, None)
+    })?;
+    let mut by_task: BTreeMap<u64, Vec<EpisodeResult>> = BTreeMap::new();
+    for (j, r) in rows {
+        by_task.entry(j / JOBS_PER_TASK).or_default().push(r);
+    }
+    let mut tasks = Vec::new();
+    for t in &args.tasks {
+        let ti = names.iter().position(|n| *n == t.name).unwrap_or(0) as u64;
+        let rows = by_task.remove(&ti).unwrap_or_default();
+        tasks.push((
+            t.kind.as_str().to_string(),
+            summarize(t.name, args.mode, &rows),
+        ));
+    }
+    let mut kinds: Vec<KindSummary> = Vec::new();
+    for kind in ["atomic", "composite-seen", "composite-unseen"] {
+        let of: Vec<&RunSummary> = tasks
+            .iter()
+            .filter(|(k, _)| k == kind)
+            .map(|(_, s)| s)
+            .collect();
+        if of.is_empty() {
+            continue;
+        }
+        let episodes: usize = of.iter().map(|s| s.episodes).sum();
+        let successes: usize = of.iter().map(|s| s.successes).sum();
+        let ci = clopper_pearson(successes as u64, episodes as u64, 0.95)
+            .map(|i| (i.lo, i.hi))
+            .unwrap_or((0.0, 1.0));
+        kinds.push(KindSummary {
+            kind: kind.to_string(),
+            tasks: of.len(),
+            mean_success: of.iter().map(|s| s.success_rate).sum::<f64>() / of.len() as f64,
+            episodes,
+            successes,
+            pooled_interval_95: ci,
+        });
+    }
+    let report = EvalReport {
+        mode: mode_name(args.mode).to_string(),
+        split: args.split.as_str().to_string(),
+        episodes_per_task: args.episodes,
+        tasks,
+        kinds,
+    };
+    if let Some(dir) = &args.out {
+        report.write(dir)?;
+    }
+    Ok(report)
+}
