@@ -797,6 +797,11 @@ impl KitchenEnv {
         Ok(events)
     }
 
+    /// The head camera (visibility of entities is decided by its rays).
+    pub fn head_camera(&self) -> &RayCamera {
+        &self.head_cam
+    }
+
     pub fn phase(&self) -> Phase {
         self.task_state.phase(&self.task, &self.world.spec, self)
     }

@@ -53,7 +53,7 @@ impl RayCamera {
     }
 
     /// Camera origin and world_from_camera axes (x right, y up, z backwards) from the site.
-    fn pose(&self, data: &Data) -> ([f64; 3], [[f64; 3]; 3]) {
+    pub fn pose(&self, data: &Data) -> ([f64; 3], [[f64; 3]; 3]) {
         let p = data.site_xpos(self.site);
         let r = data.site_xmat(self.site); // row-major world_from_site
         let col = |j: usize| [r[j], r[3 + j], r[6 + j]];

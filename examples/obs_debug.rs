@@ -1,0 +1,57 @@
+//! Diagnostic: what the head camera sees at the start of an episode, and for every task region
+//! why it is or is not visible (out of view, or the geom its ray hits first).
+//! `cargo run --release --example obs_debug -- TASK KITCHEN SEED`
+use checkvla::kitchen::env::{EnvConfig, KitchenEnv};
+use checkvla::mujoco::ObjKind;
+use std::sync::Arc;
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    let task = checkvla::kitchen::tasks::task(&a[1])?;
+    let world = Arc::new(checkvla::kitchen::world::KitchenWorld::build(
+        a[2].parse()?,
+    )?);
+    let env = KitchenEnv::new(
+        Arc::clone(&world),
+        &task,
+        a[3].parse()?,
+        EnvConfig::default(),
+    )?;
+    let obs = env.observe();
+    for e in &obs.entities {
+        println!("seen {:<22} {:?} {:?}", e.category, e.seen, e.p_in_base);
+    }
+    let cam = env.head_camera();
+    let m = &world.model;
+    for r in &world.regions {
+        let bp = env.data.xpos(r.body);
+        let bm = env.data.xmat(r.body);
+        let c = r.center_in_body;
+        let p = [
+            bp[0] + bm[0] * c[0] + bm[1] * c[1] + bm[2] * c[2],
+            bp[1] + bm[3] * c[0] + bm[4] * c[1] + bm[5] * c[2],
+            bp[2] + bm[6] * c[0] + bm[7] * c[1] + bm[8] * c[2],
+        ];
+        let proj = cam.project(&env.data, p);
+        let (cp, _) = cam.pose(&env.data);
+        let d = [p[0] - cp[0], p[1] - cp[1], p[2] - cp[2]];
+        let dist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let unit = [d[0] / dist, d[1] / dist, d[2] / dist];
+        let hit = env.data.ray(cp, unit, None, None, true);
+        println!(
+            "region {:<28} body {:<24} dist {:.2} projected {} first hit {}",
+            r.name,
+            m.name_of(ObjKind::Body, r.body.0 as usize),
+            dist,
+            proj.is_some(),
+            hit.map(|(h, g)| format!(
+                "{} (body {}) at {:.2}",
+                m.name_of(ObjKind::Geom, g.0 as usize),
+                m.name_of(ObjKind::Body, m.geom_body(g).0 as usize),
+                h
+            ))
+            .unwrap_or_else(|| "nothing".into())
+        );
+    }
+    Ok(())
+}
