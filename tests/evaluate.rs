@@ -1,0 +1,47 @@
+//! `checkvla evaluate` on the shipped policy: per-task and per-kind summaries agree with the
+//! episodes, and a resumed evaluation reads its results back instead of rerunning them.
+
+use checkvla::experiments::assets::AssetPaths;
+use checkvla::experiments::evaluate::{evaluate, EvalArgs};
+use checkvla::kitchen::layout::Split;
+use checkvla::kitchen::tasks::task;
+use checkvla::settings::Settings;
+use checkvla_control::ExecutionMode;
+
+#[test]
+fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
+    let dir = std::env::temp_dir().join(format!("checkvla-evaluate-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let args = EvalArgs {
+        tasks: vec![
+            task("close-drawer").unwrap(),
+            task("drawer-then-close").unwrap(),
+        ],
+        mode: ExecutionMode::OpenLoop,
+        episodes: 2,
+        seed: 0,
+        split: Split::Test,
+        out: Some(dir.clone()),
+        assets: AssetPaths::shipped(),
+    };
+    let settings = Settings::default();
+    let a = evaluate(&args, &settings).unwrap();
+    assert_eq!(a.tasks.len(), 2);
+    assert_eq!(a.kinds.len(), 2, "atomic and composite-unseen");
+    assert_eq!(a.kinds[0].kind, "atomic");
+    assert_eq!(a.kinds[0].episodes, 2);
+    assert_eq!(a.kinds[1].kind, "composite-unseen");
+    assert_eq!(a.kinds[0].successes, a.tasks[0].1.successes);
+    let lines = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 4);
+    assert!(dir.join("evaluation.png").exists());
+    // resumed: nothing is rerun (the file does not grow) and the report is the same
+    let b = evaluate(&args, &settings).unwrap();
+    let again = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
+    assert_eq!(lines, again);
+    assert_eq!(
+        serde_json::to_string(&a).unwrap(),
+        serde_json::to_string(&b).unwrap()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
