@@ -20,6 +20,10 @@ fn main() -> anyhow::Result<()> {
     for d in demos.iter().take(10) {
         let len = d.actions.len();
         for t in (0..len).step_by(25) {
+            // windows with noise-burst ticks are not training targets (and are unpredictable)
+            if !d.window_on_label(t as u64, h as u64) {
+                continue;
+            }
             let s = pol.sample(
                 &d.observations[t],
                 &BankTokens::empty(),
