@@ -41,12 +41,12 @@ fn main() -> anyhow::Result<()> {
         println!(
             "region {:<28} body {:<24} dist {:.2} projected {} first hit {}",
             r.name,
-            m.name_of(ObjKind::Body, r.body.0 as usize),
+            m.name_of(ObjKind::Body, r.body.0),
             dist,
             proj.is_some(),
             hit.map(|(h, g)| format!(
                 "{} (body {}) at {:.2}",
-                m.name_of(ObjKind::Geom, g.0 as usize),
+                m.name_of(ObjKind::Geom, g.0),
                 m.name_of(ObjKind::Body, m.geom_body(g).0 as usize),
                 h
             ))

@@ -56,8 +56,8 @@ fn main() -> anyhow::Result<()> {
                         let m = &world.model;
                         println!(
                             "    {} - {} dist {:.4}",
-                            m.name_of(checkvla::mujoco::ObjKind::Geom, c.geom1.0 as usize),
-                            m.name_of(checkvla::mujoco::ObjKind::Geom, c.geom2.0 as usize),
+                            m.name_of(checkvla::mujoco::ObjKind::Geom, c.geom1.0),
+                            m.name_of(checkvla::mujoco::ObjKind::Geom, c.geom2.0),
                             c.dist_m
                         );
                     }

@@ -44,10 +44,7 @@ fn calibrating_the_shipped_checkpoints_bounds_the_held_out_episode_fwer() {
         report.order_statistic_index,
         ((n as f64 + 1.0) * (1.0 - alpha)).ceil() as usize
     );
-    let fwer = report
-        .holdout_fwer
-        .clone()
-        .expect("held-out nominal successes");
+    let fwer = report.holdout_fwer.expect("held-out nominal successes");
     assert!(fwer.total >= 20, "held-out pool too small: {}", fwer.total);
     // The guarantee is P(unnecessary first intervention) ≤ α in expectation over calibration
     // sets; a 30-episode pool's rate may exceed α by sampling alone, so the test allows two

@@ -271,6 +271,6 @@ impl Trajectory {
     /// Whether `actions[t..t + len]` contains no off-label tick.
     pub fn window_on_label(&self, t: u64, len: u64) -> bool {
         let i = self.off_label_ticks.partition_point(|&x| x < t);
-        self.off_label_ticks.get(i).map_or(true, |&x| x >= t + len)
+        self.off_label_ticks.get(i).is_none_or(|&x| x >= t + len)
     }
 }
