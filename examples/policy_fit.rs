@@ -17,6 +17,8 @@ fn main() -> anyhow::Result<()> {
     let mut se0 = vec![0.0f64; m];
     let mut var = vec![0.0f64; m];
     let mut n = 0usize;
+    let mut net0 = vec![0.0f64; m];
+    let mut chunks = 0usize;
     for d in demos.iter().take(10) {
         let len = d.actions.len();
         for t in (0..len).step_by(25) {
@@ -37,9 +39,20 @@ fn main() -> anyhow::Result<()> {
                     let e = (s.actions[hh * m + c] - r[c]) as f64;
                     se[c] += e * e;
                     se0[c] += (r[c] as f64).powi(2);
-                    var[c] += 0.0;
                 }
             }
+            // net command over the whole chunk (where the chunk ends up): insensitive to a
+            // pulse arriving a few ticks early or late
+            for c in 0..m {
+                let (mut sp, mut sr) = (0.0f64, 0.0f64);
+                for hh in 0..h {
+                    sp += s.actions[hh * m + c] as f64;
+                    sr += d.actions[(t + hh).min(len - 1)][c] as f64;
+                }
+                var[c] += (sp - sr).powi(2);
+                net0[c] += sr * sr;
+            }
+            chunks += 1;
             n += h;
             if t == 0 {
                 println!(
@@ -65,12 +78,13 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
-    let _ = var;
     for c in 0..m {
         println!(
-            "ch{c}: rmse {:.3}  rms(expert) {:.3}",
+            "ch{c}: rmse {:.3}  rms(expert) {:.3}   chunk sum: rmse {:.2}  rms(expert) {:.2}",
             (se[c] / n as f64).sqrt(),
-            (se0[c] / n as f64).sqrt()
+            (se0[c] / n as f64).sqrt(),
+            (var[c] / chunks.max(1) as f64).sqrt(),
+            (net0[c] / chunks.max(1) as f64).sqrt()
         );
     }
     Ok(())
