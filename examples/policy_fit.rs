@@ -15,7 +15,7 @@ fn main() -> anyhow::Result<()> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut se = vec![0.0f64; m];
     let mut se0 = vec![0.0f64; m];
-    let mut var = vec![0.0f64; m];
+    let mut net_se = vec![0.0f64; m];
     let mut n = 0usize;
     let mut net0 = vec![0.0f64; m];
     let mut chunks = 0usize;
@@ -49,7 +49,7 @@ fn main() -> anyhow::Result<()> {
                     sp += s.actions[hh * m + c] as f64;
                     sr += d.actions[(t + hh).min(len - 1)][c] as f64;
                 }
-                var[c] += (sp - sr).powi(2);
+                net_se[c] += (sp - sr).powi(2);
                 net0[c] += sr * sr;
             }
             chunks += 1;
@@ -83,7 +83,7 @@ fn main() -> anyhow::Result<()> {
             "ch{c}: rmse {:.3}  rms(expert) {:.3}   chunk sum: rmse {:.2}  rms(expert) {:.2}",
             (se[c] / n as f64).sqrt(),
             (se0[c] / n as f64).sqrt(),
-            (var[c] / chunks.max(1) as f64).sqrt(),
+            (net_se[c] / chunks.max(1) as f64).sqrt(),
             (net0[c] / chunks.max(1) as f64).sqrt()
         );
     }

@@ -392,9 +392,7 @@ fn run(cli: Cli) -> Result<()> {
                 perturb,
                 log,
                 out,
-                assets: assets
-                    .map(|p| AssetPaths::new(&p))
-                    .unwrap_or_else(AssetPaths::shipped),
+                assets: AssetPaths::or_shipped(assets),
                 split,
             };
             let (rows, summary) = run::run(&args, &settings)?;
@@ -448,23 +446,14 @@ fn run(cli: Cli) -> Result<()> {
             let split =
                 checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
-            let tasks = if task.is_empty() {
-                checkvla::kitchen::tasks::registry()
-            } else {
-                task.iter()
-                    .map(|t| checkvla::kitchen::tasks::task(t))
-                    .collect::<Result<Vec<_>>>()?
-            };
             let args = evaluate::EvalArgs {
-                tasks,
+                tasks: tasks_or(&task, checkvla::kitchen::tasks::registry)?,
                 mode: run::parse_mode(&mode)?,
                 episodes,
                 seed: parse_seed(&seed)?,
                 split,
                 out: out.clone(),
-                assets: assets
-                    .map(|p| AssetPaths::new(&p))
-                    .unwrap_or_else(AssetPaths::shipped),
+                assets: AssetPaths::or_shipped(assets),
             };
             let report = evaluate::evaluate(&args, &settings)?;
             if json {
@@ -725,9 +714,7 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             use checkvla::experiments::{assets as a, pipeline};
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
-            let paths = assets
-                .map(|p| a::AssetPaths::new(&p))
-                .unwrap_or_else(a::AssetPaths::shipped);
+            let paths = a::AssetPaths::or_shipped(assets);
             let (ckpt, hash) = a::load_policy(&paths)?;
             let monitor = a::load_monitor(&paths)?;
             let tasks = if task.is_empty() {
@@ -937,9 +924,7 @@ fn run(cli: Cli) -> Result<()> {
                 None,
                 checkvla::kitchen::Split::Test,
             )?;
-            let paths = assets
-                .map(|p| AssetPaths::new(&p))
-                .unwrap_or_else(AssetPaths::shipped);
+            let paths = AssetPaths::or_shipped(assets);
             let models = run::Models::load(&paths, mode, &settings)?;
             let r = checkvla::bench::loop_vs_physics(&specs, &settings, &models)?;
             if json {
@@ -976,11 +961,18 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
-/// A seed given on the command line: a non-negative integer.
 /// The named tasks, or every atomic and composite-seen task when none is named.
 fn tasks_or_training(names: &[String]) -> Result<Vec<checkvla::kitchen::tasks::TaskDef>> {
+    tasks_or(names, checkvla::experiments::collect::training_tasks)
+}
+
+/// The named tasks (each checked), or `default()` when none is named.
+fn tasks_or(
+    names: &[String],
+    default: impl FnOnce() -> Vec<checkvla::kitchen::tasks::TaskDef>,
+) -> Result<Vec<checkvla::kitchen::tasks::TaskDef>> {
     if names.is_empty() {
-        return Ok(checkvla::experiments::collect::training_tasks());
+        return Ok(default());
     }
     names
         .iter()
@@ -988,6 +980,7 @@ fn tasks_or_training(names: &[String]) -> Result<Vec<checkvla::kitchen::tasks::T
         .collect()
 }
 
+/// A seed given on the command line: a non-negative integer.
 fn parse_seed(s: &str) -> Result<u64> {
     s.trim().parse::<u64>().map_err(|_| {
         anyhow::anyhow!("malformed seed `{s}`: a seed is a non-negative integer such as 0 or 1234")
@@ -1036,9 +1029,7 @@ fn paired_units(
     Vec<checkvla::experiments::compare::PairedSpec>,
 )> {
     use checkvla::experiments::{assets::AssetPaths, compare, run};
-    let paths = assets
-        .map(|p| AssetPaths::new(&p))
-        .unwrap_or_else(AssetPaths::shipped);
+    let paths = AssetPaths::or_shipped(assets);
     let models = run::Models::load(&paths, checkvla_control::ExecutionMode::CheckVla, settings)?;
     let def = checkvla::kitchen::tasks::task(&tasks[0])?;
     let ks = run::host_kitchens(&def, checkvla::kitchen::Split::Test, kitchens);

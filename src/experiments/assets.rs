@@ -31,6 +31,11 @@ impl AssetPaths {
             .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("assets"));
         AssetPaths { root }
     }
+    /// The folder a command names with `--assets`, else the shipped one.
+    pub fn or_shipped(dir: Option<PathBuf>) -> AssetPaths {
+        dir.map(|p| AssetPaths::new(&p))
+            .unwrap_or_else(AssetPaths::shipped)
+    }
     pub fn policy(&self) -> PathBuf {
         self.root.join("checkpoints/policy.safetensors")
     }

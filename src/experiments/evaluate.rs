@@ -16,7 +16,7 @@ use super::batch::run_jobs;
 use super::episode::EpisodeResult;
 use super::run::{episode_specs, mode_name, run_spec, summarize, Models, RunSummary, WorldCache};
 use crate::kitchen::layout::Split;
-use crate::kitchen::tasks::{registry, TaskDef};
+use crate::kitchen::tasks::{registry, TaskDef, TaskKind};
 use crate::report::plot::{write_category_plot, CategoryGroup, CategoryPlot, Estimate};
 use crate::settings::Settings;
 
@@ -142,14 +142,20 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
     if args.tasks.is_empty() {
         anyhow::bail!("no tasks to evaluate");
     }
-    let names: Vec<&str> = registry().iter().map(|t| t.name).collect();
+    // each task's index in the registry: the stable part of its job ids
+    let reg = registry();
+    let ids: Vec<u64> = args
+        .tasks
+        .iter()
+        .map(|t| {
+            reg.iter()
+                .position(|r| r.name == t.name)
+                .map(|i| i as u64)
+                .with_context(|| format!("task {} is not in the registry", t.name))
+        })
+        .collect::<Result<_>>()?;
     let mut specs = BTreeMap::new();
-    for t in &args.tasks {
-        let ti = names
-            .iter()
-            .position(|n| *n == t.name)
-            .with_context(|| format!("task {} is not in the registry", t.name))?
-            as u64;
+    for (t, &ti) in args.tasks.iter().zip(&ids) {
         let s = episode_specs(
             t.name,
             args.mode,
@@ -183,16 +189,21 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
         by_task.entry(j / JOBS_PER_TASK).or_default().push(r);
     }
     let mut tasks = Vec::new();
-    for t in &args.tasks {
-        let ti = names.iter().position(|n| *n == t.name).unwrap_or(0) as u64;
-        let rows = by_task.remove(&ti).unwrap_or_default();
+    for (t, ti) in args.tasks.iter().zip(&ids) {
+        let rows = by_task.remove(ti).unwrap_or_default();
         tasks.push((
             t.kind.as_str().to_string(),
             summarize(t.name, args.mode, &rows),
         ));
     }
     let mut kinds: Vec<KindSummary> = Vec::new();
-    for kind in ["atomic", "composite-seen", "composite-unseen"] {
+    for kind in [
+        TaskKind::Atomic,
+        TaskKind::CompositeSeen,
+        TaskKind::CompositeUnseen,
+    ]
+    .map(TaskKind::as_str)
+    {
         let of: Vec<&RunSummary> = tasks
             .iter()
             .filter(|(k, _)| k == kind)
