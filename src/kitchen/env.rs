@@ -128,6 +128,7 @@ pub struct KitchenEnv {
     /// them through raw mj_step); not part of snapshots
     pub ctrl_log: Option<Vec<Vec<f64>>>,
     head_cam: RayCamera,
+    head_cam_rear: RayCamera,
     wrist_cam: RayCamera,
     jacp: Vec<f64>,
     jacr: Vec<f64>,
@@ -210,8 +211,15 @@ impl KitchenEnv {
                 },
             )
         };
+        // The visibility rays do not stop at the robot's own links (geom group 2): an arm in
+        // front of the head camera would otherwise hide the counter or sink it works on (the
+        // robot is masked out of the view, as a segmentation of the robot's own pixels does).
+        let no_robot = Some([1, 1, 0, 1, 1, 1]);
         let mut head_cam = cam(world.robot.head_cam);
         head_cam.exclude_body = Some(world.robot.base_body);
+        head_cam.geomgroup = no_robot;
+        let mut head_cam_rear = head_cam.clone();
+        head_cam_rear.site = world.robot.head_cam_rear;
         let mut wrist_cam = cam(world.robot.wrist_cam);
         wrist_cam.intrinsics = Intrinsics {
             width_px: 32,
@@ -220,6 +228,7 @@ impl KitchenEnv {
             max_range_m: 2.0,
         };
         wrist_cam.exclude_body = Some(world.robot.hand_body);
+        wrist_cam.geomgroup = no_robot;
         let mut env = KitchenEnv {
             task_state: TaskState::new(&bound),
             task: bound,
@@ -243,6 +252,7 @@ impl KitchenEnv {
             perturb: None,
             ctrl_log: None,
             head_cam,
+            head_cam_rear,
             wrist_cam,
             jacp: vec![0.0; 3 * nv],
             jacr: vec![0.0; 3 * nv],
@@ -876,9 +886,19 @@ impl KitchenEnv {
             }
             _ => [0.0; 3],
         };
-        let seen = |p: [f64; 3], body: Option<BodyId>| -> Option<Seen> {
-            let h = self.head_cam.visible(&self.data, p, body, 0.02);
-            let wr = !occluded && self.wrist_cam.visible(&self.data, p, body, 0.02);
+        // An entity is seen by a camera when any of its probe points is (the centre first;
+        // regions add the corners of their top face, objects their top, so a basin below a rim
+        // or a box half behind a door still counts when part of it is in view).
+        let seen = |pts: &[[f64; 3]], body: Option<BodyId>| -> Option<Seen> {
+            let head = |p: [f64; 3]| {
+                self.head_cam.visible(&self.data, p, body, 0.02)
+                    || self.head_cam_rear.visible(&self.data, p, body, 0.02)
+            };
+            let h = pts.iter().any(|&p| head(p));
+            let wr = !occluded
+                && pts
+                    .iter()
+                    .any(|&p| self.wrist_cam.visible(&self.data, p, body, 0.02));
             match (h, wr) {
                 (true, true) => Some(Seen::Both),
                 (true, false) => Some(Seen::Head),
@@ -901,7 +921,8 @@ impl KitchenEnv {
             .collect();
         for (o, &held) in w.objects.iter().zip(&forces_by_object) {
             let p = self.data.xpos(o.body);
-            if let Some(s) = seen(p, Some(o.body)) {
+            let top = [p[0], p[1], p[2] + 0.8 * o.half_size[2]];
+            if let Some(s) = seen(&[p, top], Some(o.body)) {
                 let m = self.data.xmat(o.body);
                 let yaw = m[3].atan2(m[0]) - pose.yaw_rad;
                 entities.push(Entity {
@@ -922,7 +943,7 @@ impl KitchenEnv {
         }
         for a in &w.articulations {
             let p = self.data.site_xpos(a.handle_site);
-            if let Some(s) = seen(p, Some(a.body)) {
+            if let Some(s) = seen(&[p], Some(a.body)) {
                 let qn = ((q[a.dof.qadr] - a.range.0) / (a.range.1 - a.range.0)).clamp(0.0, 1.0);
                 let category = match a.kind {
                     ArticulationKind::Drawer => "drawer handle",
@@ -949,9 +970,27 @@ impl KitchenEnv {
         for reg in &w.regions {
             let bp = self.data.xpos(reg.body);
             let bm = self.data.xmat(reg.body);
-            let c = mat_vec(&bm, reg.center_in_body);
-            let p = [bp[0] + c[0], bp[1] + c[1], bp[2] + c[2]];
-            if let Some(s) = seen(p, Some(reg.body)) {
+            let in_world = |q: [f64; 3]| {
+                let c = mat_vec(&bm, q);
+                [bp[0] + c[0], bp[1] + c[1], bp[2] + c[2]]
+            };
+            let (c, h) = (reg.center_in_body, reg.half_size_m);
+            let p = in_world(c);
+            let corner = |sx: f64, sy: f64| {
+                in_world([
+                    c[0] + sx * 0.6 * h[0],
+                    c[1] + sy * 0.6 * h[1],
+                    c[2] + 0.8 * h[2],
+                ])
+            };
+            let probes = [
+                p,
+                corner(1.0, 1.0),
+                corner(1.0, -1.0),
+                corner(-1.0, 1.0),
+                corner(-1.0, -1.0),
+            ];
+            if let Some(s) = seen(&probes, Some(reg.body)) {
                 let kind = w.spec.region(&reg.name).map(|r| r.kind);
                 let category = match kind {
                     Some(RegionKind::CounterTop) => "counter",

@@ -2223,6 +2223,33 @@ mod tests {
     }
 
     #[test]
+    fn the_head_sees_behind_the_robot_and_through_its_own_arm() {
+        // the rear head camera: entities behind the base (x < 0) are observed; the front
+        // camera alone (~134° wide) could never see them
+        let mut behind = 0;
+        // the arm is masked out of the view: at a sink pick-place start the robot stands at
+        // the sink with its arm stowed between the head camera and the basin
+        let mut sink_seen = 0;
+        let n = 6;
+        for seed in 0..n {
+            let w = world(40 + seed);
+            let t = tasks::task("navigate-to-stove").unwrap();
+            let env = KitchenEnv::new(Arc::clone(&w), &t, seed, EnvConfig::default()).unwrap();
+            behind += env
+                .observe()
+                .entities
+                .iter()
+                .filter(|e| e.p_in_base[0] < -0.2)
+                .count();
+            let t = tasks::task("pick-sink-to-counter").unwrap();
+            let env = KitchenEnv::new(Arc::clone(&w), &t, seed, EnvConfig::default()).unwrap();
+            sink_seen += env.observe().entities.iter().any(|e| e.category == "sink") as usize;
+        }
+        assert!(behind > 0, "nothing behind the robot seen in {n} kitchens");
+        assert!(sink_seen >= 5, "sink seen at {sink_seen} of {n} starts");
+    }
+
+    #[test]
     fn an_expert_episode_is_bit_identical_for_the_same_seed() {
         let w = world(3);
         let t = tasks::task("pick-counter-to-sink").unwrap();

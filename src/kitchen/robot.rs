@@ -26,6 +26,9 @@ pub const FINGER_R_PAD: &str = "finger_r_pad";
 pub const EE_SITE: &str = "ee";
 /// camera mounts; MuJoCo convention: the camera looks along the site's -z, +y is image up
 pub const HEAD_CAM_SITE: &str = "head_cam";
+/// The rear-facing twin of the head camera (same mount, turned by 180°): with both, the head
+/// sees ~270° around the robot, so a station behind it is in view without a search behaviour.
+pub const HEAD_CAM_REAR_SITE: &str = "head_cam_rear";
 pub const WRIST_CAM_SITE: &str = "wrist_cam";
 
 /// Base cylinder radius (collision).
@@ -103,6 +106,7 @@ pub struct RobotSpec {
     pub finger_pads: [String; 2],
     pub ee_site: String,
     pub head_cam_site: String,
+    pub head_cam_rear_site: String,
     pub wrist_cam_site: String,
 }
 
@@ -322,6 +326,7 @@ pub fn robot_spec(base_pose_in_world: Pose2) -> RobotSpec {
         finger_pads: [FINGER_L_PAD.into(), FINGER_R_PAD.into()],
         ee_site: EE_SITE.into(),
         head_cam_site: HEAD_CAM_SITE.into(),
+        head_cam_rear_site: HEAD_CAM_REAR_SITE.into(),
         wrist_cam_site: WRIST_CAM_SITE.into(),
     }
 }
@@ -393,6 +398,12 @@ pub fn write_body(out: &mut String, spec: &RobotSpec) {
         out,
         r#"<site name="{HEAD_CAM_SITE}" pos="-0.01 0 1.5" xyaxes="0 -1 0 {} 0 {}" size="0.02" rgba="0 0.8 0 1" group="4"/>"#,
         f(th.sin()),
+        f(th.cos())
+    );
+    let _ = writeln!(
+        out,
+        r#"<site name="{HEAD_CAM_REAR_SITE}" pos="-0.01 0 1.5" xyaxes="0 1 0 {} 0 {}" size="0.02" rgba="0 0.8 0 1" group="4"/>"#,
+        f(-th.sin()),
         f(th.cos())
     );
     // torso: slides on the mast; the shoulder sits at SHOULDER_X_M, SHOULDER_Z0_M + lift

@@ -173,6 +173,7 @@ fn every_seed_in_0_to_20_compiles_and_rests_for_2_s_without_warnings() {
         for s in [
             &spec.robot.ee_site,
             &spec.robot.head_cam_site,
+            &spec.robot.head_cam_rear_site,
             &spec.robot.wrist_cam_site,
         ] {
             model.site(s).unwrap();

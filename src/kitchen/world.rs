@@ -70,6 +70,7 @@ pub struct RobotIds {
     pub finger_pads: [GeomId; 2],
     pub ee_site: SiteId,
     pub head_cam: SiteId,
+    pub head_cam_rear: SiteId,
     pub wrist_cam: SiteId,
     /// bodies that belong to the robot (for contact classification)
     pub bodies: Vec<BodyId>,
@@ -162,6 +163,7 @@ impl KitchenWorld {
             finger_pads: [m.geom(robot::FINGER_L_PAD)?, m.geom(robot::FINGER_R_PAD)?],
             ee_site: m.site(robot::EE_SITE)?,
             head_cam: m.site(robot::HEAD_CAM_SITE)?,
+            head_cam_rear: m.site(robot::HEAD_CAM_REAR_SITE)?,
             wrist_cam: m.site(robot::WRIST_CAM_SITE)?,
             bodies,
         };

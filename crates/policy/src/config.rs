@@ -58,7 +58,7 @@ impl Default for PolicyConfig {
             expert_layers: 3,
             text_dim: 64,
             category_dim: 16,
-            max_entities: 16,
+            max_entities: 24,
             proprio_dim: 0,
             base_state_dim: 7,
             horizon: 50,

@@ -59,7 +59,7 @@ impl Default for EncoderConfig {
             n_layers: 1,
             z_dim: 32,
             proprio_dim: 24,
-            max_entities: 16,
+            max_entities: 24,
             text_dim: 16,
             decoder_hidden: 64,
         }
