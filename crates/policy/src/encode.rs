@@ -13,8 +13,10 @@ use crate::PolicyError;
 /// articulation state (1), in_gripper (1), and the entity's relevance to the language input
 /// (2): the cosine between the hashed embedding of its category name and that of the
 /// instruction, and of the subtask prompt (text-only grounding: "drawer handle" scores high
-/// for "open the drawer", a distractor cup near zero; no simulator state is involved).
-pub const ENTITY_SCALAR_DIM: usize = 16;
+/// for "open the drawer", a distractor cup near zero; no simulator state is involved), and
+/// its position relative to the end effector (3; base frame, from the proprioceptive
+/// `ee_in_base`), so that "how far the hand still has to go" is a linear read-out.
+pub const ENTITY_SCALAR_DIM: usize = 19;
 
 /// What the prefix encoder reads from one observation.
 #[derive(Clone, Debug, PartialEq)]
@@ -78,6 +80,8 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
         let cat = text::embed(&e.category, cfg.text_dim);
         entities.push(text::dot(&cat, instr_v));
         entities.push(text::dot(&cat, sub_v));
+        let ee = obs.proprio.ee_in_base;
+        entities.extend((0..3).map(|k| e.p_in_base[k] - ee[k]));
         entities.extend(text::embed(&e.category, cfg.category_dim));
         if entities[start..].iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFinite { what: "entity" });
@@ -106,6 +110,31 @@ mod tests {
             half_size: [0.02, 0.06, 0.02],
             state: 0.0,
             in_gripper: false,
+        }
+    }
+
+    #[test]
+    fn entity_rows_carry_the_offset_from_the_end_effector() {
+        let mut proprio = Proprio::default();
+        proprio.ee_in_base = [0.4, 0.1, 0.9];
+        let obs = Observation {
+            tick: 0,
+            proprio,
+            entities: vec![ent(EntityKind::Object, "cup")],
+            instruction: "pick the cup".into(),
+            subtask: String::new(),
+            head_depth: None,
+            wrist_depth: None,
+        };
+        let cfg = PolicyConfig {
+            proprio_dim: obs.proprio.to_vec().len(),
+            ..Default::default()
+        };
+        let x = encode_observation(&cfg, &obs).unwrap();
+        let off = &x.entities[16..19];
+        let want = [0.5 - 0.4, 0.0 - 0.1, 0.8 - 0.9];
+        for k in 0..3 {
+            assert!((off[k] - want[k]).abs() < 1e-6, "{off:?} vs {want:?}");
         }
     }
 
