@@ -52,7 +52,8 @@ pub struct KitchenLoopEnv {
     pub scene: Vec<crate::log::GeomPrimitive>,
     /// record every observation and executed action (for training rollouts)
     pub record_trajectory: bool,
-    /// record the physics state after reset and every substep's controls (for benchmarks)
+    /// record the physics state before the settling second and every substep's controls from
+    /// then on (for benchmarks: the raw replay covers all of the episode's physics)
     pub record_ctrl: bool,
     pub initial_physics: Option<crate::mujoco::Snapshot>,
     pub observations: Vec<Observation>,
@@ -111,7 +112,12 @@ impl Env for KitchenLoopEnv {
     }
 
     fn reset(&mut self, seed: u64) -> Result<(), BoxError> {
-        let mut env = KitchenEnv::new(Arc::clone(&self.world), &self.task, seed, self.cfg.clone())
+        let new = if self.record_ctrl {
+            KitchenEnv::new_recording_ctrl
+        } else {
+            KitchenEnv::new
+        };
+        let mut env = new(Arc::clone(&self.world), &self.task, seed, self.cfg.clone())
             .map_err(|e| -> BoxError { format!("{e:#}").into() })?;
         if let Some(mut p) = self.perturbation {
             p.seed ^= seed.wrapping_mul(0x9e37_79b9_7f4a_7c15);
@@ -122,8 +128,7 @@ impl Env for KitchenLoopEnv {
         self.observations.clear();
         self.actions.clear();
         if self.record_ctrl {
-            env.ctrl_log = Some(Vec::new());
-            self.initial_physics = Some(env.data.snapshot());
+            self.initial_physics = env.settle_start.clone();
         }
         if self.record_poses {
             self.scene = super::episode::scene_geoms(&self.world, &env.data);

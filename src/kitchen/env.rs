@@ -127,6 +127,8 @@ pub struct KitchenEnv {
     /// when set, the controls of every physics substep are appended here (benchmarks replay
     /// them through raw mj_step); not part of snapshots
     pub ctrl_log: Option<Vec<Vec<f64>>>,
+    /// with `ctrl_log`: the physics state before the settling second (the replay's start)
+    pub settle_start: Option<Snapshot>,
     head_cam: RayCamera,
     head_cam_rear: RayCamera,
     wrist_cam: RayCamera,
@@ -173,6 +175,28 @@ impl KitchenEnv {
         task: &TaskDef,
         episode_seed: u64,
         cfg: EnvConfig,
+    ) -> Result<KitchenEnv> {
+        Self::build(world, task, episode_seed, cfg, false)
+    }
+
+    /// [`KitchenEnv::new`] that also records every physics substep's controls from the start
+    /// of the settling second on (`ctrl_log`) and the state the settling started from
+    /// (`settle_start`): a benchmark replays exactly the episode's physics through raw mj_step.
+    pub fn new_recording_ctrl(
+        world: Arc<KitchenWorld>,
+        task: &TaskDef,
+        episode_seed: u64,
+        cfg: EnvConfig,
+    ) -> Result<KitchenEnv> {
+        Self::build(world, task, episode_seed, cfg, true)
+    }
+
+    fn build(
+        world: Arc<KitchenWorld>,
+        task: &TaskDef,
+        episode_seed: u64,
+        cfg: EnvConfig,
+        record_ctrl: bool,
     ) -> Result<KitchenEnv> {
         let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x656e_765f_696e_6974);
         let object = if task.needs_object() {
@@ -250,7 +274,8 @@ impl KitchenEnv {
                 yaw_rad: 0.0,
             },
             perturb: None,
-            ctrl_log: None,
+            ctrl_log: record_ctrl.then(Vec::new),
+            settle_start: None,
             head_cam,
             head_cam_rear,
             wrist_cam,
@@ -332,6 +357,9 @@ impl KitchenEnv {
         self.data.forward()?;
         self.start_pose = start;
         self.reset_targets();
+        if self.ctrl_log.is_some() {
+            self.settle_start = Some(self.data.snapshot());
+        }
         // settle one simulated second with the controller holding the home posture
         for _ in 0..10 {
             self.apply_controls(&[0.0; action::DIM]);

@@ -338,10 +338,17 @@ where
     ) -> Result<(E::Obs, MonitorOutput), ControlError> {
         let t = st.tick;
         let obs = self.env.observe().map_err(ControlError::Env)?;
-        self.policy
-            .features(&obs, &mut st.feature_buf)
-            .map_err(ControlError::Policy)?;
-        st.bank.observe(t, obs.joint_positions(), &st.feature_buf)?;
+        // the policy features F_t only where the bank could ever store them (the same bank)
+        let q = obs.joint_positions();
+        let feature = if st.bank.wants_feature(t, q) {
+            self.policy
+                .features(&obs, &mut st.feature_buf)
+                .map_err(ControlError::Policy)?;
+            Some(&st.feature_buf[..])
+        } else {
+            None
+        };
+        st.bank.observe_maybe(t, q, feature)?;
 
         if st
             .in_flight

@@ -80,8 +80,9 @@ pub struct KeyframeBank {
     /// Stored entries in bank (chronological) order.
     entries: Vec<Keyframe>,
     detector: PauseDetector,
-    /// Last `D + 1` `(tick, feature)` pairs, so a delay-confirmed write stores the candidate frame.
-    recent: VecDeque<(u64, Vec<f32>)>,
+    /// Last `D + 1` `(tick, feature)` pairs, so a delay-confirmed write stores the candidate
+    /// frame (None where the caller skipped a feature the bank could never store).
+    recent: VecDeque<(u64, Option<Vec<f32>>)>,
     last_tick: Option<u64>,
     /// Current stride of the `UniformSpaced` policy.
     uniform_stride_ticks: u64,
@@ -179,45 +180,72 @@ impl KeyframeBank {
         joint_positions: &[f32],
         feature: &[f32],
     ) -> Result<WriteOutcome, MemoryError> {
+        self.observe_maybe(tick, joint_positions, Some(feature))
+    }
+
+    /// Whether [`KeyframeBank::observe_maybe`] at `tick` with `joint_positions` needs the
+    /// feature: the bank can store this frame later (a possible pause candidate, or a tick
+    /// of the uniform stride). Features are the costly part of an observation; a loop that
+    /// computes them only when this says yes builds the same bank.
+    pub fn wants_feature(&self, tick: u64, joint_positions: &[f32]) -> bool {
+        match self.cfg.capacity_policy {
+            CapacityPolicy::UniformSpaced => tick % self.uniform_stride_ticks == 0,
+            _ => self.detector.may_become_candidate(joint_positions),
+        }
+    }
+
+    /// [`KeyframeBank::observe`] with the feature optional: pass None only where
+    /// [`KeyframeBank::wants_feature`] said no (otherwise `MissingFeature`).
+    pub fn observe_maybe(
+        &mut self,
+        tick: u64,
+        joint_positions: &[f32],
+        feature: Option<&[f32]>,
+    ) -> Result<WriteOutcome, MemoryError> {
         if let Some(last) = self.last_tick {
             if tick <= last {
                 return Err(MemoryError::TickOrder { last, got: tick });
             }
         }
-        if feature.len() != self.feature_len() {
-            return Err(MemoryError::FeatureLen {
-                expected: self.feature_len(),
-                got: feature.len(),
-            });
-        }
-        if feature.iter().any(|x| !x.is_finite()) {
-            return Err(MemoryError::NonFinite {
-                what: "feature",
-                tick,
-            });
+        if let Some(feature) = feature {
+            if feature.len() != self.feature_len() {
+                return Err(MemoryError::FeatureLen {
+                    expected: self.feature_len(),
+                    got: feature.len(),
+                });
+            }
+            if feature.iter().any(|x| !x.is_finite()) {
+                return Err(MemoryError::NonFinite {
+                    what: "feature",
+                    tick,
+                });
+            }
+        } else if self.wants_feature(tick, joint_positions) {
+            return Err(MemoryError::MissingFeature { tick });
         }
         let candidate = self.detector.push(tick, joint_positions)?;
         self.last_tick = Some(tick);
-        self.recent.push_back((tick, feature.to_vec()));
+        self.recent.push_back((tick, feature.map(<[f32]>::to_vec)));
         if self.recent.len() > self.cfg.confirm_delay_ticks + 1 {
             self.recent.pop_front();
         }
 
         if self.cfg.capacity_policy == CapacityPolicy::UniformSpaced {
-            return Ok(self.observe_uniform(tick, feature));
+            return Ok(match feature {
+                Some(f) => self.observe_uniform(tick, f),
+                None => WriteOutcome::NoCandidate,
+            });
         }
         let Some(c_tick) = candidate else {
             return Ok(WriteOutcome::NoCandidate);
         };
-        let Some(c_feature) = self
-            .recent
-            .iter()
-            .find(|(t, _)| *t == c_tick)
-            .map(|(_, f)| f.clone())
-        else {
+        let Some(found) = self.recent.iter().find(|(t, _)| *t == c_tick) else {
             // Unreachable for consecutive ticks; with dropped observations the ring may not
             // hold the candidate frame, and storing a different frame would be wrong.
             return Ok(WriteOutcome::NoCandidate);
+        };
+        let Some(c_feature) = found.1.clone() else {
+            return Err(MemoryError::MissingFeature { tick: c_tick });
         };
         let pooled = pool_tokens(&c_feature, self.token_dim);
         if let Some(latest) = self.entries.last() {

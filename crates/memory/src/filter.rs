@@ -55,6 +55,40 @@ impl PauseDetector {
         self.history.back().and_then(|&(_, v)| v)
     }
 
+    /// Whether the observation `q` about to be pushed could ever be reported as a candidate:
+    /// its Δq̄ must be defined and strictly below the previous one (the descent into `c` is
+    /// known at `c`; only the confirmation needs the next D ticks). Computed with the same
+    /// arithmetic as [`PauseDetector::push`], so a later candidate is always among the ticks
+    /// for which this said yes. Does not change the state.
+    pub fn may_become_candidate(&self, q: &[f32]) -> bool {
+        if self.joint_dim != Some(q.len()) {
+            return false;
+        }
+        let Some(prev) = self.mean_displacement() else {
+            return false;
+        };
+        let w = self.pause_window_ticks;
+        if self.displacements.len() + 1 < w {
+            return false;
+        }
+        let d: f32 = q
+            .iter()
+            .zip(&self.prev_q)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f32>()
+            .sqrt();
+        let skip = (self.displacements.len() + 1).saturating_sub(w);
+        let mean = self
+            .displacements
+            .iter()
+            .skip(skip)
+            .copied()
+            .chain(std::iter::once(d))
+            .sum::<f32>()
+            / w as f32;
+        mean < prev
+    }
+
     /// Feeds `q_t`; returns the tick of a pause candidate confirmed by this observation.
     pub fn push(&mut self, tick: u64, q: &[f32]) -> Result<Option<u64>, MemoryError> {
         match self.joint_dim {

@@ -29,6 +29,8 @@ pub enum MemoryError {
     JointDim { expected: usize, got: usize },
     #[error("non-finite {what} at tick {tick}")]
     NonFinite { what: &'static str, tick: u64 },
+    #[error("the keyframe bank needs the policy feature of tick {tick} (wants_feature said so) but none was given")]
+    MissingFeature { tick: u64 },
     #[error("ticks must strictly increase within an episode: last {last}, got {got}")]
     TickOrder { last: u64, got: u64 },
     #[error("recorded trajectory is malformed: {why}")]

@@ -270,3 +270,73 @@ fn malformed_inputs_are_errors_not_panics() {
         Err(MemoryError::TickOrder { .. })
     ));
 }
+
+/// A noisy joint path: smooth motion, stops, and small jitter, so descents of Δq̄ happen at
+/// many ticks that never become candidates.
+fn jittery_path(total: usize) -> Vec<Vec<f32>> {
+    let mut s = 12345u64;
+    let mut r = move || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((s >> 33) as f32 / (1u64 << 31) as f32) - 0.5
+    };
+    let mut q = vec![0.0f32; 3];
+    (0..total)
+        .map(|t| {
+            let speed = if (t / 17) % 3 == 0 { 0.0 } else { 0.05 };
+            for (k, x) in q.iter_mut().enumerate() {
+                *x += speed * (1.0 + k as f32) + 0.004 * r();
+            }
+            q.clone()
+        })
+        .collect()
+}
+
+#[test]
+fn features_only_where_the_bank_wants_them_build_the_same_bank() {
+    for policy in [
+        CapacityPolicy::EventDriven,
+        CapacityPolicy::RecentFifo,
+        CapacityPolicy::UniformSpaced,
+    ] {
+        let q = jittery_path(300);
+        let feat = |t: u64| feature(t, TOKENS, DIM);
+        let (full, full_out) = feed(cfg(8, policy), &q, feat);
+        let mut lazy = KeyframeBank::new(cfg(8, policy), DIM).unwrap();
+        let mut computed = 0;
+        let lazy_out: Vec<WriteOutcome> = q
+            .iter()
+            .enumerate()
+            .map(|(t, qt)| {
+                let t = t as u64;
+                let f = lazy.wants_feature(t, qt).then(|| feat(t));
+                computed += f.is_some() as usize;
+                lazy.observe_maybe(t, qt, f.as_deref()).unwrap()
+            })
+            .collect();
+        assert_eq!(full_out, lazy_out, "{policy:?}");
+        assert_eq!(ticks(&full), ticks(&lazy), "{policy:?}");
+        assert!(
+            !ticks(&full).is_empty(),
+            "{policy:?}: the path writes nothing"
+        );
+        assert!(
+            computed < q.len() * 3 / 4,
+            "{policy:?}: {computed} of {}",
+            q.len()
+        );
+        // leaving out a feature the bank wants is an error, not a silently different bank
+        let mut b = KeyframeBank::new(cfg(8, policy), DIM).unwrap();
+        let err = q.iter().enumerate().find_map(|(t, qt)| {
+            let t = t as u64;
+            let want = b.wants_feature(t, qt);
+            let r = b.observe_maybe(t, qt, None);
+            want.then_some(r)
+        });
+        assert!(
+            matches!(err, Some(Err(MemoryError::MissingFeature { .. }))),
+            "{policy:?}: {err:?}"
+        );
+    }
+}
