@@ -61,8 +61,11 @@ impl Observation for checkvla_obs::Observation {
 ///
 /// `snapshot`/`restore` must be exact: restoring and replaying the same actions reproduces
 /// the same observations bit for bit (paired branches depend on it).
-pub trait Env {
-    type Obs: Observation;
+///
+/// `Send` (and observations `Sync`): the loop steps the environment on one worker while the
+/// monitor reads the tick's observation on another.
+pub trait Env: Send {
+    type Obs: Observation + Sync;
     type Snapshot: Clone;
 
     /// Group of every action channel; its length is the action dimension M.

@@ -65,7 +65,9 @@ pub struct ChunkSwitch<'a> {
 
 /// A per-tick monitor. Commit-time (policy-side) detectors fit too: compute the score in
 /// `on_commit`/`on_rewrite_deployed` and return it from `observe` until the next switch.
-pub trait Monitor<O> {
+///
+/// `Send`: it scores an observation while the environment steps on another worker.
+pub trait Monitor<O>: Send {
     type Snapshot: Clone;
 
     fn reset(&mut self, seed: u64) -> Result<(), BoxError>;

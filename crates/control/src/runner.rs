@@ -162,6 +162,8 @@ pub struct Runner<'r, E, P, M, S> {
     sink: &'r mut S,
     cfg: ControlConfig,
     memory: MemoryConfig,
+    /// step the environment while the monitor scores the tick's observation (same results)
+    overlap: bool,
 }
 
 impl<'r, E, P, M, S> Runner<'r, E, P, M, S>
@@ -188,7 +190,14 @@ where
             sink,
             cfg,
             memory,
+            overlap: true,
         })
+    }
+
+    /// Overlap the monitor with the physics step (default on). Off runs every stage of a
+    /// tick in sequence; the results are identical either way (tested), only wall time differs.
+    pub fn set_overlap_monitor(&mut self, on: bool) {
+        self.overlap = on;
     }
 
     pub fn config(&self) -> &ControlConfig {
@@ -238,24 +247,28 @@ where
             });
         }
         loop {
-            let (obs, out) = self.begin_tick(&mut st)?;
-            let gate = self.gate(&st, &out);
-            if opts.capture_first_trigger
-                && point.is_none()
-                && gate == Gate::Fire
-                && st.mode != ExecutionMode::OpenLoop
-            {
-                point = Some(BranchPoint {
-                    tick: st.tick,
-                    output: out,
-                    env: self.env.snapshot().map_err(ControlError::Env)?,
-                    monitor: self.monitor.snapshot(),
-                    obs: obs.clone(),
-                    state: st.clone(),
-                });
-            }
-            self.decide(&mut st, &obs, &out, gate)?;
-            if let Some(end) = self.act(&mut st, &out)? {
+            if opts.capture_first_trigger && point.is_none() {
+                // the branch point needs the environment before this tick's step, so the
+                // monitor cannot overlap with it here
+                let obs = self.begin_tick(&mut st)?;
+                let out = self.monitor_tick(&mut st, &obs)?;
+                let gate = self.gate(&st, &out);
+                if gate == Gate::Fire && st.mode != ExecutionMode::OpenLoop {
+                    point = Some(BranchPoint {
+                        tick: st.tick,
+                        output: out,
+                        env: self.env.snapshot().map_err(ControlError::Env)?,
+                        monitor: self.monitor.snapshot(),
+                        obs: obs.clone(),
+                        state: st.clone(),
+                    });
+                }
+                self.decide(&mut st, &obs, &out, gate)?;
+                if let Some(end) = self.act(&mut st, &out)? {
+                    self.finish(&mut st, end);
+                    break;
+                }
+            } else if let Some(end) = self.tick_overlapped(&mut st)? {
                 self.finish(&mut st, end);
                 break;
             }
@@ -319,10 +332,7 @@ where
             return Ok(st.record);
         }
         loop {
-            let (obs, out) = self.begin_tick(&mut st)?;
-            let gate = self.gate(&st, &out);
-            self.decide(&mut st, &obs, &out, gate)?;
-            if let Some(end) = self.act(&mut st, &out)? {
+            if let Some(end) = self.tick_overlapped(&mut st)? {
                 self.finish(&mut st, end);
                 return Ok(st.record);
             }
@@ -331,11 +341,64 @@ where
 
     // ---- stages ---------------------------------------------------------------------------
 
-    /// observe → memory → deploy due replacement → boundary commit / periodic replan → monitor.
-    fn begin_tick(
+    /// One tick with the monitor overlapped with the physics step: for d_lat ≥ 1 the action
+    /// of tick t is fixed before the monitor reads observation t (a trigger at t deploys at
+    /// t + d_lat at the earliest), so the step runs on a second rayon worker while the monitor scores the
+    /// observation, as the verifier overlaps with execution in the paper. The data flow and
+    /// every recorded event's order are those of the sequential tick.
+    fn tick_overlapped(
         &mut self,
         st: &mut EpisodeState,
-    ) -> Result<(E::Obs, MonitorOutput), ControlError> {
+    ) -> Result<Option<EndReason>, ControlError> {
+        let obs = self.begin_tick(st)?;
+        // d_lat = 0 deploys a replacement within the trigger tick: the action is not fixed yet
+        if !self.overlap || st.mode == ExecutionMode::OpenLoop || self.cfg.d_lat_ticks == 0 {
+            let out = self.monitor_tick(st, &obs)?;
+            let gate = self.gate(st, &out);
+            self.decide(st, &obs, &out, gate)?;
+            return self.act(st, &out);
+        }
+        let (p, action) = self.current_action(st)?;
+        st.bank.summary_vec(st.tick, &mut st.summary_buf);
+        let ctx = self.monitor_context(st);
+        let (env, monitor) = (&mut *self.env, &mut *self.monitor);
+        let (info, out) = rayon::join(|| env.step(&action), || monitor.observe(&obs, &ctx));
+        let out = out.map_err(ControlError::Monitor)?;
+        let info = info.map_err(ControlError::Env)?;
+        let gate = self.gate(st, &out);
+        self.decide(st, &obs, &out, gate)?;
+        Ok(self.end_tick(st, &out, p, action, info))
+    }
+
+    fn monitor_context<'a>(&self, st: &'a EpisodeState) -> MonitorContext<'a> {
+        MonitorContext {
+            tick: st.tick,
+            chunk_position: st.position(st.tick).unwrap_or(0),
+            chunk_len: self.cfg.chunk_len,
+            ticks_since_switch: st.tick - st.last_switch_tick,
+            memory_summary: &st.summary_buf,
+            rewrite_in_flight: st.in_flight.is_some(),
+        }
+    }
+
+    /// The monitor's output for this tick's observation (quiet in open loop).
+    fn monitor_tick(
+        &mut self,
+        st: &mut EpisodeState,
+        obs: &E::Obs,
+    ) -> Result<MonitorOutput, ControlError> {
+        if st.mode == ExecutionMode::OpenLoop {
+            return Ok(MonitorOutput::QUIET);
+        }
+        st.bank.summary_vec(st.tick, &mut st.summary_buf);
+        let ctx = self.monitor_context(st);
+        self.monitor
+            .observe(obs, &ctx)
+            .map_err(ControlError::Monitor)
+    }
+
+    /// observe → memory → deploy due replacement → boundary commit / periodic replan.
+    fn begin_tick(&mut self, st: &mut EpisodeState) -> Result<E::Obs, ControlError> {
         let t = st.tick;
         let obs = self.env.observe().map_err(ControlError::Env)?;
         // the policy features F_t only where the bank could ever store them (the same bank)
@@ -393,23 +456,7 @@ where
             self.start_replan(st, &obs, PendingCause::Periodic, 0.0)?;
         }
 
-        let out = if st.mode == ExecutionMode::OpenLoop {
-            MonitorOutput::QUIET
-        } else {
-            st.bank.summary_vec(t, &mut st.summary_buf);
-            let ctx = MonitorContext {
-                tick: t,
-                chunk_position: st.position(t).unwrap_or(0),
-                chunk_len: h,
-                ticks_since_switch: t - st.last_switch_tick,
-                memory_summary: &st.summary_buf,
-                rewrite_in_flight: st.in_flight.is_some(),
-            };
-            self.monitor
-                .observe(&obs, &ctx)
-                .map_err(ControlError::Monitor)?
-        };
-        Ok((obs, out))
+        Ok(obs)
     }
 
     fn suffix_available(&self, st: &EpisodeState, t: u64) -> bool {
@@ -476,21 +523,39 @@ where
         Ok(())
     }
 
-    /// Executes the active chunk's action for this tick and advances time.
-    fn act(
-        &mut self,
-        st: &mut EpisodeState,
-        out: &MonitorOutput,
-    ) -> Result<Option<EndReason>, ControlError> {
-        let t = st.tick;
-        let p = st.position(t).unwrap_or(0);
+    /// The active chunk's position and action for this tick.
+    fn current_action(&self, st: &EpisodeState) -> Result<(usize, Vec<f32>), ControlError> {
+        let p = st.position(st.tick).unwrap_or(0);
         let action = st
             .active
             .as_ref()
             .and_then(|a| a.chunk.row(p))
             .ok_or(ControlError::Internal("no action for the current tick"))?
             .to_vec();
+        Ok((p, action))
+    }
+
+    /// Executes the active chunk's action for this tick and advances time.
+    fn act(
+        &mut self,
+        st: &mut EpisodeState,
+        out: &MonitorOutput,
+    ) -> Result<Option<EndReason>, ControlError> {
+        let (p, action) = self.current_action(st)?;
         let info = self.env.step(&action).map_err(ControlError::Env)?;
+        Ok(self.end_tick(st, out, p, action, info))
+    }
+
+    /// Records the step's events and the tick trace, advances time.
+    fn end_tick(
+        &mut self,
+        st: &mut EpisodeState,
+        out: &MonitorOutput,
+        p: usize,
+        action: Vec<f32>,
+        info: crate::env::StepInfo,
+    ) -> Option<EndReason> {
+        let t = st.tick;
         for ev in info.events {
             let (annotated, loop_event) = match ev {
                 EnvEvent::PerturbationOnset { label } => (
@@ -528,8 +593,8 @@ where
         st.last_action = Some(action);
         st.tick += 1;
         st.record.ticks = st.tick;
-        Ok(EndReason::from_status(info.status)
-            .or((st.tick >= st.max_ticks).then_some(EndReason::MaxTicks)))
+        EndReason::from_status(info.status)
+            .or((st.tick >= st.max_ticks).then_some(EndReason::MaxTicks))
     }
 
     fn finish(&mut self, st: &mut EpisodeState, end: EndReason) {

@@ -51,9 +51,21 @@ fn run_with<M: Monitor<ToyObs>>(
     mode: ExecutionMode,
     cfg: ControlConfig,
     env_cfg: ToyEnvConfig,
+    monitor: M,
+    seed: u64,
+    max_ticks: u64,
+) -> Run<M> {
+    run_overlap(mode, cfg, env_cfg, monitor, seed, max_ticks, true)
+}
+
+fn run_overlap<M: Monitor<ToyObs>>(
+    mode: ExecutionMode,
+    cfg: ControlConfig,
+    env_cfg: ToyEnvConfig,
     mut monitor: M,
     seed: u64,
     max_ticks: u64,
+    overlap: bool,
 ) -> Run<M> {
     let mut env = ToyEnv::new(env_cfg);
     let mut policy = ToyPolicy::new(2);
@@ -75,6 +87,7 @@ fn run_with<M: Monitor<ToyObs>>(
             memory(),
         )
         .unwrap();
+        runner.set_overlap_monitor(overlap);
         runner.run(&opts).unwrap()
     };
     Run {
@@ -605,4 +618,37 @@ fn branches_from_one_snapshot_share_pre_trigger_history_and_policy_noise() {
         .unwrap();
     assert_eq!(actions(&late)[..26], actions(&reference)[..26]);
     assert_ne!(actions(&late)[26], actions(&reference)[26]);
+}
+
+#[test]
+fn overlapping_the_monitor_with_the_step_changes_nothing() {
+    for mode in [
+        ExecutionMode::CheckVla,
+        ExecutionMode::Shadow,
+        ExecutionMode::Periodic,
+        ExecutionMode::WaitForBoundary,
+    ] {
+        for d_lat in [0u32, 3] {
+            let cfg = ControlConfig {
+                d_lat_ticks: d_lat,
+                ..ControlConfig::default()
+            };
+            let run = |overlap| {
+                run_overlap(
+                    mode,
+                    cfg.clone(),
+                    endless(),
+                    ScriptedMonitor::new([12, 30, 31, 77, 140], 5.0),
+                    7,
+                    200,
+                    overlap,
+                )
+            };
+            let (a, b) = (run(true), run(false));
+            assert!(!a.record.triggers.is_empty(), "{mode:?}: no trigger");
+            assert_eq!(a.record, b.record, "{mode:?} d_lat {d_lat}");
+            assert_eq!(a.events, b.events, "{mode:?} d_lat {d_lat}");
+            assert_eq!(a.monitor.calls, b.monitor.calls, "{mode:?} d_lat {d_lat}");
+        }
+    }
 }
