@@ -17,6 +17,29 @@ struct Cli {
     command: Command,
 }
 
+/// Checkpoints and configuration, shared by every command that runs the policy.
+#[derive(clap::Args)]
+struct ModelArgs {
+    /// folder with checkpoints and calibration (default: the shipped assets/)
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    /// TOML config file (`checkvla config` prints every key with its default)
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// override one config key, e.g. --set control.s_min_ticks=4 (repeatable)
+    #[arg(long = "set")]
+    sets: Vec<String>,
+}
+
+impl ModelArgs {
+    fn settings(&self) -> Result<checkvla::settings::Settings> {
+        checkvla::settings::Settings::load(self.config.as_deref(), &self.sets)
+    }
+    fn paths(&self) -> checkvla::experiments::assets::AssetPaths {
+        checkvla::experiments::assets::AssetPaths::or_shipped(self.assets.clone())
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run episodes of a task on held-out kitchens under one execution mode.
@@ -47,14 +70,8 @@ enum Command {
         /// print JSON lines instead of text
         #[arg(long)]
         json: bool,
-        /// folder with checkpoints and calibration (default: the shipped assets/)
-        #[arg(long)]
-        assets: Option<PathBuf>,
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// override one config key, e.g. --set control.s_min_ticks=4 (repeatable)
-        #[arg(long = "set")]
-        sets: Vec<String>,
+        #[command(flatten)]
+        model: ModelArgs,
         /// kitchen split the episodes run on: test (held out), train, val or calib
         #[arg(long, default_value = "test")]
         split: String,
@@ -105,12 +122,8 @@ enum Command {
         /// folder for per-episode results (JSONL, resumable), evaluation.json and a plot
         #[arg(long)]
         out: Option<PathBuf>,
-        #[arg(long)]
-        assets: Option<PathBuf>,
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long = "set")]
-        sets: Vec<String>,
+        #[command(flatten)]
+        model: ModelArgs,
         /// print the report as JSON
         #[arg(long)]
         json: bool,
@@ -188,12 +201,8 @@ enum Command {
         /// tasks whose nominal episodes form the pools (default: the manifest's tasks)
         #[arg(long)]
         task: Vec<String>,
-        #[arg(long)]
-        assets: Option<PathBuf>,
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long = "set")]
-        sets: Vec<String>,
+        #[command(flatten)]
+        model: ModelArgs,
     },
     /// Paired comparison of execution modes (CheckVLA vs invocation-matched periodic
     /// replanning vs open loop) on the same clean and perturbed episodes.
@@ -212,8 +221,8 @@ enum Command {
         seed: String,
         #[arg(long, default_value = "runs/compare")]
         out: PathBuf,
-        #[arg(long)]
-        assets: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
     },
     /// Fixed-trigger repair across scheduled latencies d_lat, from identical first-trigger
     /// snapshots.
@@ -233,8 +242,8 @@ enum Command {
         seed: String,
         #[arg(long, default_value = "runs/sweep-latency")]
         out: PathBuf,
-        #[arg(long)]
-        assets: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
     },
     /// Plot a loss curve (a JSON array of per-step losses, as `train` writes) to PNG.
     PlotLoss {
@@ -312,8 +321,8 @@ enum BenchCommand {
         mode: String,
         #[arg(long, default_value_t = 4)]
         episodes: usize,
-        #[arg(long)]
-        assets: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
         #[arg(long)]
         json: bool,
     },
@@ -370,15 +379,13 @@ fn run(cli: Cli) -> Result<()> {
             log,
             out,
             json,
-            assets,
-            config,
-            sets,
+            model,
             split,
         } => {
-            use checkvla::experiments::{assets::AssetPaths, run};
+            use checkvla::experiments::run;
             let split =
                 checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
-            let mut settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
+            let mut settings = model.settings()?;
             if let Some(d) = d_lat {
                 settings.control.d_lat_ticks = d;
             }
@@ -392,7 +399,7 @@ fn run(cli: Cli) -> Result<()> {
                 perturb,
                 log,
                 out,
-                assets: AssetPaths::or_shipped(assets),
+                assets: model.paths(),
                 split,
             };
             let (rows, summary) = run::run(&args, &settings)?;
@@ -437,15 +444,13 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             split,
             out,
-            assets,
-            config,
-            sets,
+            model,
             json,
         } => {
-            use checkvla::experiments::{assets::AssetPaths, evaluate, run};
+            use checkvla::experiments::{evaluate, run};
             let split =
                 checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
-            let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
+            let settings = model.settings()?;
             let args = evaluate::EvalArgs {
                 tasks: tasks_or(&task, checkvla::kitchen::tasks::registry)?,
                 mode: run::parse_mode(&mode)?,
@@ -453,7 +458,7 @@ fn run(cli: Cli) -> Result<()> {
                 seed: parse_seed(&seed)?,
                 split,
                 out: out.clone(),
-                assets: AssetPaths::or_shipped(assets),
+                assets: model.paths(),
             };
             let report = evaluate::evaluate(&args, &settings)?;
             if json {
@@ -708,13 +713,11 @@ fn run(cli: Cli) -> Result<()> {
             cal,
             holdout,
             task,
-            assets,
-            config,
-            sets,
+            model,
         } => {
             use checkvla::experiments::{assets as a, pipeline};
-            let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
-            let paths = a::AssetPaths::or_shipped(assets);
+            let settings = model.settings()?;
+            let paths = model.paths();
             let (ckpt, hash) = a::load_policy(&paths)?;
             let monitor = a::load_monitor(&paths)?;
             let tasks = if task.is_empty() {
@@ -764,12 +767,12 @@ fn run(cli: Cli) -> Result<()> {
             perturb,
             seed,
             out,
-            assets,
+            model,
         } => {
             use checkvla::experiments::compare;
-            let settings = checkvla::settings::Settings::default();
+            let settings = model.settings()?;
             let (models, units) = paired_units(
-                assets, &settings, &task, kitchens, episodes, &seed, &perturb,
+                &model, &settings, &task, kitchens, episodes, &seed, &perturb,
             )?;
             let (make_policy, make_monitor) = factories(&models)?;
             std::fs::create_dir_all(&out)?;
@@ -793,10 +796,10 @@ fn run(cli: Cli) -> Result<()> {
             d_lat,
             seed,
             out,
-            assets,
+            model,
         } => {
             use checkvla::experiments::paired;
-            let settings = checkvla::settings::Settings::default();
+            let settings = model.settings()?;
             let d_lats: Vec<u32> = d_lat
                 .split(',')
                 .map(|x| {
@@ -806,7 +809,7 @@ fn run(cli: Cli) -> Result<()> {
                 })
                 .collect::<Result<_>>()?;
             let (models, units) = paired_units(
-                assets, &settings, &task, kitchens, episodes, &seed, &perturb,
+                &model, &settings, &task, kitchens, episodes, &seed, &perturb,
             )?;
             let (make_policy, make_monitor) = factories(&models)?;
             std::fs::create_dir_all(&out)?;
@@ -909,12 +912,12 @@ fn run(cli: Cli) -> Result<()> {
                     task,
                     mode,
                     episodes,
-                    assets,
+                    model,
                     json,
                 },
         } => {
-            use checkvla::experiments::{assets::AssetPaths, run};
-            let settings = checkvla::settings::Settings::default();
+            use checkvla::experiments::run;
+            let settings = model.settings()?;
             let mode = run::parse_mode(&mode)?;
             let specs = run::episode_specs(
                 &task,
@@ -924,8 +927,7 @@ fn run(cli: Cli) -> Result<()> {
                 None,
                 checkvla::kitchen::Split::Test,
             )?;
-            let paths = AssetPaths::or_shipped(assets);
-            let models = run::Models::load(&paths, mode, &settings)?;
+            let models = run::Models::load(&model.paths(), mode, &settings)?;
             let r = checkvla::bench::loop_vs_physics(&specs, &settings, &models)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
@@ -1017,7 +1019,7 @@ fn factories(
 /// The checkpoints and the paired units (test-split kitchens that host the first task) of a
 /// `compare` or `sweep-latency` run.
 fn paired_units(
-    assets: Option<PathBuf>,
+    model: &ModelArgs,
     settings: &checkvla::settings::Settings,
     tasks: &[String],
     kitchens: usize,
@@ -1028,9 +1030,12 @@ fn paired_units(
     checkvla::experiments::run::Models,
     Vec<checkvla::experiments::compare::PairedSpec>,
 )> {
-    use checkvla::experiments::{assets::AssetPaths, compare, run};
-    let paths = AssetPaths::or_shipped(assets);
-    let models = run::Models::load(&paths, checkvla_control::ExecutionMode::CheckVla, settings)?;
+    use checkvla::experiments::{compare, run};
+    let models = run::Models::load(
+        &model.paths(),
+        checkvla_control::ExecutionMode::CheckVla,
+        settings,
+    )?;
     let def = checkvla::kitchen::tasks::task(&tasks[0])?;
     let ks = run::host_kitchens(&def, checkvla::kitchen::Split::Test, kitchens);
     let units = compare::paired_specs(tasks, &ks, episodes, parse_seed(seed)?, perturb)?;
