@@ -220,6 +220,7 @@ pub fn split_rollouts(
 }
 
 /// Shadow-mode nominal episodes on calibration-split kitchens, their risk trajectories.
+#[allow(clippy::too_many_arguments)]
 pub fn shadow_pool(
     ckpt: &PolicyCheckpoint,
     monitor: &Arc<MonitorModels>,

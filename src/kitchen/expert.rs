@@ -1331,11 +1331,9 @@ impl Expert {
                 };
                 self.arm(env, &g, 0.5, &mut a);
                 let f = env.pad_forces(Some(ids.body));
-                if q >= pull_to || self.stage_ticks > 60 {
-                    self.mem.door_step = 1;
-                    self.mem.hold_ee = env.ee_in_base();
-                    self.goto(Stage::Release);
-                } else if f[0] < 0.05 && f[1] < 0.05 && self.stage_ticks > 3 {
+                // pulled far enough, too long, or the handle slipped out of the fingers
+                let lost = f[0] < 0.05 && f[1] < 0.05 && self.stage_ticks > 3;
+                if q >= pull_to || self.stage_ticks > 60 || lost {
                     self.mem.door_step = 1;
                     self.mem.hold_ee = env.ee_in_base();
                     self.goto(Stage::Release);
@@ -1784,7 +1782,7 @@ fn plan_route(env: &KitchenEnv, goal: Pose2) -> Vec<Pose2> {
 
 /// The station whose regions hold point `p` (grown by 5 cm), else the one whose front centre is
 /// nearest.
-fn station_at<'a>(env: &'a KitchenEnv, p: [f64; 3]) -> &'a Station {
+fn station_at(env: &KitchenEnv, p: [f64; 3]) -> &Station {
     let spec = &env.world.spec;
     spec.stations
         .iter()
@@ -2360,7 +2358,7 @@ mod tests {
                 }
                 let (q, v) = &nom_states[k as usize];
                 let differs = env.data.qpos() != q.as_slice() || env.data.qvel() != v.as_slice();
-                if (k as u64) < onset {
+                if k < onset {
                     assert!(!differs, "{f:?} changed the state before its onset");
                 }
                 if matches!(f, Family::CameraJitter | Family::BriefOcclusion) {

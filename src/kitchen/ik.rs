@@ -42,6 +42,7 @@ pub fn dls_step(
 }
 
 /// Gaussian elimination with partial pivoting for a 4x4 system.
+#[allow(clippy::needless_range_loop)] // row/column indices read as the textbook algorithm
 fn solve4(mut a: [[f64; 4]; 4], mut b: [f64; 4]) -> [f64; 4] {
     for col in 0..4 {
         let piv = (col..4)

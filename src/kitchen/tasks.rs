@@ -521,10 +521,10 @@ pub const CLOSED_AT_MOST: f64 = 0.05;
 pub const REGION_MARGIN_M: f64 = 0.005;
 pub const GRIPPER_FAR_M: f64 = 0.10;
 
-fn articulation_for<'a>(
-    spec: &'a KitchenSpec,
+fn articulation_for(
+    spec: &KitchenSpec,
     fixture: Fixture,
-) -> anyhow::Result<&'a super::layout::Articulation> {
+) -> anyhow::Result<&super::layout::Articulation> {
     let st = spec
         .station_of_kind(fixture.station_kind())
         .ok_or_else(|| {
@@ -662,12 +662,12 @@ impl TaskDef {
         // to load the microwave and closed afterwards; the object placed on the counter and
         // carried on) latches: otherwise undoing it would count as a regression and the task
         // could never succeed.
-        for i in 0..subgoals.len() {
+        for (i, sg) in subgoals.iter_mut().enumerate() {
             let undone_later = self.steps[i + 1..]
                 .iter()
                 .any(|&later| Step::undoes(later, self.steps[i]));
             if undone_later {
-                subgoals[i].latching = true;
+                sg.latching = true;
             }
         }
         Ok(BoundTask {
