@@ -98,14 +98,36 @@ pub struct LoopBench {
     pub raw_s: f64,
     pub loop_ticks_per_s: f64,
     pub raw_steps_per_s: f64,
-    /// of `loop_s`: inside the policy (features and chunk sampling), inside the monitor, and
-    /// the rest (kitchen physics, controllers, observations, loop logic; `raw_s` of it is
-    /// mj_step)
+    /// of `loop_s`: inside the policy (features and chunk sampling), inside the monitor (when
+    /// overlapped, it runs beside the physics step and is not part of the rest), and the rest
+    /// (kitchen physics, controllers, observations, loop logic; `raw_s` of it is mj_step)
     pub policy_s: f64,
     pub monitor_s: f64,
     pub env_and_loop_s: f64,
     /// raw_s / loop_s: the fraction of raw physics throughput the loop keeps (budget ≥ 0.85)
     pub throughput_ratio: f64,
+    /// the monitor ran overlapped with the physics step (on a second rayon worker)
+    pub overlapped: bool,
+    /// CPU time of the process during the loop (all threads; the raw replay runs on one, so
+    /// its CPU time is its wall time)
+    pub loop_cpu_s: f64,
+    /// raw_s / loop_cpu_s: the fraction of raw physics throughput per CPU second, what a
+    /// machine whose every core runs episodes (calibrate, studies) gets
+    pub cpu_throughput_ratio: f64,
+}
+
+/// CPU time consumed by this process so far (every thread), s.
+pub fn process_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
 /// Run `specs` one after another on this thread with the full loop, recording every physics
@@ -115,19 +137,24 @@ pub fn loop_vs_physics(
     specs: &[crate::experiments::episode::EpisodeSpec],
     settings: &crate::settings::Settings,
     models: &crate::experiments::run::Models,
+    sequential: bool,
 ) -> Result<LoopBench> {
     let cache = crate::experiments::run::WorldCache::default();
     let mut ticks = 0u64;
     let mut steps = 0u64;
     let mut loop_s = 0.0;
+    let mut loop_cpu_s = 0.0;
     let mut raw_s = 0.0;
     let (mut policy_s, mut monitor_s) = (0.0, 0.0);
     for spec in specs {
         let world = cache.get(spec.kitchen_seed)?;
         let t0 = Instant::now();
-        let (r, env, times) =
-            crate::experiments::run::run_spec_recording_ctrl(&world, spec, settings, models)?;
+        let c0 = process_cpu_s();
+        let (r, env, times) = crate::experiments::run::run_spec_recording_ctrl(
+            &world, spec, settings, models, sequential,
+        )?;
         loop_s += t0.elapsed().as_secs_f64();
+        loop_cpu_s += process_cpu_s() - c0;
         policy_s += times.policy_s;
         monitor_s += times.monitor_s;
         ticks += r.ticks;
@@ -159,7 +186,10 @@ pub fn loop_vs_physics(
         raw_steps_per_s: steps as f64 / raw_s,
         policy_s,
         monitor_s,
-        env_and_loop_s: loop_s - policy_s - monitor_s,
+        env_and_loop_s: loop_s - policy_s - if sequential { monitor_s } else { 0.0 },
         throughput_ratio: raw_s / loop_s,
+        overlapped: !sequential,
+        loop_cpu_s,
+        cpu_throughput_ratio: raw_s / loop_cpu_s,
     })
 }

@@ -323,6 +323,9 @@ enum BenchCommand {
         episodes: usize,
         #[command(flatten)]
         model: ModelArgs,
+        /// do not overlap the monitor with the physics step (same results, for comparison)
+        #[arg(long)]
+        sequential: bool,
         #[arg(long)]
         json: bool,
     },
@@ -913,6 +916,7 @@ fn run(cli: Cli) -> Result<()> {
                     mode,
                     episodes,
                     model,
+                    sequential,
                     json,
                 },
         } => {
@@ -928,7 +932,7 @@ fn run(cli: Cli) -> Result<()> {
                 checkvla::kitchen::Split::Test,
             )?;
             let models = run::Models::load(&model.paths(), mode, &settings)?;
-            let r = checkvla::bench::loop_vs_physics(&specs, &settings, &models)?;
+            let r = checkvla::bench::loop_vs_physics(&specs, &settings, &models, sequential)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -937,11 +941,16 @@ fn run(cli: Cli) -> Result<()> {
                     r.task, r.mode, r.episodes, r.ticks, r.loop_s, r.loop_ticks_per_s, r.raw_s, r.raw_steps_per_s, r.throughput_ratio
                 );
                 println!(
-                    "where the loop's time goes: mj_step {:.2} s, rest of the kitchen and loop {:.2} s, policy {:.2} s, monitor {:.2} s",
+                    "where the loop's time goes: mj_step {:.2} s, rest of the kitchen and loop {:.2} s, policy {:.2} s, monitor {:.2} s ({})",
                     r.raw_s,
                     (r.env_and_loop_s - r.raw_s).max(0.0),
                     r.policy_s,
-                    r.monitor_s
+                    r.monitor_s,
+                    if r.overlapped { "overlapped with the physics step" } else { "in sequence" }
+                );
+                println!(
+                    "CPU: the loop used {:.2} CPU s: {:.2} of raw physics throughput per CPU second",
+                    r.loop_cpu_s, r.cpu_throughput_ratio
                 );
             }
         }

@@ -136,6 +136,9 @@ pub struct Recording {
     pub trajectory: bool,
     /// the state after reset and every substep's controls (for benchmarks)
     pub ctrl: bool,
+    /// run every stage of a tick in sequence (the monitor not overlapped with the physics
+    /// step; identical results, for timing comparisons)
+    pub sequential: bool,
 }
 
 /// Run one episode of `spec` in a fresh kitchen env and hand back the env and the loop's
@@ -187,6 +190,7 @@ where
             settings.control.clone(),
             settings.memory.clone(),
         )?;
+        runner.set_overlap_monitor(!recording.sequential);
         runner.run(&opts)?
     };
     let result = EpisodeResult::from_record(spec, &outcome.record, &env, settings);

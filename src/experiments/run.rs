@@ -165,6 +165,7 @@ pub fn run_spec_recording_ctrl(
     spec: &EpisodeSpec,
     settings: &Settings,
     models: &Models,
+    sequential: bool,
 ) -> Result<(
     EpisodeResult,
     super::kitchen_env::KitchenLoopEnv,
@@ -177,6 +178,7 @@ pub fn run_spec_recording_ctrl(
     )?);
     let rec = Recording {
         ctrl: true,
+        sequential,
         ..Default::default()
     };
     let (r, env, monitor_s) = match &models.monitor {
