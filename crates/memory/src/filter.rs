@@ -17,6 +17,15 @@ use std::collections::VecDeque;
 
 use crate::MemoryError;
 
+/// `‖q − prev‖₂`, the per-step joint displacement d_t.
+fn displacement(q: &[f32], prev: &[f32]) -> f32 {
+    q.iter()
+        .zip(prev)
+        .map(|(a, b)| (a - b) * (a - b))
+        .sum::<f32>()
+        .sqrt()
+}
+
 /// Streaming pause-candidate detector over joint positions.
 #[derive(Clone, Debug)]
 pub struct PauseDetector {
@@ -71,12 +80,7 @@ impl PauseDetector {
         if self.displacements.len() + 1 < w {
             return false;
         }
-        let d: f32 = q
-            .iter()
-            .zip(&self.prev_q)
-            .map(|(a, b)| (a - b) * (a - b))
-            .sum::<f32>()
-            .sqrt();
+        let d = displacement(q, &self.prev_q);
         let skip = (self.displacements.len() + 1).saturating_sub(w);
         let mean = self
             .displacements
@@ -107,12 +111,7 @@ impl PauseDetector {
             });
         }
         if self.joint_dim.is_some() {
-            let d: f32 = q
-                .iter()
-                .zip(&self.prev_q)
-                .map(|(a, b)| (a - b) * (a - b))
-                .sum::<f32>()
-                .sqrt();
+            let d = displacement(q, &self.prev_q);
             self.displacements.push_back(d);
             if self.displacements.len() > self.pause_window_ticks {
                 self.displacements.pop_front();
