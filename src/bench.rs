@@ -108,11 +108,12 @@ pub struct LoopBench {
     pub throughput_ratio: f64,
     /// the monitor ran overlapped with the physics step (on a second rayon worker)
     pub overlapped: bool,
-    /// CPU time of the process during the loop (all threads; the raw replay runs on one, so
-    /// its CPU time is its wall time)
+    /// CPU time of the process during the loop (all threads) and during the raw replay
     pub loop_cpu_s: f64,
-    /// raw_s / loop_cpu_s: the fraction of raw physics throughput per CPU second, what a
-    /// machine whose every core runs episodes (calibrate, studies) gets
+    pub raw_cpu_s: f64,
+    /// raw_cpu_s / loop_cpu_s: the fraction of raw physics throughput per CPU second, what a
+    /// machine whose every core runs episodes (calibrate, studies) gets; unlike the wall-time
+    /// ratio it is not skewed by other load on the machine
     pub cpu_throughput_ratio: f64,
 }
 
@@ -139,12 +140,30 @@ pub fn loop_vs_physics(
     models: &crate::experiments::run::Models,
     sequential: bool,
 ) -> Result<LoopBench> {
+    // Episodes run on a rayon worker, as `run` runs them: the loop's join then keeps the
+    // physics step on this worker (its MuJoCo data stays in this core's cache) and the other
+    // worker takes the monitor. From a thread outside the pool both halves would be handed to
+    // the pool and the step would hop between cores.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .context("building the benchmark's thread pool")?;
+    pool.install(|| loop_vs_physics_here(specs, settings, models, sequential))
+}
+
+fn loop_vs_physics_here(
+    specs: &[crate::experiments::episode::EpisodeSpec],
+    settings: &crate::settings::Settings,
+    models: &crate::experiments::run::Models,
+    sequential: bool,
+) -> Result<LoopBench> {
     let cache = crate::experiments::run::WorldCache::default();
     let mut ticks = 0u64;
     let mut steps = 0u64;
     let mut loop_s = 0.0;
     let mut loop_cpu_s = 0.0;
     let mut raw_s = 0.0;
+    let mut raw_cpu_s = 0.0;
     let (mut policy_s, mut monitor_s) = (0.0, 0.0);
     for spec in specs {
         let world = cache.get(spec.kitchen_seed)?;
@@ -165,11 +184,13 @@ pub fn loop_vs_physics(
         let mut data = Data::new(&world.model)?;
         data.restore(initial)?;
         let t1 = Instant::now();
+        let c1 = process_cpu_s();
         for c in ctrls {
             data.ctrl_mut().copy_from_slice(c);
             data.step()?;
         }
         raw_s += t1.elapsed().as_secs_f64();
+        raw_cpu_s += process_cpu_s() - c1;
     }
     Ok(LoopBench {
         task: specs.first().map(|s| s.task.clone()).unwrap_or_default(),
@@ -190,6 +211,7 @@ pub fn loop_vs_physics(
         throughput_ratio: raw_s / loop_s,
         overlapped: !sequential,
         loop_cpu_s,
-        cpu_throughput_ratio: raw_s / loop_cpu_s,
+        raw_cpu_s,
+        cpu_throughput_ratio: raw_cpu_s / loop_cpu_s,
     })
 }
