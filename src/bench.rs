@@ -131,7 +131,7 @@ pub fn process_cpu_s() -> f64 {
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
-/// Run `specs` one after another on this thread with the full loop, recording every physics
+/// Run `specs` one after another with the full loop, recording every physics
 /// substep's controls; then restore each episode's initial state and replay exactly those
 /// controls through raw mj_step (the same trajectory, the same contacts), and compare.
 pub fn loop_vs_physics(

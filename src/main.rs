@@ -313,7 +313,8 @@ enum TrainStage {
 #[derive(Subcommand)]
 enum BenchCommand {
     /// Full-loop throughput (policy, monitor, controllers, observations, physics) against raw
-    /// mj_step on the same episodes, on one thread.
+    /// mj_step on the same episodes: one episode at a time (the monitor overlapped with the
+    /// physics step on the second core unless --sequential), wall and CPU time.
     Loop {
         #[arg(long, default_value = "open-drawer")]
         task: String,
