@@ -5,18 +5,11 @@ use checkvla::kitchen::env::{EnvConfig, KitchenEnv};
 use checkvla::mujoco::ObjKind;
 use std::sync::Arc;
 
+mod common;
+
 fn main() -> anyhow::Result<()> {
-    let a: Vec<String> = std::env::args().collect();
-    let task = checkvla::kitchen::tasks::task(&a[1])?;
-    let world = Arc::new(checkvla::kitchen::world::KitchenWorld::build(
-        a[2].parse()?,
-    )?);
-    let env = KitchenEnv::new(
-        Arc::clone(&world),
-        &task,
-        a[3].parse()?,
-        EnvConfig::default(),
-    )?;
+    let (task, world, seed) = common::task_kitchen_seed()?;
+    let env = KitchenEnv::new(Arc::clone(&world), &task, seed, EnvConfig::default())?;
     let obs = env.observe();
     for e in &obs.entities {
         println!("seen {:<22} {:?} {:?}", e.category, e.seen, e.p_in_base);
@@ -47,7 +40,7 @@ fn main() -> anyhow::Result<()> {
             hit.map(|(h, g)| format!(
                 "{} (body {}) at {:.2}",
                 m.name_of(ObjKind::Geom, g.0),
-                m.name_of(ObjKind::Body, m.geom_body(g).0 as usize),
+                m.name_of(ObjKind::Body, m.geom_body(g).0),
                 h
             ))
             .unwrap_or_else(|| "nothing".into())

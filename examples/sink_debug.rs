@@ -4,13 +4,10 @@ use checkvla::kitchen::env::{EnvConfig, KitchenEnv, Status};
 use checkvla::kitchen::expert::{Expert, ExpertConfig};
 use std::sync::Arc;
 
+mod common;
+
 fn main() -> anyhow::Result<()> {
-    let a: Vec<String> = std::env::args().collect();
-    let task = checkvla::kitchen::tasks::task(&a[1])?;
-    let world = Arc::new(checkvla::kitchen::world::KitchenWorld::build(
-        a[2].parse()?,
-    )?);
-    let seed: u64 = a[3].parse()?;
+    let (task, world, seed) = common::task_kitchen_seed()?;
     let mut env = KitchenEnv::new(Arc::clone(&world), &task, seed, EnvConfig::default())?;
     let mut ex = Expert::new(ExpertConfig::default());
     let mut rng =

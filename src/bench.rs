@@ -179,7 +179,7 @@ fn loop_vs_physics_here(
         ticks += r.ticks;
         let kitchen = env.env.as_ref().context("episode env")?;
         let ctrls = kitchen.ctrl_log.as_ref().context("control log")?;
-        let initial = env.initial_physics.as_ref().context("initial state")?;
+        let initial = kitchen.settle_start.as_ref().context("initial state")?;
         steps += ctrls.len() as u64;
         let mut data = Data::new(&world.model)?;
         data.restore(initial)?;

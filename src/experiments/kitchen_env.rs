@@ -53,9 +53,9 @@ pub struct KitchenLoopEnv {
     /// record every observation and executed action (for training rollouts)
     pub record_trajectory: bool,
     /// record the physics state before the settling second and every substep's controls from
-    /// then on (for benchmarks: the raw replay covers all of the episode's physics)
+    /// then on (`KitchenEnv::settle_start`, `ctrl_log`; for benchmarks: the raw replay covers
+    /// all of the episode's physics)
     pub record_ctrl: bool,
-    pub initial_physics: Option<crate::mujoco::Snapshot>,
     pub observations: Vec<Observation>,
     pub actions: Vec<Vec<f32>>,
     groups: Vec<ChannelGroup>,
@@ -80,7 +80,6 @@ impl KitchenLoopEnv {
             scene: Vec::new(),
             record_trajectory: false,
             record_ctrl: false,
-            initial_physics: None,
             observations: Vec::new(),
             actions: Vec::new(),
             groups: channel_groups(),
@@ -127,9 +126,6 @@ impl Env for KitchenLoopEnv {
         self.poses.clear();
         self.observations.clear();
         self.actions.clear();
-        if self.record_ctrl {
-            self.initial_physics = env.settle_start.clone();
-        }
         if self.record_poses {
             self.scene = super::episode::scene_geoms(&self.world, &env.data);
             self.poses

@@ -140,6 +140,20 @@ struct EpisodeState {
     summary_buf: Vec<f32>,
 }
 
+/// The monitor's context for the current tick, with the memory summary refreshed into
+/// `st.summary_buf`.
+fn monitor_context(st: &mut EpisodeState, chunk_len: usize) -> MonitorContext<'_> {
+    st.bank.summary_vec(st.tick, &mut st.summary_buf);
+    MonitorContext {
+        tick: st.tick,
+        chunk_position: st.position(st.tick).unwrap_or(0),
+        chunk_len,
+        ticks_since_switch: st.tick - st.last_switch_tick,
+        memory_summary: &st.summary_buf,
+        rewrite_in_flight: st.in_flight.is_some(),
+    }
+}
+
 impl EpisodeState {
     fn position(&self, t: u64) -> Option<usize> {
         self.active.as_ref().map(|a| (t - a.origin_tick) as usize)
@@ -247,28 +261,14 @@ where
             });
         }
         loop {
-            if opts.capture_first_trigger && point.is_none() {
+            let end = if opts.capture_first_trigger && point.is_none() {
                 // the branch point needs the environment before this tick's step, so the
                 // monitor cannot overlap with it here
-                let obs = self.begin_tick(&mut st)?;
-                let out = self.monitor_tick(&mut st, &obs)?;
-                let gate = self.gate(&st, &out);
-                if gate == Gate::Fire && st.mode != ExecutionMode::OpenLoop {
-                    point = Some(BranchPoint {
-                        tick: st.tick,
-                        output: out,
-                        env: self.env.snapshot().map_err(ControlError::Env)?,
-                        monitor: self.monitor.snapshot(),
-                        obs: obs.clone(),
-                        state: st.clone(),
-                    });
-                }
-                self.decide(&mut st, &obs, &out, gate)?;
-                if let Some(end) = self.act(&mut st, &out)? {
-                    self.finish(&mut st, end);
-                    break;
-                }
-            } else if let Some(end) = self.tick_overlapped(&mut st)? {
+                self.tick_sequential(&mut st, Some(&mut point))?
+            } else {
+                self.tick(&mut st)?
+            };
+            if let Some(end) = end {
                 self.finish(&mut st, end);
                 break;
             }
@@ -332,7 +332,7 @@ where
             return Ok(st.record);
         }
         loop {
-            if let Some(end) = self.tick_overlapped(&mut st)? {
+            if let Some(end) = self.tick(&mut st)? {
                 self.finish(&mut st, end);
                 return Ok(st.record);
             }
@@ -343,24 +343,18 @@ where
 
     /// One tick with the monitor overlapped with the physics step: for d_lat ≥ 1 the action
     /// of tick t is fixed before the monitor reads observation t (a trigger at t deploys at
-    /// t + d_lat at the earliest), so the step runs on a second rayon worker while the monitor scores the
-    /// observation, as the verifier overlaps with execution in the paper. The data flow and
-    /// every recorded event's order are those of the sequential tick.
-    fn tick_overlapped(
-        &mut self,
-        st: &mut EpisodeState,
-    ) -> Result<Option<EndReason>, ControlError> {
-        let obs = self.begin_tick(st)?;
+    /// t + d_lat at the earliest), so the step runs on a second rayon worker while the monitor
+    /// scores the observation, as the verifier overlaps with execution in the paper. The data
+    /// flow and every recorded event's order are those of [`Runner::tick_sequential`].
+    fn tick(&mut self, st: &mut EpisodeState) -> Result<Option<EndReason>, ControlError> {
         // d_lat = 0 deploys a replacement within the trigger tick: the action is not fixed yet
         if !self.overlap || st.mode == ExecutionMode::OpenLoop || self.cfg.d_lat_ticks == 0 {
-            let out = self.monitor_tick(st, &obs)?;
-            let gate = self.gate(st, &out);
-            self.decide(st, &obs, &out, gate)?;
-            return self.act(st, &out);
+            return self.tick_sequential(st, None);
         }
+        let obs = self.begin_tick(st)?;
         let (p, action) = self.current_action(st)?;
-        st.bank.summary_vec(st.tick, &mut st.summary_buf);
-        let ctx = self.monitor_context(st);
+        let chunk_len = self.cfg.chunk_len;
+        let ctx = monitor_context(st, chunk_len);
         let (env, monitor) = (&mut *self.env, &mut *self.monitor);
         let (info, out) = rayon::join(|| env.step(&action), || monitor.observe(&obs, &ctx));
         let out = out.map_err(ControlError::Monitor)?;
@@ -370,31 +364,37 @@ where
         Ok(self.end_tick(st, &out, p, action, info))
     }
 
-    fn monitor_context<'a>(&self, st: &'a EpisodeState) -> MonitorContext<'a> {
-        MonitorContext {
-            tick: st.tick,
-            chunk_position: st.position(st.tick).unwrap_or(0),
-            chunk_len: self.cfg.chunk_len,
-            ticks_since_switch: st.tick - st.last_switch_tick,
-            memory_summary: &st.summary_buf,
-            rewrite_in_flight: st.in_flight.is_some(),
-        }
-    }
-
-    /// The monitor's output for this tick's observation (quiet in open loop).
-    fn monitor_tick(
+    /// One tick, every stage in sequence; with `capture`, the first actionable alarm's branch
+    /// point (environment before the step) is stored there.
+    fn tick_sequential(
         &mut self,
         st: &mut EpisodeState,
-        obs: &E::Obs,
-    ) -> Result<MonitorOutput, ControlError> {
-        if st.mode == ExecutionMode::OpenLoop {
-            return Ok(MonitorOutput::QUIET);
+        capture: Option<&mut Option<BranchPointOf<E, M>>>,
+    ) -> Result<Option<EndReason>, ControlError> {
+        let obs = self.begin_tick(st)?;
+        let out = if st.mode == ExecutionMode::OpenLoop {
+            MonitorOutput::QUIET
+        } else {
+            let ctx = monitor_context(st, self.cfg.chunk_len);
+            self.monitor
+                .observe(&obs, &ctx)
+                .map_err(ControlError::Monitor)?
+        };
+        let gate = self.gate(st, &out);
+        if let Some(point) = capture {
+            if gate == Gate::Fire && st.mode != ExecutionMode::OpenLoop {
+                *point = Some(BranchPoint {
+                    tick: st.tick,
+                    output: out,
+                    env: self.env.snapshot().map_err(ControlError::Env)?,
+                    monitor: self.monitor.snapshot(),
+                    obs: obs.clone(),
+                    state: st.clone(),
+                });
+            }
         }
-        st.bank.summary_vec(st.tick, &mut st.summary_buf);
-        let ctx = self.monitor_context(st);
-        self.monitor
-            .observe(obs, &ctx)
-            .map_err(ControlError::Monitor)
+        self.decide(st, &obs, &out, gate)?;
+        self.act(st, &out)
     }
 
     /// observe → memory → deploy due replacement → boundary commit / periodic replan.
