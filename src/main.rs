@@ -298,9 +298,17 @@ enum Command {
 enum TrainStage {
     /// Train only the policy on a demonstration dataset.
     Policy {
+        /// demonstration folders (repeat the flag to train on several)
         #[arg(long, default_value = "data/demos")]
-        data: PathBuf,
+        data: Vec<PathBuf>,
+        /// fine-tune the policy of this assets folder instead of starting from scratch (with
+        /// the preset's [handover] steps and learning rate)
+        #[arg(long)]
+        init: Option<PathBuf>,
     },
+    /// Collect handover demonstrations (the policy in --out drives, then the expert takes
+    /// over) into WORK/handover, with the preset's [handover] settings.
+    Handover,
     /// Train the monitor's encoder on nominal rollouts of the trained policy (generated once
     /// into the work folder).
     Encoder,
@@ -666,15 +674,45 @@ fn run(cli: Cli) -> Result<()> {
             let out = AssetPaths::new(&out);
             let seed = parse_seed(&seed)?;
             match stage {
-                Some(TrainStage::Policy { data }) => {
+                Some(TrainStage::Policy { data, init }) => {
+                    let dirs: Vec<&std::path::Path> = data.iter().map(|d| d.as_path()).collect();
+                    let init = match init {
+                        Some(dir) => Some(
+                            checkvla::experiments::assets::load_policy(&AssetPaths::new(&dir))?.0,
+                        ),
+                        None => None,
+                    };
+                    let mut cfg = p.policy.clone();
+                    if init.is_some() {
+                        cfg.steps = p.handover.steps;
+                        cfg.optimizer.lr = p.handover.lr;
+                    }
                     let (_, hash, losses) =
-                        pipeline::train_policy_stage(&data, &out, &p.policy, seed)?;
+                        pipeline::train_policy_stage(&dirs, &out, &cfg, init.as_ref(), seed)?;
                     println!(
                         "policy {} written to {}: loss {:.4} -> {:.4}",
                         hash,
                         out.policy().display(),
                         losses.first().copied().unwrap_or(f64::NAN),
                         losses.last().copied().unwrap_or(f64::NAN)
+                    );
+                }
+                Some(TrainStage::Handover) => {
+                    let (ckpt, hash) = checkvla::experiments::assets::load_policy(&out)?;
+                    let dir = work.join("handover");
+                    let r = checkvla::experiments::handover::collect_handover(
+                        &dir,
+                        &p.task_defs()?,
+                        &ckpt,
+                        seed,
+                        &p.handover,
+                        &settings.env,
+                    )?;
+                    println!(
+                        "handover demonstrations of policy {hash} in {}: {:?} (attempts {:?})",
+                        dir.display(),
+                        r.kept,
+                        r.attempts
                     );
                 }
                 Some(TrainStage::Encoder) => println!(

@@ -17,6 +17,7 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     preset.tasks = vec!["press-microwave-button".into()];
     preset.collect.demos_per_task = 3;
     preset.policy.steps = 60;
+    preset.handover.steps = 20;
     preset.rollouts.unperturbed = 4;
     preset.rollouts.perturbed = 2;
     preset.rollouts.heldout = 2;
@@ -29,12 +30,26 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     let settings = Settings::default();
     let m = pipeline(&out, &dir.join("work"), &preset, &settings, 3, "test").unwrap();
     assert_eq!(m.demonstrations.get("press-microwave-button"), Some(&3));
+    // the handover round: the first policy is kept in the work folder, the expert finished
+    // every kept episode from the state the policy left it in, and the shipped policy is the
+    // first one fine-tuned
+    assert!(dir.join("work/policy-round0/round0.json").exists());
+    assert!(m
+        .handover_demonstrations
+        .contains_key("press-microwave-button"));
+    for t in checkvla::dataset::read_all(&dir.join("work/handover")).unwrap() {
+        let k = t.off_label_ticks.len() as u64;
+        assert!(k >= preset.handover.min_policy_ticks as u64 && t.success);
+        assert_eq!(t.off_label_ticks, (0..k).collect::<Vec<_>>());
+        assert!(t.window_on_label(k, 1) && !t.window_on_label(k - 1, 1));
+    }
     assert_eq!(m.rollouts.values().sum::<usize>(), 8);
     assert!(m.calibration.is_some() || m.calibration_error.is_some());
     assert!(out.manifest().exists() && out.policy().exists());
     assert!(dir.join("assets/checkpoints/policy_loss.png").exists());
     // the checkpoints load, and a calibration (if one was made) matches them
-    let (_, hash) = assets::load_policy(&out).unwrap();
+    let (ckpt, hash) = assets::load_policy(&out).unwrap();
+    assert!(ckpt.info.contains_key("init_policy"));
     let monitor = assets::load_monitor(&out).unwrap();
     if m.calibration.is_some() {
         assets::load_calibration(&out, &assets::provenance(&hash, &monitor, &settings.hash()))

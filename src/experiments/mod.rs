@@ -8,6 +8,7 @@ pub mod collect;
 pub mod compare;
 pub mod episode;
 pub mod evaluate;
+pub mod handover;
 pub mod kitchen_env;
 pub mod paired;
 pub mod perturb_study;

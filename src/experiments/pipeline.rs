@@ -21,6 +21,7 @@ use super::batch::{run_jobs, Progress};
 use super::calibrate::{calibrate_pools, CalibrationReport, ShadowEpisode};
 use super::collect::{collect, training_tasks, CollectConfig};
 use super::episode::EpisodeSpec;
+use super::handover::{collect_handover, HandoverConfig};
 use super::rollouts::rollout;
 use super::run::{host_kitchens, WorldCache};
 use super::verifier_pipeline::{save_bundle, train_verifier, VerifierTrainConfig};
@@ -82,6 +83,9 @@ pub struct Preset {
     pub tasks: Vec<String>,
     pub collect: CollectConfig,
     pub policy: PolicyTrainConfig,
+    /// DAgger-style round: handover demonstrations from the first policy's own states, then
+    /// fine-tuning on all demonstrations (off with `episodes_per_task = 0`).
+    pub handover: HandoverConfig,
     pub rollouts: RolloutConfig,
     pub verifier: VerifierTrainConfig,
     pub calibrate: CalibrateConfig,
@@ -112,23 +116,35 @@ fn stage_progress(label: &str, total: usize) -> impl FnMut(usize) {
     }
 }
 
-/// Train the policy on the demonstrations in `data`; writes the checkpoint and its loss curve.
+/// Train the policy on the demonstrations in `data` (every folder of it), from `init`'s
+/// weights when given; writes the checkpoint and its loss curve into `out`.
 pub fn train_policy_stage(
-    data: &Path,
+    data: &[&Path],
     out: &AssetPaths,
     cfg: &PolicyTrainConfig,
+    init: Option<&PolicyCheckpoint>,
     seed: u64,
 ) -> Result<(PolicyCheckpoint, String, Vec<f64>)> {
-    let demos = crate::dataset::read_all(data)?;
+    let mut demos = Vec::new();
+    for d in data {
+        demos.extend(crate::dataset::read_all(d)?);
+    }
     if demos.is_empty() {
         anyhow::bail!(
             "no demonstrations in {}: run `checkvla collect` first",
-            data.display()
+            data.iter()
+                .map(|d| d.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut bar = stage_progress("train policy", cfg.steps);
-    let (ckpt, losses) = checkvla_policy::train_policy(&demos, cfg, |p| bar(p.step), &mut rng)?;
+    let (mut ckpt, losses) =
+        checkvla_policy::train_policy_from(&demos, cfg, init, |p| bar(p.step), &mut rng)?;
+    if let Some(i) = init {
+        ckpt.info.insert("init_policy".into(), i.to_bytes().1);
+    }
     let path = out.policy();
     std::fs::create_dir_all(path.parent().unwrap())?;
     let hash = ckpt.save(&path)?;
@@ -142,6 +158,45 @@ pub fn train_policy_stage(
         &losses,
     )?;
     Ok((ckpt, hash, losses))
+}
+
+/// What identifies a first-round policy in `work/policy-round0`, so a restarted pipeline
+/// reuses it instead of training it again.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Round0Key {
+    pub policy: PolicyTrainConfig,
+    pub seed: u64,
+    /// demonstrations per task it was trained on
+    pub demonstrations: BTreeMap<String, usize>,
+}
+
+/// The first policy: reused from `work/policy-round0` when its key matches, else trained on
+/// the expert demonstrations and kept there.
+fn round0_policy(
+    work: &Path,
+    demos_dir: &Path,
+    preset: &Preset,
+    seed: u64,
+    demonstrations: &BTreeMap<String, usize>,
+) -> Result<(PolicyCheckpoint, String)> {
+    let dir = AssetPaths::new(&work.join("policy-round0"));
+    let key = Round0Key {
+        policy: preset.policy.clone(),
+        seed,
+        demonstrations: demonstrations.clone(),
+    };
+    let key_path = dir.root.join("round0.json");
+    if let Ok(text) = std::fs::read_to_string(&key_path) {
+        if serde_json::from_str::<Round0Key>(&text).ok().as_ref() == Some(&key) {
+            if let Ok(r) = assets::load_policy(&dir) {
+                return Ok(r);
+            }
+        }
+    }
+    let (ckpt, hash, _) = train_policy_stage(&[demos_dir], &dir, &preset.policy, None, seed)
+        .context("training the policy")?;
+    std::fs::write(&key_path, serde_json::to_string_pretty(&key)?)?;
+    Ok((ckpt, hash))
 }
 
 /// Roll the policy out on training kitchens: unperturbed episodes and perturbed ones with
@@ -374,6 +429,9 @@ pub struct PipelineManifest {
     pub policy_hash: String,
     pub monitor: BTreeMap<String, String>,
     pub demonstrations: BTreeMap<String, usize>,
+    /// handover demonstrations per task (empty without a handover round)
+    #[serde(default)]
+    pub handover_demonstrations: BTreeMap<String, usize>,
     pub rollouts: BTreeMap<String, usize>,
     /// None when no calibration could be made (see `calibration_error`)
     pub calibration: Option<CalibrationReport>,
@@ -391,10 +449,39 @@ pub fn pipeline(
 ) -> Result<PipelineManifest> {
     let tasks = preset.task_defs()?;
     let demos_dir: PathBuf = work.join("demos");
+    let mut handover_kept = BTreeMap::new();
     let creport = collect(&demos_dir, &tasks, seed, &preset.collect, &settings.env)
         .context("collecting demonstrations")?;
-    let (ckpt, policy_hash, _losses) =
-        train_policy_stage(&demos_dir, out, &preset.policy, seed).context("training the policy")?;
+    let (ckpt, policy_hash) = if preset.handover.episodes_per_task == 0 {
+        let (c, h, _) = train_policy_stage(&[&demos_dir], out, &preset.policy, None, seed)
+            .context("training the policy")?;
+        (c, h)
+    } else {
+        let (ckpt0, _) = round0_policy(work, &demos_dir, preset, seed, &creport.kept)?;
+        let handover_dir = work.join("handover");
+        let hreport = collect_handover(
+            &handover_dir,
+            &tasks,
+            &ckpt0,
+            seed,
+            &preset.handover,
+            &settings.env,
+        )
+        .context("collecting handover demonstrations")?;
+        handover_kept = hreport.kept;
+        let mut cfg = preset.policy.clone();
+        cfg.steps = preset.handover.steps;
+        cfg.optimizer.lr = preset.handover.lr;
+        let (c, h, _) = train_policy_stage(
+            &[&demos_dir, &handover_dir],
+            out,
+            &cfg,
+            Some(&ckpt0),
+            seed ^ 0x726f_756e_6431,
+        )
+        .context("fine-tuning the policy on the aggregated demonstrations")?;
+        (c, h)
+    };
     let all = rollouts_stage(&ckpt, &tasks, settings, &preset.rollouts, seed)
         .context("rolling the policy out")?;
     let mut counts = BTreeMap::new();
@@ -455,6 +542,7 @@ pub fn pipeline(
         policy_hash,
         monitor: models.provenance().into_iter().collect(),
         demonstrations: creport.kept,
+        handover_demonstrations: handover_kept,
         rollouts: counts,
         calibration: report,
         calibration_error,

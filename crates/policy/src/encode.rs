@@ -38,8 +38,9 @@ pub fn entity_dim(cfg: &PolicyConfig) -> usize {
 
 /// Encodes `obs`; errors on a proprio of the wrong length or non-finite values.
 pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsInputs, PolicyError> {
-    let mut text_v = text::embed(&obs.instruction, cfg.text_dim);
-    text_v.extend(text::embed(&obs.subtask, cfg.text_dim));
+    let mut text_v = Vec::with_capacity(2 * cfg.text_dim);
+    text_v.extend_from_slice(&text::embed_cached(&obs.instruction, cfg.text_dim));
+    text_v.extend_from_slice(&text::embed_cached(&obs.subtask, cfg.text_dim));
     let (instr_v, sub_v) = text_v.split_at(cfg.text_dim);
     let proprio = obs.proprio.to_vec();
     if proprio.len() != cfg.proprio_dim {
@@ -77,12 +78,12 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
         entities.extend_from_slice(&e.half_size);
         entities.push(e.state);
         entities.push(e.in_gripper as u8 as f32);
-        let cat = text::embed(&e.category, cfg.text_dim);
+        let cat = text::embed_cached(&e.category, cfg.text_dim);
         entities.push(text::dot(&cat, instr_v));
         entities.push(text::dot(&cat, sub_v));
         let ee = obs.proprio.ee_in_base;
         entities.extend((0..3).map(|k| e.p_in_base[k] - ee[k]));
-        entities.extend(text::embed(&e.category, cfg.category_dim));
+        entities.extend_from_slice(&text::embed_cached(&e.category, cfg.category_dim));
         if entities[start..].iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFinite { what: "entity" });
         }

@@ -53,7 +53,7 @@ pub use probe::{probe_labels, FeatureProbe, ProbeConfig, ProbeSequence};
 pub use sampler::{
     integrate, FlowPath, Guidance, GuidanceMode, SamplerConfig, SamplerError, VelocityField,
 };
-pub use train::{chunk_target, train_policy, TrainProgress};
+pub use train::{chunk_target, train_policy, train_policy_from, TrainProgress};
 
 /// Everything this crate can fail with; none of it panics on bad input.
 #[derive(Debug, thiserror::Error)]

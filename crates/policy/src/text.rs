@@ -49,6 +49,36 @@ pub fn embed(text: &str, dim: usize) -> Vec<f32> {
     out
 }
 
+/// Entries the per-thread memo of [`embed_cached`] holds before it starts over.
+const CACHE_CAP: usize = 4096;
+
+type Memo = std::collections::HashMap<usize, std::collections::HashMap<String, std::rc::Rc<[f32]>>>;
+
+thread_local! {
+    static CACHE: std::cell::RefCell<(usize, Memo)> = Default::default();
+}
+
+/// [`embed`] memoised per thread: the texts an encoder meets (instructions, subtask prompts,
+/// category names) are few and repeat at every observation. Same values as `embed`.
+pub fn embed_cached(text: &str, dim: usize) -> std::rc::Rc<[f32]> {
+    CACHE.with(|c| {
+        let (len, memo) = &mut *c.borrow_mut();
+        if let Some(v) = memo.get(&dim).and_then(|m| m.get(text)) {
+            return std::rc::Rc::clone(v);
+        }
+        if *len >= CACHE_CAP {
+            memo.clear();
+            *len = 0;
+        }
+        let v: std::rc::Rc<[f32]> = embed(text, dim).into();
+        memo.entry(dim)
+            .or_default()
+            .insert(text.to_string(), std::rc::Rc::clone(&v));
+        *len += 1;
+        v
+    })
+}
+
 /// Dot product; the cosine of two [`embed`] vectors (both unit or zero).
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
@@ -68,6 +98,15 @@ mod tests {
         assert_eq!(a, embed("open the top DRAWER", 64));
         assert!((cos(&a, &a) - 1.0).abs() < 1e-5);
         assert!(embed("", 16).iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn the_memo_returns_what_embed_computes() {
+        for t in ["open the drawer", "cup", "", "open the drawer"] {
+            for d in [16, 64] {
+                assert_eq!(&*embed_cached(t, d), &embed(t, d)[..]);
+            }
+        }
     }
 
     #[test]

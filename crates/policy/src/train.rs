@@ -247,6 +247,19 @@ fn lr_at(cfg: &PolicyTrainConfig, step: usize) -> f64 {
 pub fn train_policy(
     demos: &[Trajectory],
     cfg: &PolicyTrainConfig,
+    progress: impl FnMut(&TrainProgress),
+    rng: &mut ChaCha8Rng,
+) -> Result<(PolicyCheckpoint, Vec<f64>), PolicyError> {
+    train_policy_from(demos, cfg, None, progress, rng)
+}
+
+/// As [`train_policy`], but starting from the weights and action normaliser of `init` when
+/// given (fine-tuning, e.g. on demonstrations aggregated from the policy's own states). The
+/// model configuration of `init` must equal `cfg.model` (with the proprio width resolved).
+pub fn train_policy_from(
+    demos: &[Trajectory],
+    cfg: &PolicyTrainConfig,
+    init: Option<&PolicyCheckpoint>,
     mut progress: impl FnMut(&TrainProgress),
     rng: &mut ChaCha8Rng,
 ) -> Result<(PolicyCheckpoint, Vec<f64>), PolicyError> {
@@ -308,7 +321,18 @@ pub fn train_policy(
         .zip(&lens)
         .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
         .collect();
-    let normalizer = ActionNormalizer::fit(&all, m, cfg.normalizer_min_std);
+    let normalizer = match init {
+        Some(i) => {
+            if i.config != *mc {
+                return Err(PolicyError::Data(format!(
+                    "the initial checkpoint's model configuration differs from the training configuration: {:?} vs {:?}",
+                    i.config, mc
+                )));
+            }
+            i.normalizer.clone()
+        }
+        None => ActionNormalizer::fit(&all, m, cfg.normalizer_min_std),
+    };
     let norm_actions: Vec<Vec<Vec<f32>>> = demos
         .iter()
         .zip(&lens)
@@ -324,7 +348,14 @@ pub fn train_policy(
         })
         .collect();
 
-    let mut ckpt = PolicyCheckpoint::init(mc, normalizer, rng)?;
+    let mut ckpt = match init {
+        Some(i) => {
+            let mut c = i.clone();
+            c.normalizer = normalizer.clone();
+            c
+        }
+        None => PolicyCheckpoint::init(mc, normalizer, rng)?,
+    };
     let model = ckpt.model()?;
     let mut opt = AdamW::new(cfg.optimizer, &ckpt.store);
     let threads = cfg.threads.max(1);

@@ -499,3 +499,64 @@ fn banks_from_candidate_tick_features_equal_banks_from_every_tick() {
         assert_eq!(x.positions, y.positions);
     }
 }
+
+#[test]
+fn fine_tuning_starts_from_the_initial_weights_and_refuses_another_model() {
+    let demos: Vec<Trajectory> = (0..6).map(|s| synthetic_demo(60 + s, 40)).collect();
+    let cfg = PolicyTrainConfig {
+        model: PolicyConfig {
+            d_model: 16,
+            n_heads: 2,
+            d_ff: 32,
+            expert_layers: 1,
+            text_dim: 8,
+            category_dim: 4,
+            ..small_config(0)
+        },
+        steps: 150,
+        batch_size: 8,
+        refresh_every_steps: 50,
+        warmup_steps: 10,
+        ..Default::default()
+    };
+    let (first, h0) =
+        train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(5)).unwrap();
+    let short = PolicyTrainConfig {
+        steps: 10,
+        ..cfg.clone()
+    };
+    let (tuned, h1) = checkvla_policy::train_policy_from(
+        &demos,
+        &short,
+        Some(&first),
+        |_| {},
+        &mut ChaCha8Rng::seed_from_u64(6),
+    )
+    .unwrap();
+    let mean = |h: &[f64]| h.iter().sum::<f64>() / h.len() as f64;
+    // the fine-tune begins where the first run ended, not at an untrained model's loss
+    assert!(
+        mean(&h1) < 0.7 * mean(&h0[..10]),
+        "fine-tune {:.3} vs fresh start {:.3}",
+        mean(&h1),
+        mean(&h0[..10])
+    );
+    assert_eq!(tuned.normalizer, first.normalizer);
+    assert_ne!(tuned.store.values(), first.store.values());
+    let other = PolicyTrainConfig {
+        model: PolicyConfig {
+            d_model: 8,
+            ..short.model.clone()
+        },
+        ..short
+    };
+    let err = checkvla_policy::train_policy_from(
+        &demos,
+        &other,
+        Some(&first),
+        |_| {},
+        &mut ChaCha8Rng::seed_from_u64(6),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("model configuration"), "{err}");
+}
