@@ -33,11 +33,12 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     // the handover round: the first policy is kept in the work folder, the expert finished
     // every kept episode from the state the policy left it in, and the shipped policy is the
     // first one fine-tuned
-    assert!(dir.join("work/policy-round0/round0.json").exists());
-    assert!(m
-        .handover_demonstrations
-        .contains_key("press-microwave-button"));
-    for t in checkvla::dataset::read_all(&dir.join("work/handover")).unwrap() {
+    assert!(dir.join("work/policy-round0/round.json").exists());
+    assert_eq!(m.handover_demonstrations.len(), 1);
+    assert!(m.handover_demonstrations[0].contains_key("press-microwave-button"));
+    let handover = checkvla::dataset::read_all(&dir.join("work/handover-r1")).unwrap();
+    assert!(!handover.is_empty());
+    for t in handover {
         let k = t.off_label_ticks.len() as u64;
         assert!(k >= preset.handover.min_policy_ticks as u64 && t.success);
         assert_eq!(t.off_label_ticks, (0..k).collect::<Vec<_>>());

@@ -34,8 +34,11 @@ use crate::kitchen::tasks::TaskDef;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct HandoverConfig {
-    /// handover demonstrations kept per task (0: no handover round)
+    /// handover demonstrations kept per task and round (0: no handover rounds)
     pub episodes_per_task: usize,
+    /// DAgger rounds: round r collects with round r−1's policy and fine-tunes it on the
+    /// expert demonstrations plus the handover demonstrations of rounds 1..=r
+    pub rounds: usize,
     /// the policy drives for k ~ U{min_policy_ticks..=max_policy_ticks} ticks
     pub min_policy_ticks: usize,
     pub max_policy_ticks: usize,
@@ -46,8 +49,8 @@ pub struct HandoverConfig {
     pub kitchens_per_task: usize,
     /// Euler steps of the policy's sampler
     pub flow_steps: usize,
-    /// Fine-tuning of the first policy on demonstrations plus handover demonstrations: steps
-    /// (warm-up and cosine schedule as in `[policy]`) and peak learning rate.
+    /// Fine-tuning per round on demonstrations plus handover demonstrations: steps (warm-up
+    /// and cosine schedule as in `[policy]`) and peak learning rate.
     pub steps: usize,
     pub lr: f64,
 }
@@ -56,6 +59,7 @@ impl Default for HandoverConfig {
     fn default() -> Self {
         HandoverConfig {
             episodes_per_task: 0,
+            rounds: 1,
             min_policy_ticks: 10,
             max_policy_ticks: 150,
             min_expert_ticks: 10,

@@ -83,8 +83,8 @@ pub struct Preset {
     pub tasks: Vec<String>,
     pub collect: CollectConfig,
     pub policy: PolicyTrainConfig,
-    /// DAgger-style round: handover demonstrations from the first policy's own states, then
-    /// fine-tuning on all demonstrations (off with `episodes_per_task = 0`).
+    /// DAgger-style rounds: handover demonstrations from the current policy's own states, then
+    /// fine-tuning on all demonstrations so far (off with `episodes_per_task = 0`).
     pub handover: HandoverConfig,
     pub rollouts: RolloutConfig,
     pub verifier: VerifierTrainConfig,
@@ -160,43 +160,41 @@ pub fn train_policy_stage(
     Ok((ckpt, hash, losses))
 }
 
-/// What identifies a first-round policy in `work/policy-round0`, so a restarted pipeline
-/// reuses it instead of training it again.
+/// What identifies the policy of one round (0: trained on the expert demonstrations; r ≥ 1:
+/// round r−1's policy fine-tuned on them plus the handover demonstrations of rounds 1..=r),
+/// so a restarted pipeline reuses a policy kept in `work/policy-round{r}` instead of training
+/// it again.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Round0Key {
+pub struct RoundKey {
+    pub round: usize,
     pub policy: PolicyTrainConfig,
     pub seed: u64,
-    /// demonstrations per task it was trained on
+    /// expert demonstrations per task
     pub demonstrations: BTreeMap<String, usize>,
+    /// handover demonstrations per task of rounds 1..=round
+    pub handover: Vec<BTreeMap<String, usize>>,
+    /// hash of the policy this round starts from (None in round 0)
+    pub init: Option<String>,
 }
 
-/// The first policy: reused from `work/policy-round0` when its key matches, else trained on
-/// the expert demonstrations and kept there.
-fn round0_policy(
-    work: &Path,
-    demos_dir: &Path,
-    preset: &Preset,
-    seed: u64,
-    demonstrations: &BTreeMap<String, usize>,
+/// The policy of `key`'s round: reused from `dir` when the key stored there matches, else
+/// trained by `train` into `dir` and the key written beside it.
+fn round_policy(
+    dir: &AssetPaths,
+    key: &RoundKey,
+    train: impl FnOnce(&AssetPaths) -> Result<(PolicyCheckpoint, String)>,
 ) -> Result<(PolicyCheckpoint, String)> {
-    let dir = AssetPaths::new(&work.join("policy-round0"));
-    let key = Round0Key {
-        policy: preset.policy.clone(),
-        seed,
-        demonstrations: demonstrations.clone(),
-    };
-    let key_path = dir.root.join("round0.json");
+    let key_path = dir.root.join("round.json");
     if let Ok(text) = std::fs::read_to_string(&key_path) {
-        if serde_json::from_str::<Round0Key>(&text).ok().as_ref() == Some(&key) {
-            if let Ok(r) = assets::load_policy(&dir) {
+        if serde_json::from_str::<RoundKey>(&text).ok().as_ref() == Some(key) {
+            if let Ok(r) = assets::load_policy(dir) {
                 return Ok(r);
             }
         }
     }
-    let (ckpt, hash, _) = train_policy_stage(&[demos_dir], &dir, &preset.policy, None, seed)
-        .context("training the policy")?;
-    std::fs::write(&key_path, serde_json::to_string_pretty(&key)?)?;
-    Ok((ckpt, hash))
+    let r = train(dir)?;
+    std::fs::write(&key_path, serde_json::to_string_pretty(key)?)?;
+    Ok(r)
 }
 
 /// Roll the policy out on training kitchens: unperturbed episodes and perturbed ones with
@@ -429,9 +427,9 @@ pub struct PipelineManifest {
     pub policy_hash: String,
     pub monitor: BTreeMap<String, String>,
     pub demonstrations: BTreeMap<String, usize>,
-    /// handover demonstrations per task (empty without a handover round)
+    /// handover demonstrations per task of each round (empty without handover rounds)
     #[serde(default)]
-    pub handover_demonstrations: BTreeMap<String, usize>,
+    pub handover_demonstrations: Vec<BTreeMap<String, usize>>,
     pub rollouts: BTreeMap<String, usize>,
     /// None when no calibration could be made (see `calibration_error`)
     pub calibration: Option<CalibrationReport>,
@@ -449,39 +447,68 @@ pub fn pipeline(
 ) -> Result<PipelineManifest> {
     let tasks = preset.task_defs()?;
     let demos_dir: PathBuf = work.join("demos");
-    let mut handover_kept = BTreeMap::new();
     let creport = collect(&demos_dir, &tasks, seed, &preset.collect, &settings.env)
         .context("collecting demonstrations")?;
-    let (ckpt, policy_hash) = if preset.handover.episodes_per_task == 0 {
-        let (c, h, _) = train_policy_stage(&[&demos_dir], out, &preset.policy, None, seed)
-            .context("training the policy")?;
-        (c, h)
+    let rounds = if preset.handover.episodes_per_task == 0 {
+        0
     } else {
-        let (ckpt0, _) = round0_policy(work, &demos_dir, preset, seed, &creport.kept)?;
-        let handover_dir = work.join("handover");
-        let hreport = collect_handover(
-            &handover_dir,
+        preset.handover.rounds
+    };
+    let mut key = RoundKey {
+        round: 0,
+        policy: preset.policy.clone(),
+        seed,
+        demonstrations: creport.kept.clone(),
+        handover: Vec::new(),
+        init: None,
+    };
+    let round_dir = |r: usize| {
+        if r == rounds {
+            out.clone()
+        } else {
+            AssetPaths::new(&work.join(format!("policy-round{r}")))
+        }
+    };
+    let (mut ckpt, mut policy_hash) = round_policy(&round_dir(0), &key, |dir| {
+        let (c, h, _) = train_policy_stage(&[&demos_dir], dir, &preset.policy, None, seed)
+            .context("training the policy")?;
+        Ok((c, h))
+    })?;
+    let mut data: Vec<PathBuf> = vec![demos_dir.clone()];
+    let mut ft = preset.policy.clone();
+    ft.steps = preset.handover.steps;
+    ft.optimizer.lr = preset.handover.lr;
+    for r in 1..=rounds {
+        let dir = work.join(format!("handover-r{r}"));
+        let rep = collect_handover(
+            &dir,
             &tasks,
-            &ckpt0,
-            seed,
+            &ckpt,
+            seed.wrapping_add(r as u64 - 1),
             &preset.handover,
             &settings.env,
         )
-        .context("collecting handover demonstrations")?;
-        handover_kept = hreport.kept;
-        let mut cfg = preset.policy.clone();
-        cfg.steps = preset.handover.steps;
-        cfg.optimizer.lr = preset.handover.lr;
-        let (c, h, _) = train_policy_stage(
-            &[&demos_dir, &handover_dir],
-            out,
-            &cfg,
-            Some(&ckpt0),
-            seed ^ 0x726f_756e_6431,
-        )
-        .context("fine-tuning the policy on the aggregated demonstrations")?;
-        (c, h)
-    };
+        .with_context(|| format!("collecting handover demonstrations (round {r})"))?;
+        data.push(dir);
+        key.round = r;
+        key.policy = ft.clone();
+        key.handover.push(rep.kept);
+        key.init = Some(policy_hash.clone());
+        let init = ckpt;
+        let dirs: Vec<&Path> = data.iter().map(|d| d.as_path()).collect();
+        (ckpt, policy_hash) = round_policy(&round_dir(r), &key, |dir| {
+            let (c, h, _) = train_policy_stage(
+                &dirs,
+                dir,
+                &ft,
+                Some(&init),
+                seed ^ 0x726f_756e_6431 ^ (r as u64 - 1),
+            )
+            .with_context(|| format!("fine-tuning the policy (round {r})"))?;
+            Ok((c, h))
+        })?;
+    }
+    let handover_kept = key.handover.clone();
     let all = rollouts_stage(&ckpt, &tasks, settings, &preset.rollouts, seed)
         .context("rolling the policy out")?;
     let mut counts = BTreeMap::new();
