@@ -766,8 +766,19 @@ impl KitchenEnv {
         }
         // Fresh kinematics for the controllers: after mj_step, positions-derived quantities
         // (site poses, Jacobians) lag one substep behind qpos, while after a restore they are
-        // current. One mj_forward per tick makes a restored episode replay bit-identically.
-        self.forward_keeping_warmstart()?;
+        // current. Recomputing them at every tick makes a restored episode replay
+        // bit-identically. The controllers read poses and Jacobians only, and the next mj_step
+        // recomputes everything else from the state, so kinematics suffice; a perturbation
+        // still waiting for its onset reads contacts (grasp, phase), so it gets a full forward.
+        if self
+            .perturb
+            .as_ref()
+            .is_some_and(|p| p.onset_tick.is_none())
+        {
+            self.forward_keeping_warmstart()?;
+        } else {
+            self.data.kinematics()?;
+        }
         if self
             .perturb
             .as_ref()

@@ -255,6 +255,13 @@ impl Data {
         self.guarded("mj_forward", ffi::cv_forward)
     }
 
+    /// Positions-derived quantities only (`mj_kinematics` + `mj_comPos`): body, geom and site
+    /// poses, subtree centres of mass and motion dofs, all that `mj_jac*` needs. No
+    /// collision, constraints or forces, and the solver warm start is left alone.
+    pub fn kinematics(&mut self) -> Result<StepReport, MjError> {
+        self.guarded("mj_kinematics", ffi::cv_kinematics)
+    }
+
     /// Back to the model's default state (`mj_resetData`); clears a poisoned state.
     pub fn reset(&mut self) -> Result<(), MjError> {
         // SAFETY: valid pair.

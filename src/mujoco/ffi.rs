@@ -20,6 +20,7 @@ extern "C" {
     pub fn cv_step1(m: *const mjModel, d: *mut mjData) -> std::os::raw::c_int;
     pub fn cv_step2(m: *const mjModel, d: *mut mjData) -> std::os::raw::c_int;
     pub fn cv_forward(m: *const mjModel, d: *mut mjData) -> std::os::raw::c_int;
+    pub fn cv_kinematics(m: *const mjModel, d: *mut mjData) -> std::os::raw::c_int;
     pub fn cv_reset_data(m: *const mjModel, d: *mut mjData) -> std::os::raw::c_int;
     pub fn cv_make_data(m: *const mjModel, out: *mut *mut mjData) -> std::os::raw::c_int;
     pub fn cv_load_xml(

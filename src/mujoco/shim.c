@@ -59,6 +59,7 @@ int cv_step(const mjModel* m, mjData* d) { CV_GUARD(mj_step(m, d)); }
 int cv_step1(const mjModel* m, mjData* d) { CV_GUARD(mj_step1(m, d)); }
 int cv_step2(const mjModel* m, mjData* d) { CV_GUARD(mj_step2(m, d)); }
 int cv_forward(const mjModel* m, mjData* d) { CV_GUARD(mj_forward(m, d)); }
+int cv_kinematics(const mjModel* m, mjData* d) { CV_GUARD(mj_kinematics(m, d); mj_comPos(m, d)); }
 int cv_reset_data(const mjModel* m, mjData* d) { CV_GUARD(mj_resetData(m, d)); }
 int cv_make_data(const mjModel* m, mjData** out) { CV_GUARD(*out = mj_makeData(m)); }
 int cv_load_xml(const char* filename, const mjVFS* vfs, char* err, int err_sz, mjModel** out) {
