@@ -28,6 +28,9 @@ use crate::PolicyError;
 /// the thread count), so the summation order, hence the result, is the same on any pool.
 const GRAD_GROUP: usize = 4;
 
+/// Parameters per task of the parallel slab reduction and EMA update.
+const REDUCE_CHUNK: usize = 1 << 15;
+
 /// Reported after every optimiser step.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrainProgress {
@@ -515,24 +518,41 @@ pub fn train_policy_from(
             if !loss.is_finite() {
                 return Err(PolicyError::NonFiniteOutput);
             }
-            ckpt.store.zero_grad();
             let scale = 1.0 / batch.len() as f32;
             {
+                // every element sums the slabs in slab order: the same result on any pool,
+                // split over parameter ranges so both cores share the memory traffic
                 let grad = ckpt.store.grads_mut();
-                for slab in &slabs[..n_groups] {
-                    for (g, s) in grad.iter_mut().zip(slab) {
-                        *g += *s * scale;
-                    }
-                }
+                let used = &slabs[..n_groups];
+                pool.install(|| {
+                    grad.par_chunks_mut(REDUCE_CHUNK)
+                        .enumerate()
+                        .for_each(|(ci, gc)| {
+                            let (o, n) = (ci * REDUCE_CHUNK, gc.len());
+                            gc.fill(0.0);
+                            for slab in used {
+                                for (g, s) in gc.iter_mut().zip(&slab[o..o + n]) {
+                                    *g += *s * scale;
+                                }
+                            }
+                        })
+                });
             }
             let lr = lr_at(cfg, step);
             opt.cfg.lr = lr;
             let stats = opt.step(&mut ckpt.store);
             if let Some(e) = ema.as_mut() {
                 let d = cfg.ema_decay.min((1 + step) as f64 / (10 + step) as f64) as f32;
-                for (m, &x) in e.iter_mut().zip(ckpt.store.values()) {
-                    *m = d * *m + (1.0 - d) * x;
-                }
+                let values = ckpt.store.values();
+                pool.install(|| {
+                    e.par_chunks_mut(REDUCE_CHUNK)
+                        .zip(values.par_chunks(REDUCE_CHUNK))
+                        .for_each(|(mc, xc)| {
+                            for (m, &x) in mc.iter_mut().zip(xc) {
+                                *m = d * *m + (1.0 - d) * x;
+                            }
+                        })
+                });
             }
             history.push(loss);
             step += 1;
