@@ -1,5 +1,7 @@
 //! Benchmark: chunk inference (10 flow steps, batch 1, one thread) p50/p95 with a full bank and
-//! training throughput (samples/s). Run: `cargo run --release -p checkvla-policy --example policy_bench`.
+//! training throughput (samples/s). Run: `cargo run --release -p checkvla-policy --example
+//! policy_bench [-- D_MODEL D_FF]` (the crate's default sizes without arguments; the shipped
+//! policy is 128 256, see configs/presets/full.toml).
 
 use std::time::Instant;
 
@@ -50,10 +52,19 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
 fn main() {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let obs = observation(0, 12, &mut rng);
+    let args: Vec<usize> = std::env::args()
+        .skip(1)
+        .map(|a| a.parse().expect("arguments: D_MODEL D_FF"))
+        .collect();
+    let base = PolicyConfig::default();
     let cfg = PolicyConfig {
         proprio_dim: obs.proprio.to_vec().len(),
-        ..Default::default()
+        d_model: args.first().copied().unwrap_or(base.d_model),
+        d_ff: args.get(1).copied().unwrap_or(base.d_ff),
+        text_dim: 256,
+        ..base
     };
+    println!("d_model {} d_ff {}", cfg.d_model, cfg.d_ff);
     let ckpt =
         PolicyCheckpoint::init(&cfg, ActionNormalizer::identity(cfg.action_dim), &mut rng).unwrap();
     println!("parameters: {}", ckpt.n_params());
@@ -163,6 +174,10 @@ fn main() {
             batch_size: 32,
             refresh_every_steps: 20,
             threads,
+            model: PolicyConfig {
+                proprio_dim: 0,
+                ..cfg.clone()
+            },
             ..Default::default()
         };
         let t0 = Instant::now();
