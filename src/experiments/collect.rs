@@ -134,7 +134,6 @@ pub fn collect(
     cfg: &CollectConfig,
     env_cfg: &EnvConfig,
 ) -> Result<CollectReport> {
-    use rayon::prelude::*;
     let cache = WorldCache::default();
     let mut report = CollectReport::default();
     let mut progress = Progress::new("collect", tasks.len() * cfg.demos_per_task);
@@ -150,43 +149,62 @@ pub fn collect(
             report.kept.insert(task.name.to_string(), have);
             continue;
         }
-        let mut kept = have;
-        let mut attempt = 0u64;
         let max_attempts = (cfg.demos_per_task * cfg.max_attempts_factor + have) as u64;
-        while kept < cfg.demos_per_task && attempt < max_attempts {
-            // a batch of attempts in parallel, kept in attempt order (deterministic)
-            let batch: Vec<u64> = (attempt
-                ..(attempt + (cfg.demos_per_task - kept) as u64).min(max_attempts))
-                .collect();
-            let results: Vec<Result<Option<Trajectory>>> = batch
-                .par_iter()
-                .map(|&a| {
-                    let es = seed.wrapping_mul(1_000_003).wrapping_add(a);
-                    if done_seeds.contains(&es) {
-                        return Ok(None); // kept by an earlier, interrupted run
-                    }
-                    let ks = kitchens[a as usize % kitchens.len()];
-                    let world = cache.get(ks)?;
-                    Ok(demonstrate(world, task, es, cfg, env_cfg)?.0)
-                })
-                .collect();
-            attempt += batch.len() as u64;
-            let mut fresh = Vec::new();
-            for r in results {
-                if let Some(t) = r? {
-                    if kept + fresh.len() < cfg.demos_per_task {
-                        fresh.push(t);
-                    }
+        let (kept, attempt) = fill_task(
+            dir,
+            task.name,
+            cfg.demos_per_task,
+            have,
+            max_attempts,
+            &mut progress,
+            |a| {
+                let es = seed.wrapping_mul(1_000_003).wrapping_add(a);
+                if done_seeds.contains(&es) {
+                    return Ok(None); // kept by an earlier, interrupted run
                 }
-            }
-            kept += fresh.len();
-            progress.inc(fresh.len());
-            crate::dataset::append(dir, task.name, &fresh)?;
-        }
+                let world = cache.get(kitchens[a as usize % kitchens.len()])?;
+                Ok(demonstrate(world, task, es, cfg, env_cfg)?.0)
+            },
+        )?;
         report.kept.insert(task.name.to_string(), kept);
         report
             .attempts
             .insert(task.name.to_string(), attempt as usize);
     }
     Ok(report)
+}
+
+/// Attempts `attempt(0), attempt(1), …` in parallel batches until `want` trajectories of
+/// `task` are in `dir` (starting from `have`) or `max_attempts` were made; results are kept in
+/// attempt order, so the dataset is the same for any thread count. Returns (kept, attempts).
+pub fn fill_task(
+    dir: &Path,
+    task: &str,
+    want: usize,
+    have: usize,
+    max_attempts: u64,
+    progress: &mut Progress,
+    attempt: impl Fn(u64) -> Result<Option<Trajectory>> + Sync,
+) -> Result<(usize, u64)> {
+    use rayon::prelude::*;
+    let mut kept = have;
+    let mut next = 0u64;
+    while kept < want && next < max_attempts {
+        let batch: Vec<u64> = (next..(next + (want - kept) as u64).min(max_attempts)).collect();
+        let results: Vec<Result<Option<Trajectory>>> =
+            batch.par_iter().map(|&a| attempt(a)).collect();
+        next += batch.len() as u64;
+        let mut fresh = Vec::new();
+        for r in results {
+            if let Some(t) = r? {
+                if kept + fresh.len() < want {
+                    fresh.push(t);
+                }
+            }
+        }
+        kept += fresh.len();
+        progress.inc(fresh.len());
+        crate::dataset::append(dir, task, &fresh)?;
+    }
+    Ok((kept, next))
 }

@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::batch::Progress;
-use super::collect::CollectReport;
+use super::collect::{fill_task, CollectReport};
 use super::run::{host_kitchens, WorldCache};
 use crate::kitchen::env::{EnvConfig, KitchenEnv, Status};
 use crate::kitchen::expert::{Expert, ExpertConfig};
@@ -145,7 +145,6 @@ pub fn collect_handover(
     cfg: &HandoverConfig,
     env_cfg: &EnvConfig,
 ) -> Result<CollectReport> {
-    use rayon::prelude::*;
     let cache = WorldCache::default();
     let runtime = PolicyRuntimeConfig {
         detector_samples: 0,
@@ -164,38 +163,24 @@ pub fn collect_handover(
             report.kept.insert(task.name.to_string(), have);
             continue;
         }
-        let mut kept = have;
-        let mut attempt = 0u64;
         let max_attempts = (cfg.episodes_per_task * cfg.max_attempts_factor + have) as u64;
-        while kept < cfg.episodes_per_task && attempt < max_attempts {
-            let batch: Vec<u64> = (attempt
-                ..(attempt + (cfg.episodes_per_task - kept) as u64).min(max_attempts))
-                .collect();
-            let results: Vec<Result<Option<Trajectory>>> = batch
-                .par_iter()
-                .map(|&a| {
-                    let es = (seed ^ 0x6861_6e64).wrapping_mul(1_000_003).wrapping_add(a);
-                    if done.contains(&es) {
-                        return Ok(None);
-                    }
-                    let world = cache.get(kitchens[a as usize % kitchens.len()])?;
-                    let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
-                    handover_episode(world, task, es, &mut policy, cfg, env_cfg)
-                })
-                .collect();
-            attempt += batch.len() as u64;
-            let mut fresh = Vec::new();
-            for r in results {
-                if let Some(t) = r? {
-                    if kept + fresh.len() < cfg.episodes_per_task {
-                        fresh.push(t);
-                    }
+        let (kept, attempt) = fill_task(
+            dir,
+            task.name,
+            cfg.episodes_per_task,
+            have,
+            max_attempts,
+            &mut progress,
+            |a| {
+                let es = (seed ^ 0x6861_6e64).wrapping_mul(1_000_003).wrapping_add(a);
+                if done.contains(&es) {
+                    return Ok(None); // kept by an earlier, interrupted run
                 }
-            }
-            kept += fresh.len();
-            progress.inc(fresh.len());
-            crate::dataset::append(dir, task.name, &fresh)?;
-        }
+                let world = cache.get(kitchens[a as usize % kitchens.len()])?;
+                let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
+                handover_episode(world, task, es, &mut policy, cfg, env_cfg)
+            },
+        )?;
         report.kept.insert(task.name.to_string(), kept);
         report
             .attempts
