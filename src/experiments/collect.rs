@@ -135,35 +135,68 @@ pub fn collect(
     env_cfg: &EnvConfig,
 ) -> Result<CollectReport> {
     let cache = WorldCache::default();
+    let quota = Quota {
+        label: "collect",
+        per_task: cfg.demos_per_task,
+        kitchens_per_task: cfg.kitchens_per_task,
+        max_attempts_factor: cfg.max_attempts_factor,
+    };
+    collect_tasks(
+        dir,
+        tasks,
+        &quota,
+        |a| seed.wrapping_mul(1_000_003).wrapping_add(a),
+        |task, kitchen, es| Ok(demonstrate(cache.get(kitchen)?, task, es, cfg, env_cfg)?.0),
+    )
+}
+
+/// How many trajectories per task a collection keeps, and from how many training kitchens and
+/// attempts.
+pub struct Quota {
+    pub label: &'static str,
+    pub per_task: usize,
+    pub kitchens_per_task: usize,
+    pub max_attempts_factor: usize,
+}
+
+/// For every task, attempts episodes `episode(task, kitchen, seed_of(a))` for a = 0, 1, … on
+/// its training kitchens until `quota.per_task` trajectories are in `dir` or the attempts run
+/// out. Resumes an interrupted collection: trajectories already in `dir` count, and their
+/// episode seeds are not run again.
+pub fn collect_tasks(
+    dir: &Path,
+    tasks: &[TaskDef],
+    quota: &Quota,
+    seed_of: impl Fn(u64) -> u64 + Sync,
+    episode: impl Fn(&TaskDef, u64, u64) -> Result<Option<Trajectory>> + Sync,
+) -> Result<CollectReport> {
     let mut report = CollectReport::default();
-    let mut progress = Progress::new("collect", tasks.len() * cfg.demos_per_task);
+    let mut progress = Progress::new(quota.label, tasks.len() * quota.per_task);
     for task in tasks {
         let existing = crate::dataset::read_task(dir, task.name)?;
         let have = existing.len();
-        let done_seeds: std::collections::BTreeSet<u64> =
+        let done: std::collections::BTreeSet<u64> =
             existing.iter().map(|t| t.episode_seed).collect();
-        let need = cfg.demos_per_task.saturating_sub(have);
-        progress.inc(have.min(cfg.demos_per_task));
-        let kitchens = host_kitchens(task, Split::Train, cfg.kitchens_per_task);
-        if kitchens.is_empty() || need == 0 {
+        progress.inc(have.min(quota.per_task));
+        let kitchens = host_kitchens(task, Split::Train, quota.kitchens_per_task);
+        if kitchens.is_empty() || have >= quota.per_task {
             report.kept.insert(task.name.to_string(), have);
             continue;
         }
-        let max_attempts = (cfg.demos_per_task * cfg.max_attempts_factor + have) as u64;
+        let max_attempts = (quota.per_task * quota.max_attempts_factor + have) as u64;
         let (kept, attempt) = fill_task(
             dir,
             task.name,
-            cfg.demos_per_task,
+            quota.per_task,
             have,
             max_attempts,
             &mut progress,
             |a| {
-                let es = seed.wrapping_mul(1_000_003).wrapping_add(a);
-                if done_seeds.contains(&es) {
+                let es = seed_of(a);
+                if done.contains(&es) {
                     return Ok(None); // kept by an earlier, interrupted run
                 }
-                let world = cache.get(kitchens[a as usize % kitchens.len()])?;
-                Ok(demonstrate(world, task, es, cfg, env_cfg)?.0)
+                episode(task, kitchens[a as usize % kitchens.len()], es)
             },
         )?;
         report.kept.insert(task.name.to_string(), kept);
@@ -177,7 +210,7 @@ pub fn collect(
 /// Attempts `attempt(0), attempt(1), …` in parallel batches until `want` trajectories of
 /// `task` are in `dir` (starting from `have`) or `max_attempts` were made; results are kept in
 /// attempt order, so the dataset is the same for any thread count. Returns (kept, attempts).
-pub fn fill_task(
+fn fill_task(
     dir: &Path,
     task: &str,
     want: usize,

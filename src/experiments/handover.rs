@@ -23,12 +23,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::batch::Progress;
-use super::collect::{fill_task, CollectReport};
-use super::run::{host_kitchens, WorldCache};
+use super::collect::{collect_tasks, CollectReport, Quota};
+use super::run::WorldCache;
 use crate::kitchen::env::{EnvConfig, KitchenEnv, Status};
 use crate::kitchen::expert::{Expert, ExpertConfig};
-use crate::kitchen::layout::Split;
 use crate::kitchen::tasks::TaskDef;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -150,41 +148,20 @@ pub fn collect_handover(
         detector_samples: 0,
         ..Default::default()
     };
-    let mut report = CollectReport::default();
-    let mut progress = Progress::new("handover", tasks.len() * cfg.episodes_per_task);
-    for task in tasks {
-        let existing = crate::dataset::read_task(dir, task.name)?;
-        let have = existing.len();
-        let done: std::collections::BTreeSet<u64> =
-            existing.iter().map(|t| t.episode_seed).collect();
-        progress.inc(have.min(cfg.episodes_per_task));
-        let kitchens = host_kitchens(task, Split::Train, cfg.kitchens_per_task);
-        if kitchens.is_empty() || have >= cfg.episodes_per_task {
-            report.kept.insert(task.name.to_string(), have);
-            continue;
-        }
-        let max_attempts = (cfg.episodes_per_task * cfg.max_attempts_factor + have) as u64;
-        let (kept, attempt) = fill_task(
-            dir,
-            task.name,
-            cfg.episodes_per_task,
-            have,
-            max_attempts,
-            &mut progress,
-            |a| {
-                let es = (seed ^ 0x6861_6e64).wrapping_mul(1_000_003).wrapping_add(a);
-                if done.contains(&es) {
-                    return Ok(None); // kept by an earlier, interrupted run
-                }
-                let world = cache.get(kitchens[a as usize % kitchens.len()])?;
-                let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
-                handover_episode(world, task, es, &mut policy, cfg, env_cfg)
-            },
-        )?;
-        report.kept.insert(task.name.to_string(), kept);
-        report
-            .attempts
-            .insert(task.name.to_string(), attempt as usize);
-    }
-    Ok(report)
+    let quota = Quota {
+        label: "handover",
+        per_task: cfg.episodes_per_task,
+        kitchens_per_task: cfg.kitchens_per_task,
+        max_attempts_factor: cfg.max_attempts_factor,
+    };
+    collect_tasks(
+        dir,
+        tasks,
+        &quota,
+        |a| (seed ^ 0x6861_6e64).wrapping_mul(1_000_003).wrapping_add(a),
+        |task, kitchen, es| {
+            let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
+            handover_episode(cache.get(kitchen)?, task, es, &mut policy, cfg, env_cfg)
+        },
+    )
 }

@@ -770,20 +770,16 @@ impl KitchenEnv {
         // bit-identically. The controllers read poses and Jacobians only, and the next mj_step
         // recomputes everything else from the state, so kinematics suffice; a perturbation
         // still waiting for its onset reads contacts (grasp, phase), so it gets a full forward.
-        if self
+        let onset_pending = self
             .perturb
             .as_ref()
-            .is_some_and(|p| p.onset_tick.is_none())
-        {
+            .is_some_and(|p| p.onset_tick.is_none());
+        if onset_pending {
             self.forward_keeping_warmstart()?;
         } else {
             self.data.kinematics()?;
         }
-        if self
-            .perturb
-            .as_ref()
-            .is_some_and(|p| p.onset_tick.is_none())
-        {
+        if onset_pending {
             let phase = self.phase();
             let held = self
                 .task

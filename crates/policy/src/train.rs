@@ -319,11 +319,6 @@ pub fn train_policy_from(
             }
         }
     }
-    let all: Vec<f32> = demos
-        .iter()
-        .zip(&lens)
-        .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
-        .collect();
     let normalizer = match init {
         Some(i) => {
             if i.config != *mc {
@@ -334,7 +329,14 @@ pub fn train_policy_from(
             }
             i.normalizer.clone()
         }
-        None => ActionNormalizer::fit(&all, m, cfg.normalizer_min_std),
+        None => {
+            let all: Vec<f32> = demos
+                .iter()
+                .zip(&lens)
+                .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
+                .collect();
+            ActionNormalizer::fit(&all, m, cfg.normalizer_min_std)
+        }
     };
     let norm_actions: Vec<Vec<Vec<f32>>> = demos
         .iter()

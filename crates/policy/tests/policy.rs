@@ -116,6 +116,19 @@ fn small_config(proprio_dim: usize) -> PolicyConfig {
     }
 }
 
+/// A model small enough for training runs of a few steps.
+fn tiny_model() -> PolicyConfig {
+    PolicyConfig {
+        d_model: 16,
+        n_heads: 2,
+        d_ff: 32,
+        expert_layers: 1,
+        text_dim: 8,
+        category_dim: 4,
+        ..small_config(0)
+    }
+}
+
 fn proprio_dim() -> usize {
     synthetic_demo(0, 1).observations[0].proprio.to_vec().len()
 }
@@ -409,15 +422,7 @@ fn training_is_bit_identical_for_any_thread_count() {
     let demos: Vec<Trajectory> = (0..3).map(|s| synthetic_demo(40 + s, 30)).collect();
     let run = |threads| {
         let cfg = PolicyTrainConfig {
-            model: PolicyConfig {
-                d_model: 16,
-                n_heads: 2,
-                d_ff: 32,
-                expert_layers: 1,
-                text_dim: 8,
-                category_dim: 4,
-                ..small_config(0)
-            },
+            model: tiny_model(),
             steps: 6,
             batch_size: 7,
             refresh_every_steps: 3,
@@ -504,15 +509,7 @@ fn banks_from_candidate_tick_features_equal_banks_from_every_tick() {
 fn fine_tuning_starts_from_the_initial_weights_and_refuses_another_model() {
     let demos: Vec<Trajectory> = (0..6).map(|s| synthetic_demo(60 + s, 40)).collect();
     let cfg = PolicyTrainConfig {
-        model: PolicyConfig {
-            d_model: 16,
-            n_heads: 2,
-            d_ff: 32,
-            expert_layers: 1,
-            text_dim: 8,
-            category_dim: 4,
-            ..small_config(0)
-        },
+        model: tiny_model(),
         steps: 150,
         batch_size: 8,
         refresh_every_steps: 50,
