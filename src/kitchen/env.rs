@@ -380,7 +380,8 @@ impl KitchenEnv {
     }
 
     /// Put `object` in a free spot of `place`: for counters, the counter nearest the first
-    /// destination (so atomic tasks start within reach of their target).
+    /// destination (so atomic tasks start within reach of their target), or when that one has
+    /// no free spot, the next nearest.
     fn place_object(
         &mut self,
         object: &str,
@@ -390,30 +391,85 @@ impl KitchenEnv {
     ) -> Result<()> {
         let w = Arc::clone(&self.world);
         let oid = w.object(object).expect("task object").clone();
-        let region_name = if place == Place::Counter {
+        let regions: Vec<String> = if place == Place::Counter {
             let anchor = dest
                 .and_then(|d| super::tasks::station_for(&w.spec, d).ok())
                 .map(|s| s.nav_pose_in_world)
                 .unwrap_or(self.start_pose);
-            w.spec
+            let mut counters: Vec<(f64, String)> = w
+                .spec
                 .stations
                 .iter()
                 .flat_map(|s| s.regions.iter().map(move |r| (s, r)))
                 .filter(|(_, r)| r.kind == RegionKind::CounterTop)
                 .filter(|(s, _)| s.kind != super::layout::StationKind::Cabinet)
-                .min_by(|(a, _), (b, _)| {
-                    let da = (a.nav_pose_in_world.x_m - anchor.x_m)
-                        .hypot(a.nav_pose_in_world.y_m - anchor.y_m);
-                    let db = (b.nav_pose_in_world.x_m - anchor.x_m)
-                        .hypot(b.nav_pose_in_world.y_m - anchor.y_m);
-                    da.total_cmp(&db)
+                .map(|(s, r)| {
+                    let d = (s.nav_pose_in_world.x_m - anchor.x_m)
+                        .hypot(s.nav_pose_in_world.y_m - anchor.y_m);
+                    (d, r.name.clone())
                 })
-                .map(|(_, r)| r.name.clone())
-                .ok_or_else(|| anyhow::anyhow!("kitchen {} has no counter", w.spec.seed))?
+                .collect();
+            // stable: equally distant counters keep their layout order
+            counters.sort_by(|a, b| a.0.total_cmp(&b.0));
+            if counters.is_empty() {
+                bail!("kitchen {} has no counter", w.spec.seed);
+            }
+            counters.into_iter().map(|(_, n)| n).collect()
         } else {
-            super::tasks::region_for(&w.spec, place)?
+            vec![super::tasks::region_for(&w.spec, place)?]
         };
-        let r = w.region(&region_name).expect("resolved").clone();
+        let mut found = None;
+        for region_name in &regions {
+            if let Some(p) = self.free_spot(object, region_name, place, dest, rng) {
+                found = Some((region_name.clone(), p));
+                break;
+            }
+        }
+        let Some((region_name, p)) = found else {
+            bail!(
+                "no free spot for {object} in {} of kitchen {}",
+                regions.join(" or "),
+                w.spec.seed
+            );
+        };
+        let spec_o = w.spec.object(object).expect("object");
+        let z = p[2] + spec_o.shape.half_height_m() + 0.002;
+        let q = self.data.qpos_mut();
+        q[oid.qadr] = p[0];
+        q[oid.qadr + 1] = p[1];
+        q[oid.qadr + 2] = z;
+        // objects stored inside a fixture start squared up with it (their station's heading
+        // plus a little jitter); on open surfaces they keep their random heading
+        let yaw = if matches!(place, Place::Microwave | Place::Cabinet | Place::Drawers) {
+            w.spec
+                .stations
+                .iter()
+                .find(|s| s.regions.iter().any(|rr| rr.name == region_name))
+                .map_or(spec_o.yaw_rad, |s| {
+                    s.world_from_station.yaw_rad + rng.gen_range(-0.15..=0.15)
+                })
+        } else {
+            spec_o.yaw_rad
+        };
+        let yq = yaw_quat(yaw);
+        q[oid.qadr + 3..oid.qadr + 7].copy_from_slice(&yq);
+        let v = self.data.qvel_mut();
+        v[oid.dadr..oid.dadr + 6].fill(0.0);
+        Ok(())
+    }
+
+    /// A spot for `object` in `region_name` clear of the other objects (60 tries), or None.
+    fn free_spot(
+        &self,
+        object: &str,
+        region_name: &str,
+        place: Place,
+        dest: Option<Place>,
+        rng: &mut ChaCha8Rng,
+    ) -> Option<[f64; 3]> {
+        let w = &self.world;
+        let oid = w.object(object).expect("task object");
+        let r = w.region(region_name).expect("resolved").clone();
         let pos = self.data.xpos(r.body);
         let mat = self.data.xmat(r.body);
         let half = oid.half_size;
@@ -475,36 +531,7 @@ impl KitchenEnv {
                 break;
             }
         }
-        let Some(p) = best else {
-            bail!(
-                "no free spot for {object} in {region_name} of kitchen {}",
-                w.spec.seed
-            );
-        };
-        let spec_o = w.spec.object(object).expect("object");
-        let z = p[2] + spec_o.shape.half_height_m() + 0.002;
-        let q = self.data.qpos_mut();
-        q[oid.qadr] = p[0];
-        q[oid.qadr + 1] = p[1];
-        q[oid.qadr + 2] = z;
-        // objects stored inside a fixture start squared up with it (their station's heading
-        // plus a little jitter); on open surfaces they keep their random heading
-        let yaw = if matches!(place, Place::Microwave | Place::Cabinet | Place::Drawers) {
-            w.spec
-                .stations
-                .iter()
-                .find(|s| s.regions.iter().any(|rr| rr.name == region_name))
-                .map_or(spec_o.yaw_rad, |s| {
-                    s.world_from_station.yaw_rad + rng.gen_range(-0.15..=0.15)
-                })
-        } else {
-            spec_o.yaw_rad
-        };
-        let yq = yaw_quat(yaw);
-        q[oid.qadr + 3..oid.qadr + 7].copy_from_slice(&yq);
-        let v = self.data.qvel_mut();
-        v[oid.dadr..oid.dadr + 6].fill(0.0);
-        Ok(())
+        best
     }
 
     /// Targets equal to the measured state (no motion commanded).

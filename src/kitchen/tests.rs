@@ -558,3 +558,21 @@ fn dump_kitchens_for_inspection() {
         std::fs::write(format!("/tmp/kh/kitchen_{seed}.xml"), xml).unwrap();
     }
 }
+
+#[test]
+fn a_full_counter_gives_way_to_the_next_nearest_one() {
+    // kitchen 117's drawer-stack counter, the one nearest the sink, is too crowded for some
+    // episode seeds: those starts used to fail with "no free spot"
+    let world = Arc::new(crate::kitchen::world::KitchenWorld::build(117).unwrap());
+    let task = crate::kitchen::tasks::task("pick-counter-to-sink").unwrap();
+    for seed in 0..20 {
+        if let Err(e) = crate::kitchen::env::KitchenEnv::new(
+            Arc::clone(&world),
+            &task,
+            seed,
+            crate::kitchen::env::EnvConfig::default(),
+        ) {
+            panic!("episode seed {seed}: {e:#}");
+        }
+    }
+}

@@ -48,6 +48,19 @@ pub struct PolicyCheckpoint {
     pub info: BTreeMap<String, String>,
 }
 
+/// The normaliser models exactly the configured cumulative channels, with one scale per
+/// chunk position (or none at all).
+fn representation_matches(config: &PolicyConfig, n: &ActionNormalizer) -> bool {
+    n.cumulative == config.cumulative_channels
+        && n.cumulative_scale.len()
+            == if n.cumulative.is_empty() {
+                0
+            } else {
+                config.horizon
+            }
+        && n.cumulative_scale.iter().all(|s| s.is_finite() && *s > 0.0)
+}
+
 impl PolicyCheckpoint {
     /// A freshly initialised policy (weights from `rng`).
     pub fn init(
@@ -59,6 +72,12 @@ impl PolicyCheckpoint {
             return Err(PolicyError::InvalidConfig {
                 field: "normalizer",
                 why: "has a different action dimension than the model",
+            });
+        }
+        if !representation_matches(config, &normalizer) {
+            return Err(PolicyError::InvalidConfig {
+                field: "normalizer",
+                why: "its cumulative channels (and one scale per chunk position) must match the model's cumulative_channels",
             });
         }
         let mut store = ParamStore::new();
@@ -130,6 +149,15 @@ impl PolicyCheckpoint {
         }
         if sc.normalizer.action_dim() != sc.config.action_dim {
             return Err(side("normaliser and model disagree on M".to_string()));
+        }
+        if !representation_matches(&sc.config, &sc.normalizer) {
+            return Err(side(format!(
+                "the normaliser's cumulative channels {:?} ({} scales) do not match the model's cumulative_channels {:?} (H = {})",
+                sc.normalizer.cumulative,
+                sc.normalizer.cumulative_scale.len(),
+                sc.config.cumulative_channels,
+                sc.config.horizon
+            )));
         }
         if !sc.feature_mean.is_empty() && sc.feature_mean.len() != sc.config.feature_len() {
             return Err(side(format!(

@@ -45,6 +45,10 @@ pub struct PolicyConfig {
     pub max_bank_entries: usize,
     /// Width of the sinusoidal flow-time embedding.
     pub time_dim: usize,
+    /// Action channels the flow model sees as scaled running sums over the chunk (where the
+    /// rate command has taken the robot by each position) instead of per-tick values; see
+    /// `ActionNormalizer`. Ascending, each < action_dim. Empty: every channel per tick.
+    pub cumulative_channels: Vec<usize>,
 }
 
 impl Default for PolicyConfig {
@@ -68,6 +72,7 @@ impl Default for PolicyConfig {
             pooled_tokens: 4,
             max_bank_entries: 8,
             time_dim: 32,
+            cumulative_channels: Vec::new(),
         }
     }
 }
@@ -120,6 +125,17 @@ impl PolicyConfig {
         if self.mobility_channels == 0 || self.mobility_channels >= self.action_dim {
             return bad("mobility_channels", "must lie in 1..action_dim");
         }
+        if self.cumulative_channels.windows(2).any(|w| w[0] >= w[1])
+            || self
+                .cumulative_channels
+                .iter()
+                .any(|&c| c >= self.action_dim)
+        {
+            return bad(
+                "cumulative_channels",
+                "must be ascending, without repeats, each below action_dim",
+            );
+        }
         if self.pooled_tokens == 0 || self.max_bank_entries == 0 {
             return bad("pooled_tokens/max_bank_entries", "must be at least 1");
         }
@@ -159,8 +175,38 @@ pub struct PolicyTrainConfig {
     /// `θ̄ ← d θ̄ + (1 − d) θ` with `d = min(ema_decay, (1 + step) / (10 + step))`; 0 keeps the
     /// last iterate.
     pub ema_decay: f64,
+    /// Flow samples (u, ε, clean rows) per sampled observation: they share one prefix
+    /// forward and backward, so K > 1 gives K loss terms for much less than K times the cost.
+    /// The batch holds `batch_size` observations, `batch_size × flow_samples` loss terms.
+    pub flow_samples: usize,
+    /// How the flow time u of a sample is drawn.
+    pub time_sampling: TimeSampling,
     /// Worker threads for the per-sample forward/backward (results do not depend on it).
     pub threads: usize,
+}
+
+/// The distribution of the flow time u in training (u = 0 is pure noise, u = 1 the clean
+/// chunk).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TimeSampling {
+    /// u ~ U(0, 1).
+    Uniform,
+    /// π0's schedule: u = s (1 − x), x ~ Beta(1.5, 1), s = 0.999. It puts more samples at the
+    /// noisy end, where the velocity field must commit to the observation's chunk, and none
+    /// in the last 0.1 % before the data, where the target is dominated by the noise.
+    Beta,
+}
+
+impl TimeSampling {
+    /// One u from a uniform draw `r` in [0, 1).
+    pub fn u_from_uniform(self, r: f64) -> f64 {
+        match self {
+            Self::Uniform => r,
+            // Beta(1.5, 1) has CDF x^1.5: x = r^(2/3)
+            Self::Beta => 0.999 * (1.0 - r.powf(2.0 / 3.0)),
+        }
+    }
 }
 
 impl Default for PolicyTrainConfig {
@@ -189,6 +235,8 @@ impl Default for PolicyTrainConfig {
             clean_prefix_max_rows: 8,
             task_balanced: true,
             ema_decay: 0.999,
+            flow_samples: 1,
+            time_sampling: TimeSampling::Uniform,
             threads: 2,
         }
     }

@@ -835,57 +835,82 @@ impl PolicyModel {
         bank: &BankTokens,
         target: &FlowTarget<'_>,
     ) -> Result<f64, PolicyError> {
+        self.flow_loss_multi(p, g, acts, inputs, bank, std::slice::from_ref(target))
+    }
+
+    /// The sum of [`Self::flow_loss`] over several flow samples (u, ε, clean rows) of the same
+    /// observation and bank: the prefix is encoded once, each sample runs the experts forward
+    /// and backward, and the prefix backward runs once on the accumulated K/V gradients. Equal
+    /// (up to summation order) to calling `flow_loss` per target, at a fraction of the cost.
+    #[allow(clippy::too_many_arguments)]
+    pub fn flow_loss_multi<T: Scalar>(
+        &self,
+        p: &Params<'_, T>,
+        mut g: Option<&mut Grads<'_, T>>,
+        acts: &mut ModelActs<T>,
+        inputs: &ObsInputs,
+        bank: &BankTokens,
+        targets: &[FlowTarget<'_>],
+    ) -> Result<f64, PolicyError> {
         let cfg = &self.cfg;
         let (h, m) = (cfg.horizon, cfg.action_dim);
-        let FlowTarget {
-            actions,
-            noise,
-            u,
-            clean_rows,
-        } = *target;
-        if actions.len() != h * m || noise.len() != h * m || clean_rows >= h {
+        if targets.is_empty()
+            || targets
+                .iter()
+                .any(|t| t.actions.len() != h * m || t.noise.len() != h * m || t.clean_rows >= h)
+        {
             return Err(PolicyError::InputShape);
         }
         self.prefix_forward(p, &mut acts.prefix, inputs, bank)?;
-        let ut = T::from_f64(u as f64);
-        for i in 0..h * m {
-            let (a, e) = (T::from_f64(actions[i] as f64), T::from_f64(noise[i] as f64));
-            acts.y[i] = if i < clean_rows * m {
-                a
-            } else {
-                ut * a + (T::ONE - ut) * e
-            };
-        }
         let proprio: Vec<T> = inputs
             .proprio
             .iter()
             .map(|&x| T::from_f64(x as f64))
             .collect();
-        let ModelActs {
-            prefix,
-            expert,
-            y,
-            v,
-            dv,
-        } = acts;
-        self.expert_forward(p, prefix, expert, &proprio, y, ut, v);
         let mut loss = 0.0;
-        dv[..clean_rows * m].fill(T::ZERO);
-        for x in &self.experts {
-            let n = ((h - clean_rows) * x.channels) as f64;
-            for hh in clean_rows..h {
-                for ch in x.c0..x.c0 + x.channels {
-                    let i = hh * m + ch;
-                    let target = actions[i] as f64 - noise[i] as f64;
-                    let d = v[i].to_f64() - target;
-                    loss += d * d / n;
-                    dv[i] = T::from_f64(2.0 * d / n);
+        for target in targets {
+            let FlowTarget {
+                actions,
+                noise,
+                u,
+                clean_rows,
+            } = *target;
+            let ut = T::from_f64(u as f64);
+            for i in 0..h * m {
+                let (a, e) = (T::from_f64(actions[i] as f64), T::from_f64(noise[i] as f64));
+                acts.y[i] = if i < clean_rows * m {
+                    a
+                } else {
+                    ut * a + (T::ONE - ut) * e
+                };
+            }
+            let ModelActs {
+                prefix,
+                expert,
+                y,
+                v,
+                dv,
+            } = acts;
+            self.expert_forward(p, prefix, expert, &proprio, y, ut, v);
+            dv[..clean_rows * m].fill(T::ZERO);
+            for x in &self.experts {
+                let n = ((h - clean_rows) * x.channels) as f64;
+                for hh in clean_rows..h {
+                    for ch in x.c0..x.c0 + x.channels {
+                        let i = hh * m + ch;
+                        let target = actions[i] as f64 - noise[i] as f64;
+                        let d = v[i].to_f64() - target;
+                        loss += d * d / n;
+                        dv[i] = T::from_f64(2.0 * d / n);
+                    }
                 }
+            }
+            if let Some(g) = g.as_deref_mut() {
+                self.expert_backward(p, g, prefix, expert, dv);
             }
         }
         if let Some(g) = g {
-            self.expert_backward(p, g, prefix, expert, dv);
-            self.prefix_backward(p, g, prefix);
+            self.prefix_backward(p, g, &mut acts.prefix);
         }
         Ok(loss)
     }
@@ -1012,6 +1037,7 @@ pub(crate) mod tests {
             pooled_tokens: 2,
             max_bank_entries: 2,
             time_dim: 4,
+            cumulative_channels: Vec::new(),
         }
     }
 
@@ -1107,6 +1133,63 @@ pub(crate) mod tests {
     fn whole_policy_backward_matches_finite_differences_with_a_bank() {
         check_whole_model(3, 0); // 3 entries > max_bank_entries = 2: positions are clamped
         check_whole_model(1, 1); // one clean hard-prefix row
+    }
+
+    #[test]
+    fn shared_prefix_flow_samples_equal_the_sum_of_single_ones() {
+        let cfg = tiny_config();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut store = ParamStore::<f64>::new();
+        let model = PolicyModel::new(&mut store, &cfg).unwrap();
+        store.init(&mut rng);
+        let inputs = random_inputs(&cfg, 2, &mut rng);
+        let mut bank = BankTokens::empty();
+        let toks: Vec<f32> = (0..2 * cfg.d_model)
+            .map(|_| rng.gen_range(-1.0..1.0))
+            .collect();
+        bank.push_entry(0, &toks, cfg.d_model).unwrap();
+        let n = cfg.horizon * cfg.action_dim;
+        let actions: Vec<f32> = (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let noises: Vec<Vec<f32>> = (0..3)
+            .map(|_| (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect())
+            .collect();
+        let targets: Vec<FlowTarget> = noises
+            .iter()
+            .zip([(0.1, 0), (0.6, 1), (0.95, 0)])
+            .map(|(noise, (u, clean_rows))| FlowTarget {
+                actions: &actions,
+                noise,
+                u,
+                clean_rows,
+            })
+            .collect();
+        let mut acts = model.acts::<f64>(8);
+        store.zero_grad();
+        let mut single = 0.0;
+        for t in &targets {
+            let (p, mut g) = store.split();
+            single += model
+                .flow_loss(&p, Some(&mut g), &mut acts, &inputs, &bank, t)
+                .unwrap();
+        }
+        let g_single = store.grads().to_vec();
+        store.zero_grad();
+        let multi = {
+            let (p, mut g) = store.split();
+            model
+                .flow_loss_multi(&p, Some(&mut g), &mut acts, &inputs, &bank, &targets)
+                .unwrap()
+        };
+        assert!((single - multi).abs() < 1e-12, "{single} vs {multi}");
+        let g_multi = store.grads();
+        let scale = g_single.iter().fold(0.0f64, |a, g| a.max(g.abs()));
+        assert!(scale > 1e-6);
+        for (a, b) in g_single.iter().zip(g_multi) {
+            assert!((a - b).abs() <= 1e-10 * scale, "{a} vs {b}");
+        }
+        assert!(model
+            .flow_loss_multi(&store.params(), None, &mut acts, &inputs, &bank, &[])
+            .is_err());
     }
 
     #[test]

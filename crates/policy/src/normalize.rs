@@ -1,5 +1,12 @@
 //! Per-channel action normalisation fitted on demonstrations: the policy models standardized
 //! actions (a − mean) / std; the environment sees actions in its own [−1, 1] units.
+//!
+//! Optionally, some channels of a chunk are modelled as scaled running sums over the chunk
+//! positions instead of per-tick values (`cumulative`): z_h = (Σ_{j ≤ h} ā_j) / s_h. For rate
+//! channels (base velocity, end-effector and torso steps) z_h is where the command has taken
+//! the robot by position h, so the target's late positions are a direct function of where the
+//! object is, and an error in one tick's rate is not summed into every later position. Both
+//! maps are linear and exact inverses up to rounding; `to_model` / `from_model` convert.
 
 use serde::{Deserialize, Serialize};
 
@@ -7,6 +14,12 @@ use serde::{Deserialize, Serialize};
 pub struct ActionNormalizer {
     pub mean: Vec<f32>, // (M)
     pub std: Vec<f32>,  // (M)
+    /// Channels modelled as running sums over the chunk (ascending; empty: none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cumulative: Vec<usize>,
+    /// (H) divisor s_h of the running sum at chunk position h.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cumulative_scale: Vec<f32>,
 }
 
 impl ActionNormalizer {
@@ -29,13 +42,83 @@ impl ActionNormalizer {
                 ((sq[c] / nn - m * m).max(0.0).sqrt() as f32).max(min_std)
             })
             .collect();
-        ActionNormalizer { mean: mean_f, std }
+        ActionNormalizer {
+            mean: mean_f,
+            std,
+            cumulative: Vec::new(),
+            cumulative_scale: Vec::new(),
+        }
+    }
+
+    /// Models `channels` as running sums over chunks of `horizon` positions, with s_h the RMS
+    /// of the running sum at position h over `chunks` (normalised `(H, M)` chunks), floored
+    /// at 1 so that early positions are never magnified.
+    pub fn with_cumulative<'a>(
+        mut self,
+        channels: &[usize],
+        horizon: usize,
+        chunks: impl IntoIterator<Item = &'a [f32]>,
+    ) -> ActionNormalizer {
+        let m = self.mean.len();
+        let mut sq = vec![0.0f64; horizon];
+        let mut n = 0usize;
+        if !channels.is_empty() {
+            for chunk in chunks {
+                for &c in channels {
+                    let mut acc = 0.0f64;
+                    for (h, s) in sq.iter_mut().enumerate() {
+                        acc += chunk[h * m + c] as f64;
+                        *s += acc * acc;
+                    }
+                }
+                n += channels.len();
+            }
+        }
+        self.cumulative = channels.to_vec();
+        self.cumulative_scale = if channels.is_empty() {
+            Vec::new()
+        } else {
+            sq.iter()
+                .map(|s| ((s / n.max(1) as f64).sqrt() as f32).max(1.0))
+                .collect()
+        };
+        self
     }
 
     pub fn identity(action_dim: usize) -> ActionNormalizer {
         ActionNormalizer {
             mean: vec![0.0; action_dim],
             std: vec![1.0; action_dim],
+            cumulative: Vec::new(),
+            cumulative_scale: Vec::new(),
+        }
+    }
+
+    /// Normalised chunk rows `(n ≤ H, M)` from chunk position 0 → the space the flow model
+    /// works in, in place.
+    pub fn to_model(&self, chunk: &mut [f32]) {
+        let m = self.mean.len();
+        let rows = chunk.len() / m.max(1);
+        for &c in &self.cumulative {
+            let mut acc = 0.0f32;
+            for (h, s) in self.cumulative_scale.iter().enumerate().take(rows) {
+                acc += chunk[h * m + c];
+                chunk[h * m + c] = acc / s;
+            }
+        }
+    }
+
+    /// Inverse of [`Self::to_model`], in place.
+    pub fn from_model(&self, chunk: &mut [f32]) {
+        let m = self.mean.len();
+        let rows = chunk.len() / m.max(1);
+        for &c in &self.cumulative {
+            let mut prev = 0.0f32;
+            for (h, s) in self.cumulative_scale.iter().enumerate().take(rows) {
+                let cur = chunk[h * m + c] * s;
+                chunk[h * m + c] = cur - prev;
+                prev = cur;
+            }
         }
     }
 
@@ -82,5 +165,47 @@ mod tests {
         }
         let constant = ActionNormalizer::fit(&[0.5; 10], 1, 1e-3);
         assert_eq!(constant.std[0], 1e-3);
+    }
+
+    fn y_full_head(n: &ActionNormalizer, x: &[f32]) -> Vec<f32> {
+        let mut y = x.to_vec();
+        n.to_model(&mut y);
+        y[..4].to_vec()
+    }
+
+    #[test]
+    fn cumulative_channels_are_scaled_running_sums_and_round_trip() {
+        // (H = 4, M = 2) chunks; channel 0 cumulative, channel 1 per tick
+        let chunks: Vec<Vec<f32>> = (0..20)
+            .map(|i| {
+                let v = if i % 2 == 0 { 1.0 } else { -1.0 };
+                vec![v, 0.3, v, -0.2, v, 0.1, v, 0.0]
+            })
+            .collect();
+        let n =
+            ActionNormalizer::identity(2).with_cumulative(&[0], 4, chunks.iter().map(|c| &c[..]));
+        // |running sum| at h is h + 1 in every chunk
+        assert_eq!(n.cumulative_scale, vec![1.0, 2.0, 3.0, 4.0]);
+        let mut z = chunks[0].clone();
+        n.to_model(&mut z);
+        assert_eq!(z, vec![1.0, 0.3, 1.0, -0.2, 1.0, 0.1, 1.0, 0.0]);
+        let x = vec![0.5, 0.3, -0.25, -0.2, 1.0, 0.1, -1.0, 0.0];
+        let mut y = x.clone();
+        n.to_model(&mut y);
+        assert!((y[2] - 0.125).abs() < 1e-6, "(0.5 − 0.25) / 2: {}", y[2]);
+        n.from_model(&mut y);
+        for (a, b) in x.iter().zip(&y) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        // a shorter prefix of rows maps like the same rows of a whole chunk
+        let mut head = x[..4].to_vec();
+        n.to_model(&mut head);
+        assert_eq!(head, y_full_head(&n, &x));
+        // no cumulative channels: both maps are the identity
+        let plain = ActionNormalizer::identity(2);
+        let mut w = x.clone();
+        plain.to_model(&mut w);
+        plain.from_model(&mut w);
+        assert_eq!(w, x);
     }
 }

@@ -193,7 +193,8 @@ impl CheckVlaPolicy {
     /// Samples one chunk `(H, M)` in environment units, clamped to [−1, 1], with rows
     /// `h < prefix_len` equal to the reference bit for bit. The main sample's noise is drawn
     /// first from `rng`, then `extra` further samples' (for the detectors), which are returned
-    /// in normalised units with their flow paths.
+    /// in normalised action units with their flow paths (in the flow model's space, see
+    /// `ActionNormalizer::to_model`).
     pub fn sample(
         &mut self,
         obs: &Observation,
@@ -215,6 +216,8 @@ impl CheckVlaPolicy {
             });
         }
         self.normalizer.normalize(&mut reference);
+        // the remaining reference's rows: running sums from the chunk's first position
+        self.normalizer.to_model(&mut reference);
         let guidance = Guidance {
             reference: &reference,
             reference_len: req.reference_len,
@@ -239,13 +242,15 @@ impl CheckVlaPolicy {
         let mut paths = Vec::with_capacity(extra);
         for n in &extra_noise {
             let mut path = FlowPath::default();
-            let s = integrate(&mut field, n, h, m, &guidance, &sampler, Some(&mut path))?;
+            let mut s = integrate(&mut field, n, h, m, &guidance, &sampler, Some(&mut path))?;
+            self.normalizer.from_model(&mut s);
             samples.push(s);
             paths.push(path);
         }
         if y.iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFiniteOutput);
         }
+        self.normalizer.from_model(&mut y);
         self.normalizer.denormalize(&mut y);
         for a in y.iter_mut() {
             *a = a.clamp(-1.0, 1.0);

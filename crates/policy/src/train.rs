@@ -18,7 +18,7 @@ use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 
 use crate::checkpoint::PolicyCheckpoint;
-use crate::config::{PolicyConfig, PolicyTrainConfig};
+use crate::config::{PolicyConfig, PolicyTrainConfig, TimeSampling};
 use crate::encode::encode_observation;
 use crate::model::{BankTokens, FlowTarget, ModelActs, PolicyModel};
 use crate::normalize::ActionNormalizer;
@@ -221,6 +221,11 @@ struct Sample {
     traj: usize,
     tick: usize,
     bank: usize,
+    flows: Vec<Flow>,
+}
+
+/// One flow-matching draw of a sample.
+struct Flow {
     u: f32,
     noise: Vec<f32>, // (H, M)
     clean_rows: usize,
@@ -282,9 +287,13 @@ pub fn train_policy_from(
             why: "must lie in [0, 1]",
         });
     }
-    if cfg.batch_size == 0 || cfg.steps == 0 || cfg.refresh_every_steps == 0 {
+    if cfg.batch_size == 0
+        || cfg.steps == 0
+        || cfg.refresh_every_steps == 0
+        || cfg.flow_samples == 0
+    {
         return Err(PolicyError::InvalidConfig {
-            field: "steps/batch_size/refresh_every_steps",
+            field: "steps/batch_size/refresh_every_steps/flow_samples",
             why: "must be at least 1",
         });
     }
@@ -335,7 +344,27 @@ pub fn train_policy_from(
                 .zip(&lens)
                 .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
                 .collect();
-            ActionNormalizer::fit(&all, m, cfg.normalizer_min_std)
+            let plain = ActionNormalizer::fit(&all, m, cfg.normalizer_min_std);
+            if mc.cumulative_channels.is_empty() {
+                plain
+            } else {
+                // running-sum scales from every 8th chunk window of the normalised demos
+                let mut chunks = Vec::new();
+                for (d, &n) in demos.iter().zip(&lens) {
+                    let normed: Vec<Vec<f32>> = d.actions[..n]
+                        .iter()
+                        .map(|a| {
+                            let mut a = a.clone();
+                            plain.normalize(&mut a);
+                            a
+                        })
+                        .collect();
+                    for t in (0..n).step_by(8) {
+                        chunks.push(chunk_target(&normed, t, h, m));
+                    }
+                }
+                plain.with_cumulative(&mc.cumulative_channels, h, chunks.iter().map(Vec::as_slice))
+            }
         }
     };
     let norm_actions: Vec<Vec<Vec<f32>>> = demos
@@ -359,7 +388,7 @@ pub fn train_policy_from(
             c.normalizer = normalizer.clone();
             c
         }
-        None => PolicyCheckpoint::init(mc, normalizer, rng)?,
+        None => PolicyCheckpoint::init(mc, normalizer.clone(), rng)?,
     };
     let model = ckpt.model()?;
     let mut opt = AdamW::new(cfg.optimizer, &ckpt.store);
@@ -440,23 +469,35 @@ pub fn train_policy_from(
         for _ in 0..round_steps * cfg.batch_size {
             let group = &by_task[rng.gen_range(0..by_task.len())];
             let (traj, tick) = group[rng.gen_range(0..group.len())];
-            let u: f32 = rng.gen_range(0.0..1.0);
-            let noise: Vec<f32> = (0..h * m)
-                .map(|_| StandardNormal.sample(&mut *rng))
+            let flows = (0..cfg.flow_samples)
+                .map(|_| {
+                    let r: f32 = rng.gen_range(0.0..1.0);
+                    let u = match cfg.time_sampling {
+                        // the draw itself, so uniform runs stay bit-identical to earlier ones
+                        TimeSampling::Uniform => r,
+                        ts => ts.u_from_uniform(r as f64) as f32,
+                    };
+                    let noise: Vec<f32> = (0..h * m)
+                        .map(|_| StandardNormal.sample(&mut *rng))
+                        .collect();
+                    let clean_rows =
+                        if cfg.clean_prefix_max_rows > 0 && rng.gen_bool(cfg.clean_prefix_prob) {
+                            rng.gen_range(1..=cfg.clean_prefix_max_rows.min(h - 1))
+                        } else {
+                            0
+                        };
+                    Flow {
+                        u,
+                        noise,
+                        clean_rows,
+                    }
+                })
                 .collect();
-            let clean_rows = if cfg.clean_prefix_max_rows > 0 && rng.gen_bool(cfg.clean_prefix_prob)
-            {
-                rng.gen_range(1..=cfg.clean_prefix_max_rows.min(h - 1))
-            } else {
-                0
-            };
             samples.push(Sample {
                 traj,
                 tick,
                 bank: wanted[traj].len(),
-                u,
-                noise,
-                clean_rows,
+                flows,
             });
             wanted[traj].push(tick as u64);
         }
@@ -492,20 +533,25 @@ pub fn train_policy_from(
                         for s in group {
                             let d = &demos[s.traj];
                             let inputs = encode_observation(mc, &d.observations[s.tick])?;
-                            let target = chunk_target(&norm_actions[s.traj], s.tick, h, m);
-                            let ft = FlowTarget {
-                                actions: &target,
-                                noise: &s.noise,
-                                u: s.u,
-                                clean_rows: s.clean_rows,
-                            };
-                            loss += model.flow_loss(
+                            let mut target = chunk_target(&norm_actions[s.traj], s.tick, h, m);
+                            normalizer.to_model(&mut target);
+                            let fts: Vec<FlowTarget> = s
+                                .flows
+                                .iter()
+                                .map(|f| FlowTarget {
+                                    actions: &target,
+                                    noise: &f.noise,
+                                    u: f.u,
+                                    clean_rows: f.clean_rows,
+                                })
+                                .collect();
+                            loss += model.flow_loss_multi(
                                 &p,
                                 Some(&mut g),
                                 &mut a,
                                 &inputs,
                                 &banks[s.traj][s.bank],
-                                &ft,
+                                &fts,
                             )?;
                         }
                         Ok(loss)
@@ -516,11 +562,12 @@ pub fn train_policy_from(
             for l in losses {
                 loss += l?;
             }
-            loss /= batch.len() as f64;
+            let terms = batch.len() * cfg.flow_samples;
+            loss /= terms as f64;
             if !loss.is_finite() {
                 return Err(PolicyError::NonFiniteOutput);
             }
-            let scale = 1.0 / batch.len() as f32;
+            let scale = 1.0 / terms as f32;
             {
                 // every element sums the slabs in slab order: the same result on any pool,
                 // split over parameter ranges so both cores share the memory traffic
@@ -578,6 +625,12 @@ pub fn train_policy_from(
     ckpt.info.insert("steps".into(), cfg.steps.to_string());
     ckpt.info
         .insert("batch_size".into(), cfg.batch_size.to_string());
+    if cfg.flow_samples > 1 || cfg.time_sampling != TimeSampling::Uniform {
+        ckpt.info
+            .insert("flow_samples".into(), cfg.flow_samples.to_string());
+        ckpt.info
+            .insert("time_sampling".into(), format!("{:?}", cfg.time_sampling));
+    }
     ckpt.info.insert("demos".into(), demos.len().to_string());
     if let Some(l) = history.last() {
         ckpt.info.insert("final_loss".into(), format!("{l:.5}"));

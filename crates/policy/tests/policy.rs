@@ -134,14 +134,38 @@ fn proprio_dim() -> usize {
 }
 
 fn random_policy(seed: u64) -> CheckVlaPolicy {
-    let cfg = small_config(proprio_dim());
+    random_policy_with(seed, &[])
+}
+
+/// A random policy whose flow model sees `cumulative` channels as running sums.
+fn random_policy_with(seed: u64, cumulative: &[usize]) -> CheckVlaPolicy {
+    CheckVlaPolicy::new(
+        random_policy_ckpt_seeded(seed, cumulative),
+        PolicyRuntimeConfig::default(),
+    )
+    .unwrap()
+}
+
+fn random_policy_ckpt(cumulative: &[usize]) -> PolicyCheckpoint {
+    random_policy_ckpt_seeded(2, cumulative)
+}
+
+fn random_policy_ckpt_seeded(seed: u64, cumulative: &[usize]) -> PolicyCheckpoint {
+    let cfg = PolicyConfig {
+        cumulative_channels: cumulative.to_vec(),
+        ..small_config(proprio_dim())
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 1000);
+    let chunks: Vec<Vec<f32>> = (0..8)
+        .map(|_| (0..50 * M).map(|_| rng.gen_range(-1.0f32..1.0)).collect())
+        .collect();
     let normalizer = ActionNormalizer {
         mean: (0..M).map(|c| 0.1 * c as f32 - 0.3).collect(),
         std: (0..M).map(|c| 0.3 + 0.07 * c as f32).collect(),
-    };
-    let ckpt =
-        PolicyCheckpoint::init(&cfg, normalizer, &mut ChaCha8Rng::seed_from_u64(seed)).unwrap();
-    CheckVlaPolicy::new(ckpt, PolicyRuntimeConfig::default()).unwrap()
+        ..ActionNormalizer::identity(M)
+    }
+    .with_cumulative(cumulative, 50, chunks.iter().map(Vec::as_slice));
+    PolicyCheckpoint::init(&cfg, normalizer, &mut ChaCha8Rng::seed_from_u64(seed)).unwrap()
 }
 
 fn request(
@@ -176,10 +200,19 @@ fn empty_bank(policy: &CheckVlaPolicy) -> KeyframeBank {
 
 #[test]
 fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() {
+    // per-tick channels, and rate channels modelled as running sums over the chunk
+    train_and_check_against_the_mean_action(&[]);
+    train_and_check_against_the_mean_action(&[0, 1, 2]);
+}
+
+fn train_and_check_against_the_mean_action(cumulative: &[usize]) {
     let demos: Vec<Trajectory> = (0..24).map(|s| synthetic_demo(100 + s, 60)).collect();
     let held_out: Vec<Trajectory> = (0..6).map(|s| synthetic_demo(900 + s, 60)).collect();
     let cfg = PolicyTrainConfig {
-        model: small_config(0),
+        model: PolicyConfig {
+            cumulative_channels: cumulative.to_vec(),
+            ..small_config(0)
+        },
         steps: 1000,
         batch_size: 16,
         refresh_every_steps: 250,
@@ -246,9 +279,23 @@ fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() 
                 )
                 .unwrap()
                 .actions;
+            // compared in the representation the policy models: running sums over the chunk
+            // for cumulative channels (where the commands take the robot), per tick otherwise
+            let running = |x: &[f32]| -> Vec<f32> {
+                let mut x = x.to_vec();
+                for &c in cumulative {
+                    for h in 1..50 {
+                        x[h * M + c] += x[(h - 1) * M + c];
+                    }
+                }
+                x
+            };
+            let mean_chunk: Vec<f32> = (0..target.len()).map(|i| mean[i % M]).collect();
+            let (chunk, target, mean_chunk) =
+                (running(&chunk), running(&target), running(&mean_chunk));
             for i in 0..target.len() {
                 mse_policy += ((chunk[i] - target[i]) as f64).powi(2);
-                mse_mean += ((mean[i % M] - target[i]) as f64).powi(2);
+                mse_mean += ((mean_chunk[i] - target[i]) as f64).powi(2);
             }
             n += target.len();
         }
@@ -258,12 +305,18 @@ fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() 
         mse_policy < 0.5 * mse_mean,
         "policy MSE {mse_policy:.4} should beat the mean-action baseline {mse_mean:.4}"
     );
-    eprintln!("held-out chunk MSE: policy {mse_policy:.4}, mean-action {mse_mean:.4}; loss {head:.3} -> {tail:.3}");
+    eprintln!("cumulative {cumulative:?}: held-out chunk MSE: policy {mse_policy:.4}, mean-action {mse_mean:.4}; loss {head:.3} -> {tail:.3}");
 }
 
 #[test]
 fn hard_prefix_is_bit_exact_and_weight_one_reproduces_the_reference() {
-    let mut policy = random_policy(1);
+    // per-tick channels, and rate channels modelled as running sums over the chunk
+    for (cumulative, tol) in [(&[][..], 1e-5f32), (&[0, 1, 2, 3, 4, 5, 6, 7, 9][..], 1e-4)] {
+        check_hard_prefix_and_weight_one(random_policy_with(1, cumulative), tol);
+    }
+}
+
+fn check_hard_prefix_and_weight_one(mut policy: CheckVlaPolicy, tol: f32) {
     let obs = synthetic_demo(5, 1).observations.remove(0);
     let bank = empty_bank(&policy);
     let mut rng = ChaCha8Rng::seed_from_u64(9);
@@ -304,7 +357,7 @@ fn hard_prefix_is_bit_exact_and_weight_one_reproduces_the_reference() {
         .unwrap();
     for (a, r) in chunk.as_slice().iter().zip(&full) {
         assert!(
-            (a - r).abs() < 1e-5,
+            (a - r).abs() < tol,
             "W = 1 must reproduce the reference: {a} vs {r}"
         );
     }
@@ -415,6 +468,19 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
     let last = w.len() - 1;
     w[last] ^= 1;
     assert!(PolicyCheckpoint::from_bytes(&w, &sidecar, "test").is_err());
+    // a sidecar whose normaliser models other channels as running sums than the model says
+    let (w, sidecar) = random_policy_ckpt(&[3, 4, 5]).to_bytes();
+    let edited = sidecar.replacen(
+        "\"cumulative\": [\n      3,",
+        "\"cumulative\": [\n      2,",
+        1,
+    );
+    assert_ne!(edited, sidecar);
+    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("cumulative"), "{msg}");
+    assert!(PolicyCheckpoint::from_bytes(&w, &sidecar, "test").is_ok());
 }
 
 #[test]
@@ -469,10 +535,7 @@ fn banks_from_candidate_tick_features_equal_banks_from_every_tick() {
     // training featurises only the ticks the filter can read; the banks must not change
     use checkvla_policy::train::feature_mask;
     let cfg = small_config(proprio_dim());
-    let normalizer = ActionNormalizer {
-        mean: vec![0.0; M],
-        std: vec![1.0; M],
-    };
+    let normalizer = ActionNormalizer::identity(M);
     let ckpt = PolicyCheckpoint::init(&cfg, normalizer, &mut ChaCha8Rng::seed_from_u64(5)).unwrap();
     let model = ckpt.model().unwrap();
     let mut acts = model.acts::<f32>(64);

@@ -1,0 +1,73 @@
+//! Diagnostic: a policy checkpoint's flow-matching loss on demonstrations, split by flow time
+//! u (u = 0 is pure noise, where the loss measures how well the chunk is predicted from the
+//! observation; u → 1 is nearly clean). Empty keyframe banks; windows with noise-burst ticks
+//! skipped as in training.
+//! `cargo run --release --example policy_loss_by_u -- ASSETS_DIR DEMOS_DIR TASK [TASK...]`
+use checkvla::experiments::assets::AssetPaths;
+use checkvla_policy::encode::encode_observation;
+use checkvla_policy::model::FlowTarget;
+use checkvla_policy::{chunk_target, BankTokens};
+use rand::Rng;
+use rand::SeedableRng;
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    let (ckpt, _) = checkvla::experiments::assets::load_policy(&AssetPaths::new(a[1].as_ref()))?;
+    let model = ckpt.model()?;
+    let cfg = model.cfg.clone();
+    let (h, m) = (cfg.horizon, cfg.action_dim);
+    let p = ckpt.store.params();
+    let mut acts = model.acts::<f32>(64);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    const BINS: usize = 10;
+    for task in &a[3..] {
+        let demos = checkvla::dataset::read_task(std::path::Path::new(&a[2]), task)?;
+        let mut sum = [0.0f64; BINS];
+        let mut n = [0usize; BINS];
+        for d in demos.iter().take(12) {
+            let len = d.actions.len().min(d.observations.len());
+            let normed: Vec<Vec<f32>> = d.actions[..len]
+                .iter()
+                .map(|x| {
+                    let mut x = x.clone();
+                    ckpt.normalizer.normalize(&mut x);
+                    x
+                })
+                .collect();
+            for t in (0..len).step_by(7) {
+                if !d.window_on_label(t as u64, h as u64) {
+                    continue;
+                }
+                let inputs = encode_observation(&cfg, &d.observations[t])?;
+                let target = chunk_target(&normed, t, h, m);
+                for (b, (s, c)) in sum.iter_mut().zip(n.iter_mut()).enumerate() {
+                    let u = (b as f32 + rng.gen_range(0.0f32..1.0)) / BINS as f32;
+                    let noise: Vec<f32> = (0..h * m).map(|_| normal(&mut rng)).collect();
+                    let ft = FlowTarget {
+                        actions: &target,
+                        noise: &noise,
+                        u,
+                        clean_rows: 0,
+                    };
+                    *s +=
+                        model.flow_loss(&p, None, &mut acts, &inputs, &BankTokens::empty(), &ft)?;
+                    *c += 1;
+                }
+            }
+        }
+        let all: f64 = sum.iter().sum::<f64>() / n.iter().sum::<usize>().max(1) as f64;
+        let bins: Vec<String> = sum
+            .iter()
+            .zip(&n)
+            .map(|(s, &c)| format!("{:.3}", s / c.max(1) as f64))
+            .collect();
+        println!("{task:<28} mean {all:.3}  by u decile: {}", bins.join(" "));
+    }
+    Ok(())
+}
+
+/// Standard normal by Box-Muller.
+fn normal(rng: &mut impl Rng) -> f32 {
+    let (u1, u2): (f64, f64) = (rng.gen_range(f64::EPSILON..1.0), rng.gen());
+    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+}
