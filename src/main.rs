@@ -162,6 +162,10 @@ enum Command {
         /// probability per tick that a noise burst starts (0: noise-free demonstrations)
         #[arg(long, default_value_t = 0.0)]
         burst_rate: f64,
+        /// fraction of demonstrations with a light base push as the manipulation phase begins
+        /// (the expert's recovery is recorded; the push's ticks are off-label)
+        #[arg(long, default_value_t = 0.0)]
+        recovery_rate: f64,
         /// distinct training kitchens per task
         #[arg(long, default_value_t = 70)]
         kitchens: usize,
@@ -620,6 +624,7 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             noise,
             burst_rate,
+            recovery_rate,
             kitchens,
         } => {
             use checkvla::experiments::collect::{collect, CollectConfig};
@@ -629,6 +634,7 @@ fn run(cli: Cli) -> Result<()> {
                 noise_std: noise,
                 burst_rate_per_tick: burst_rate,
                 kitchens_per_task: kitchens,
+                recovery_rate,
                 ..Default::default()
             };
             let settings = checkvla::settings::Settings::default();

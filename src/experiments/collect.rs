@@ -17,6 +17,7 @@ use super::run::{host_kitchens, WorldCache};
 use crate::kitchen::env::{EnvConfig, KitchenEnv, Status};
 use crate::kitchen::expert::{Expert, ExpertConfig};
 use crate::kitchen::layout::Split;
+use crate::kitchen::perturb::{Family, Onset, Perturbation, Severity};
 use crate::kitchen::tasks::{TaskDef, TaskKind};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -40,6 +41,17 @@ pub struct CollectConfig {
     pub kitchens_per_task: usize,
     /// chunk length used to mark chunk starts in the recorded trajectories
     pub chunk_len: usize,
+    /// Fraction of demonstrations in which a light base impulse (the `base-impulse` family)
+    /// pushes the robot as the task first enters a manipulation phase (tick 0 for tasks that
+    /// start at their station), so the demonstrations show the expert recovering from a
+    /// misaligned arrival (the policy's typical state after an open-loop navigation chunk).
+    /// The impulse's ticks are off-label.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub recovery_rate: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Default for CollectConfig {
@@ -52,6 +64,7 @@ impl Default for CollectConfig {
             max_attempts_factor: 3,
             kitchens_per_task: 70,
             chunk_len: 50,
+            recovery_rate: 0.0,
         }
     }
 }
@@ -63,6 +76,9 @@ pub fn training_tasks() -> Vec<TaskDef> {
         .filter(|t| t.kind != TaskKind::CompositeUnseen)
         .collect()
 }
+
+/// Ticks a base impulse acts for (see `PerturbState::at_tick_start`).
+const IMPULSE_TICKS: u64 = 3;
 
 /// One expert demonstration with observations, or None when the expert failed.
 pub fn demonstrate(
@@ -80,6 +96,21 @@ pub fn demonstrate(
     let mut actions = Vec::new();
     let mut off_label_ticks = Vec::new();
     let mut burst_left = 0usize;
+    if cfg.recovery_rate > 0.0 {
+        // its own stream, so the bursts of a demonstration do not depend on the rate
+        let mut r = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x7265_636f_7665_7279);
+        if r.gen_bool(cfg.recovery_rate.clamp(0.0, 1.0)) {
+            env.set_perturbation(Perturbation {
+                family: Family::BaseImpulse,
+                severity: Severity::Light,
+                onset: Onset::Manipulation {
+                    delay_ticks: 0,
+                    not_before: 0,
+                },
+                seed: episode_seed,
+            });
+        }
+    }
     while env.status == Status::Running {
         observations.push(env.observe());
         if burst_left == 0
@@ -96,6 +127,16 @@ pub fn demonstrate(
         burst_left = burst_left.saturating_sub(1);
         env.step(&noisy)?;
         actions.push(clean.to_vec());
+        // the impulse acts for three ticks from its onset: no chunk window may contain them
+        let t = observations.len() as u64 - 1;
+        let pushed = env
+            .perturb
+            .as_ref()
+            .and_then(|p| p.onset_tick)
+            .is_some_and(|on| t >= on && t < on + IMPULSE_TICKS);
+        if pushed && off_label_ticks.last() != Some(&t) {
+            off_label_ticks.push(t);
+        }
     }
     let ticks = env.tick;
     if env.status != Status::Success {
@@ -134,6 +175,14 @@ pub fn collect(
     cfg: &CollectConfig,
     env_cfg: &EnvConfig,
 ) -> Result<CollectReport> {
+    for (name, p) in [
+        ("burst rate", cfg.burst_rate_per_tick),
+        ("recovery rate", cfg.recovery_rate),
+    ] {
+        if !(0.0..=1.0).contains(&p) {
+            anyhow::bail!("the {name} is a probability: {p} lies outside [0, 1]");
+        }
+    }
     let cache = WorldCache::default();
     let quota = Quota {
         label: "collect",
@@ -240,4 +289,45 @@ fn fill_task(
         crate::dataset::append(dir, task, &fresh)?;
     }
     Ok((kept, next))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recovery_pushes_mark_three_off_label_ticks_and_rate_zero_changes_nothing() {
+        let task = crate::kitchen::tasks::task("open-drawer").unwrap();
+        let k = host_kitchens(&task, Split::Train, 1)[0];
+        let world = Arc::new(crate::kitchen::world::KitchenWorld::build(k).unwrap());
+        let env_cfg = EnvConfig::default();
+        let plain = CollectConfig::default();
+        let pushed = CollectConfig {
+            recovery_rate: 1.0,
+            ..CollectConfig::default()
+        };
+        let mut checked = 0;
+        for seed in 0..4 {
+            let (a, _) = demonstrate(Arc::clone(&world), &task, seed, &plain, &env_cfg).unwrap();
+            let (b, _) = demonstrate(Arc::clone(&world), &task, seed, &pushed, &env_cfg).unwrap();
+            if let Some(a) = &a {
+                assert!(a.off_label_ticks.is_empty(), "no bursts, no pushes");
+            }
+            let Some(b) = b else { continue };
+            let off = &b.off_label_ticks;
+            assert_eq!(off.len(), 3, "{off:?}");
+            assert!(off[1] == off[0] + 1 && off[2] == off[0] + 2, "{off:?}");
+            // before the push both episodes are the same
+            if let Some(a) = &a {
+                let on = off[0] as usize;
+                assert_eq!(a.actions[..on], b.actions[..on]);
+                assert_ne!(a.actions, b.actions, "the push changed the episode");
+            }
+            checked += 1;
+        }
+        assert!(checked > 0, "the expert recovered from no push");
+        // the key the pipeline stores stays what it was when the rate is 0
+        let json = serde_json::to_string(&plain).unwrap();
+        assert!(!json.contains("recovery_rate"), "{json}");
+    }
 }
