@@ -469,7 +469,7 @@ impl KitchenEnv {
     ) -> Option<[f64; 3]> {
         let w = &self.world;
         let oid = w.object(object).expect("task object");
-        let r = w.region(region_name).expect("resolved").clone();
+        let r = w.region(region_name).expect("resolved");
         let pos = self.data.xpos(r.body);
         let mat = self.data.xmat(r.body);
         let half = oid.half_size;

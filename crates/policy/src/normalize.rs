@@ -53,17 +53,18 @@ impl ActionNormalizer {
     /// Models `channels` as running sums over chunks of `horizon` positions, with s_h the RMS
     /// of the running sum at position h over `chunks` (normalised `(H, M)` chunks), floored
     /// at 1 so that early positions are never magnified.
-    pub fn with_cumulative<'a>(
+    pub fn with_cumulative(
         mut self,
         channels: &[usize],
         horizon: usize,
-        chunks: impl IntoIterator<Item = &'a [f32]>,
+        chunks: impl IntoIterator<Item = impl AsRef<[f32]>>,
     ) -> ActionNormalizer {
         let m = self.mean.len();
         let mut sq = vec![0.0f64; horizon];
         let mut n = 0usize;
         if !channels.is_empty() {
             for chunk in chunks {
+                let chunk = chunk.as_ref();
                 for &c in channels {
                     let mut acc = 0.0f64;
                     for (h, s) in sq.iter_mut().enumerate() {

@@ -328,7 +328,7 @@ pub fn train_policy_from(
             }
         }
     }
-    let normalizer = match init {
+    let mut normalizer = match init {
         Some(i) => {
             if i.config != *mc {
                 return Err(PolicyError::Data(format!(
@@ -344,29 +344,10 @@ pub fn train_policy_from(
                 .zip(&lens)
                 .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
                 .collect();
-            let plain = ActionNormalizer::fit(&all, m, cfg.normalizer_min_std);
-            if mc.cumulative_channels.is_empty() {
-                plain
-            } else {
-                // running-sum scales from every 8th chunk window of the normalised demos
-                let mut chunks = Vec::new();
-                for (d, &n) in demos.iter().zip(&lens) {
-                    let normed: Vec<Vec<f32>> = d.actions[..n]
-                        .iter()
-                        .map(|a| {
-                            let mut a = a.clone();
-                            plain.normalize(&mut a);
-                            a
-                        })
-                        .collect();
-                    for t in (0..n).step_by(8) {
-                        chunks.push(chunk_target(&normed, t, h, m));
-                    }
-                }
-                plain.with_cumulative(&mc.cumulative_channels, h, chunks.iter().map(Vec::as_slice))
-            }
+            ActionNormalizer::fit(&all, m, cfg.normalizer_min_std)
         }
     };
+    // normalisation reads mean and std only, so these stay valid once the scales are fitted
     let norm_actions: Vec<Vec<Vec<f32>>> = demos
         .iter()
         .zip(&lens)
@@ -381,6 +362,15 @@ pub fn train_policy_from(
                 .collect()
         })
         .collect();
+    if init.is_none() && !mc.cumulative_channels.is_empty() {
+        // running-sum scales from every 8th chunk window of the normalised demos
+        let windows = norm_actions.iter().flat_map(|na| {
+            (0..na.len())
+                .step_by(8)
+                .map(move |t| chunk_target(na, t, h, m))
+        });
+        normalizer = normalizer.with_cumulative(&mc.cumulative_channels, h, windows);
+    }
 
     let mut ckpt = match init {
         Some(i) => {
@@ -471,12 +461,9 @@ pub fn train_policy_from(
             let (traj, tick) = group[rng.gen_range(0..group.len())];
             let flows = (0..cfg.flow_samples)
                 .map(|_| {
+                    // uniform: f32 → f64 → f32 returns the draw itself, bit for bit
                     let r: f32 = rng.gen_range(0.0..1.0);
-                    let u = match cfg.time_sampling {
-                        // the draw itself, so uniform runs stay bit-identical to earlier ones
-                        TimeSampling::Uniform => r,
-                        ts => ts.u_from_uniform(r as f64) as f32,
-                    };
+                    let u = cfg.time_sampling.u_from_uniform(r as f64) as f32;
                     let noise: Vec<f32> = (0..h * m)
                         .map(|_| StandardNormal.sample(&mut *rng))
                         .collect();
