@@ -169,6 +169,12 @@ enum Command {
         /// distinct training kitchens per task
         #[arg(long, default_value_t = 70)]
         kitchens: usize,
+        /// TOML config file (its [env] section sets the episodes' initial-state jitter)
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// override one config key, e.g. --set env.init_torso_max_m=0.3 (repeatable)
+        #[arg(long = "set")]
+        sets: Vec<String>,
     },
     /// Train: the whole pipeline (collect, policy, verifier, calibration) with a preset, or
     /// one stage.
@@ -626,6 +632,8 @@ fn run(cli: Cli) -> Result<()> {
             burst_rate,
             recovery_rate,
             kitchens,
+            config,
+            sets,
         } => {
             use checkvla::experiments::collect::{collect, CollectConfig};
             let tasks = tasks_or_training(&task)?;
@@ -637,7 +645,7 @@ fn run(cli: Cli) -> Result<()> {
                 recovery_rate,
                 ..Default::default()
             };
-            let settings = checkvla::settings::Settings::default();
+            let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
             let report = collect(&out, &tasks, parse_seed(&seed)?, &cfg, &settings.env)?;
             let manifest = checkvla::dataset::Manifest {
                 version: checkvla::dataset::DATASET_VERSION,
@@ -712,7 +720,7 @@ fn run(cli: Cli) -> Result<()> {
                         &ckpt,
                         seed,
                         &p.handover,
-                        &settings.env,
+                        &settings,
                     )?;
                     println!(
                         "handover demonstrations of policy {hash} in {}: {:?} (attempts {:?})",

@@ -17,12 +17,45 @@ pub struct Settings {
     pub verifier: checkvla_verifier::config::VerifierConfig,
     /// the kitchen environment's controllers and observations
     pub env: EnvConfig,
+    /// how the policy turns its flow model into one chunk per call
+    pub policy: PolicySampling,
+}
+
+/// Sampling of the policy at run time (not part of the checkpoint).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicySampling {
+    /// chunks drawn per policy call; the medoid of their running sums is executed (1: one
+    /// draw, as in the paper; see `PolicyRuntimeConfig::consensus_samples`). 8 by default:
+    /// measured in README "Policy sampling".
+    pub consensus_samples: usize,
+}
+
+impl Default for PolicySampling {
+    fn default() -> Self {
+        PolicySampling {
+            consensus_samples: 8,
+        }
+    }
+}
+
+impl PolicySampling {
+    /// The policy's run-time configuration under these settings, detector samples off.
+    pub fn runtime(&self) -> checkvla_policy::PolicyRuntimeConfig {
+        checkvla_policy::PolicyRuntimeConfig {
+            detector_samples: 0,
+            consensus_samples: self.consensus_samples.max(1),
+            ..Default::default()
+        }
+    }
 }
 
 impl Settings {
     /// Defaults ← file ← `--set key=value` overrides.
     pub fn load(file: Option<&std::path::Path>, sets: &[String]) -> anyhow::Result<Settings> {
-        crate::config::resolve(file, sets)
+        let s: Settings = crate::config::resolve(file, sets)?;
+        s.env.validate()?;
+        Ok(s)
     }
 
     /// A short content hash of the resolved configuration (for provenance).

@@ -16,9 +16,7 @@ use std::sync::Arc;
 
 use anyhow::Result;
 use checkvla_obs::{Trajectory, TrajectoryLabel};
-use checkvla_policy::{
-    BankTokens, CheckVlaPolicy, ChunkRequest, PolicyCheckpoint, PolicyRuntimeConfig,
-};
+use checkvla_policy::{BankTokens, CheckVlaPolicy, ChunkRequest, PolicyCheckpoint};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -141,13 +139,11 @@ pub fn collect_handover(
     ckpt: &PolicyCheckpoint,
     seed: u64,
     cfg: &HandoverConfig,
-    env_cfg: &EnvConfig,
+    settings: &crate::settings::Settings,
 ) -> Result<CollectReport> {
     let cache = WorldCache::default();
-    let runtime = PolicyRuntimeConfig {
-        detector_samples: 0,
-        ..Default::default()
-    };
+    let runtime = settings.policy.runtime();
+    let env_cfg = &settings.env;
     let quota = Quota {
         label: "handover",
         per_task: cfg.episodes_per_task,

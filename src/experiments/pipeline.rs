@@ -11,7 +11,7 @@ use anyhow::{Context, Result};
 use checkvla_control::toy::ScriptedMonitor;
 use checkvla_control::ExecutionMode;
 use checkvla_obs::{Trajectory, TrajectoryLabel};
-use checkvla_policy::{CheckVlaPolicy, PolicyCheckpoint, PolicyRuntimeConfig, PolicyTrainConfig};
+use checkvla_policy::{CheckVlaPolicy, PolicyCheckpoint, PolicyTrainConfig};
 use checkvla_verifier::monitor::{CheckVlaMonitor, MonitorModels, Trigger};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
@@ -207,10 +207,7 @@ pub fn rollouts_stage(
     seed: u64,
 ) -> Result<Vec<Trajectory>> {
     let cache = WorldCache::default();
-    let runtime = PolicyRuntimeConfig {
-        detector_samples: 0,
-        ..Default::default()
-    };
+    let runtime = settings.policy.runtime();
     let phases = ["navigation", "pre-contact", "transport", "appliance"];
     let total = cfg.unperturbed + cfg.perturbed + cfg.heldout;
     let specs: Vec<EpisodeSpec> = (0..total)
@@ -285,10 +282,7 @@ pub fn shadow_pool(
     label: &str,
 ) -> Result<Vec<ShadowEpisode>> {
     let cache = WorldCache::default();
-    let runtime = PolicyRuntimeConfig {
-        detector_samples: 0,
-        ..Default::default()
-    };
+    let runtime = settings.policy.runtime();
     let jobs: Vec<u64> = (0..n as u64).collect();
     let out = run_jobs(label, &jobs, None, |j| {
         let task = &tasks[j as usize % tasks.len()];
@@ -486,7 +480,7 @@ pub fn pipeline(
             &ckpt,
             seed.wrapping_add(r as u64 - 1),
             &preset.handover,
-            &settings.env,
+            settings,
         )
         .with_context(|| format!("collecting handover demonstrations (round {r})"))?;
         data.push(dir);
@@ -774,10 +768,7 @@ pub fn memory_summaries(
 ) -> Result<Vec<Vec<Vec<f32>>>> {
     use checkvla_control::ChunkPolicy;
     use rayon::prelude::*;
-    let runtime = PolicyRuntimeConfig {
-        detector_samples: 0,
-        ..Default::default()
-    };
+    let runtime = settings.policy.runtime();
     trajs
         .par_iter()
         .map(|t| -> Result<Vec<Vec<f32>>> {

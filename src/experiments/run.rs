@@ -127,10 +127,7 @@ impl Models {
         };
         Ok(Models {
             policy,
-            runtime: PolicyRuntimeConfig {
-                detector_samples: 0,
-                ..Default::default()
-            },
+            runtime: settings.policy.runtime(),
             monitor,
             trigger,
         })

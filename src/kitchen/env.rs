@@ -65,6 +65,14 @@ pub struct EnvConfig {
     pub max_target_lead_m: f64,
     /// jitter of the initial object and base placement per episode seed, m
     pub init_jitter_m: f64,
+    /// jitter of the initial base position alone (each of x, y uniform in ±this, yaw in
+    /// ±2 rad/m × this), m; unset: `init_jitter_m`. A wider start makes demonstrations differ
+    /// in where the robot begins, not only in the kitchen.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_base_jitter_m: Option<f64>,
+    /// initial torso lift uniform in [0, this], m (0: the torso starts fully down)
+    #[serde(skip_serializing_if = "is_zero")]
+    pub init_torso_max_m: f64,
     /// render depth images into observations (64x48 head, 32x24 wrist)
     pub depth_images: bool,
     /// feed the current subtask prompt (from the task's own sequencing) to the policy
@@ -80,10 +88,33 @@ impl Default for EnvConfig {
             max_joint_lead_rad: 0.35,
             max_target_lead_m: 0.12,
             init_jitter_m: 0.02,
+            init_base_jitter_m: None,
+            init_torso_max_m: 0.0,
             depth_images: false,
             subtask_prompts: true,
         }
     }
+}
+
+impl EnvConfig {
+    /// Checks the fields a bad value of would panic or silently misbehave.
+    pub fn validate(&self) -> Result<()> {
+        let check = |name: &str, v: f64| -> Result<()> {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("env.{name} = {v}: must be a finite length >= 0 (m)");
+            }
+            Ok(())
+        };
+        check("init_jitter_m", self.init_jitter_m)?;
+        if let Some(b) = self.init_base_jitter_m {
+            check("init_base_jitter_m", b)?;
+        }
+        check("init_torso_max_m", self.init_torso_max_m)
+    }
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// Commanded targets of the arm controller (the controller's own state).
@@ -198,6 +229,7 @@ impl KitchenEnv {
         cfg: EnvConfig,
         record_ctrl: bool,
     ) -> Result<KitchenEnv> {
+        cfg.validate()?;
         let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x656e_765f_696e_6974);
         let object = if task.needs_object() {
             let candidates: Vec<&super::layout::ObjectSpec> = world
@@ -306,14 +338,20 @@ impl KitchenEnv {
                 start = super::tasks::station_for(&w.spec, *place)?.nav_pose_in_world;
             }
         }
-        start.x_m += rng.gen_range(-jitter..=jitter);
-        start.y_m += rng.gen_range(-jitter..=jitter);
-        start.yaw_rad += rng.gen_range(-2.0 * jitter..=2.0 * jitter);
+        let bj = self.cfg.init_base_jitter_m.unwrap_or(jitter);
+        start.x_m += rng.gen_range(-bj..=bj);
+        start.y_m += rng.gen_range(-bj..=bj);
+        start.yaw_rad += rng.gen_range(-2.0 * bj..=2.0 * bj);
         {
             let q = self.data.qpos_mut();
             q[w.robot.base_x.qadr] = start.x_m;
             q[w.robot.base_y.qadr] = start.y_m;
             q[w.robot.base_yaw.qadr] = start.yaw_rad;
+        }
+        if self.cfg.init_torso_max_m > 0.0 {
+            let (lo, hi) = w.robot.torso.range.unwrap_or((0.0, 0.6));
+            let z = rng.gen_range(0.0..=self.cfg.init_torso_max_m).clamp(lo, hi);
+            self.data.qpos_mut()[w.robot.torso.qadr] = z;
         }
         // fixtures
         for op in &task.init {

@@ -2221,6 +2221,59 @@ mod tests {
     }
 
     #[test]
+    fn a_wider_start_varies_base_and_torso_and_the_expert_still_solves_the_task() {
+        let w = world(3);
+        let t = tasks::task("open-drawer").unwrap();
+        let wide = EnvConfig {
+            init_base_jitter_m: Some(0.06),
+            init_torso_max_m: 0.3,
+            ..EnvConfig::default()
+        };
+        let start = |cfg: &EnvConfig, seed: u64| {
+            let env = KitchenEnv::new(Arc::clone(&w), &t, seed, cfg.clone()).unwrap();
+            (env.base_pose(), env.observe().proprio.torso_m)
+        };
+        let narrow: Vec<_> = (0..8).map(|s| start(&EnvConfig::default(), s)).collect();
+        let wider: Vec<_> = (0..8).map(|s| start(&wide, s)).collect();
+        let spread = |v: &[(crate::kitchen::layout::Pose2, f32)]| {
+            let xs: Vec<f64> = v.iter().map(|(p, _)| p.x_m).collect();
+            let max = xs.iter().cloned().fold(f64::MIN, f64::max);
+            let min = xs.iter().cloned().fold(f64::MAX, f64::min);
+            max - min
+        };
+        assert!(
+            narrow.iter().all(|(_, z)| z.abs() < 0.01),
+            "default: torso down"
+        );
+        assert!(spread(&narrow) <= 0.04 + 1e-9);
+        assert!(spread(&wider) > 0.05, "base x spread {}", spread(&wider));
+        assert!(wider.iter().all(|(_, z)| (-0.01..=0.31).contains(z)));
+        assert!(
+            wider.iter().any(|(_, z)| *z > 0.1),
+            "some torso starts raised"
+        );
+        // the same seed gives the same start
+        assert_eq!(start(&wide, 5), start(&wide, 5));
+        let mut env = KitchenEnv::new(Arc::clone(&w), &t, 2, wide.clone()).unwrap();
+        let mut ex = Expert::new(ExpertConfig::default());
+        while env.status == Status::Running {
+            let a = ex.act(&env);
+            env.step(&a).unwrap();
+        }
+        assert_eq!(env.status, Status::Success);
+        // a negative jitter is refused by name, not a panic in the sampler
+        let bad = EnvConfig {
+            init_torso_max_m: -0.1,
+            ..EnvConfig::default()
+        };
+        let e = KitchenEnv::new(Arc::clone(&w), &t, 0, bad)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("init_torso_max_m"), "{e}");
+    }
+
+    #[test]
     fn the_head_sees_behind_the_robot_and_through_its_own_arm() {
         // the rear head camera: entities behind the base (x < 0) are observed; the front
         // camera alone (~134° wide) could never see them

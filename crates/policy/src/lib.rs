@@ -48,7 +48,9 @@ pub use config::{PolicyConfig, PolicyTrainConfig, TimeSampling};
 pub use encode::{encode_observation, ObsInputs};
 pub use model::{BankTokens, FlowTarget, ModelActs, PolicyModel};
 pub use normalize::ActionNormalizer;
-pub use policy::{CheckVlaPolicy, ChunkRequest, PolicyRuntimeConfig, PolicyScores, SampledChunk};
+pub use policy::{
+    medoid, CheckVlaPolicy, ChunkRequest, PolicyRuntimeConfig, PolicyScores, SampledChunk,
+};
 pub use probe::{probe_labels, FeatureProbe, ProbeConfig, ProbeSequence};
 pub use sampler::{
     integrate, FlowPath, Guidance, GuidanceMode, SamplerConfig, SamplerError, VelocityField,

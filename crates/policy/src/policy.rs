@@ -31,6 +31,11 @@ pub struct PolicyRuntimeConfig {
     pub entropy_var_floor: f32,
     /// Largest bank read (tokens) the caches are sized for; bigger banks are refused.
     pub max_bank_tokens: usize,
+    /// K: chunks drawn per call (each from its own noise, all under the same guidance); the
+    /// one executed is their medoid, the candidate whose running sums over the chunk lie
+    /// nearest (summed squared distance, normalised units) to all the others'. 1: a single
+    /// draw, as in the paper.
+    pub consensus_samples: usize,
 }
 
 impl Default for PolicyRuntimeConfig {
@@ -40,6 +45,7 @@ impl Default for PolicyRuntimeConfig {
             rtc_beta_clip: 5.0,
             entropy_var_floor: 1e-6,
             max_bank_tokens: 256,
+            consensus_samples: 1,
         }
     }
 }
@@ -52,6 +58,53 @@ pub struct PolicyScores {
     pub mc_action_entropy: f32,
     pub sampling_disagreement: f32,
     pub flow_path_variance: f32,
+}
+
+/// Index of the medoid of `(H, M)` chunks: the one whose running sums over the chunk have the
+/// smallest summed squared distance to every other's (ties: the earliest). Non-finite
+/// candidates sort last.
+pub fn medoid(chunks: &[Vec<f32>], h: usize, m: usize) -> usize {
+    let sums: Vec<Vec<f64>> = chunks
+        .iter()
+        .map(|c| {
+            let mut acc = vec![0.0f64; m];
+            let mut out = Vec::with_capacity(h * m);
+            for row in c.chunks_exact(m).take(h) {
+                for (a, &x) in acc.iter_mut().zip(row) {
+                    *a += x as f64;
+                }
+                out.extend_from_slice(&acc);
+            }
+            out
+        })
+        .collect();
+    let finite: Vec<bool> = sums
+        .iter()
+        .map(|s| s.iter().all(|x| x.is_finite()))
+        .collect();
+    let cost = |i: usize| -> f64 {
+        if !finite[i] {
+            return f64::INFINITY;
+        }
+        sums.iter()
+            .zip(&finite)
+            .filter(|(_, &f)| f)
+            .map(|(o, _)| {
+                sums[i]
+                    .iter()
+                    .zip(o)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum::<f64>()
+            })
+            .sum()
+    };
+    (0..chunks.len())
+        .map(|i| (i, cost(i)))
+        .fold(
+            (0, f64::INFINITY),
+            |best, (i, c)| if c < best.1 { (i, c) } else { best },
+        )
+        .0
 }
 
 /// The velocity field of the experts under a fixed, already computed prefix.
@@ -191,8 +244,9 @@ impl CheckVlaPolicy {
     }
 
     /// Samples one chunk `(H, M)` in environment units, clamped to [−1, 1], with rows
-    /// `h < prefix_len` equal to the reference bit for bit. The main sample's noise is drawn
-    /// first from `rng`, then `extra` further samples' (for the detectors), which are returned
+    /// `h < prefix_len` equal to the reference bit for bit. The noise of the
+    /// `consensus_samples` main draws is drawn first from `rng` (the chunk returned is their
+    /// [`medoid`] in normalised units), then `extra` further samples' (for the detectors), which are returned
     /// in normalised action units with their flow paths (in the flow model's space, see
     /// `ActionNormalizer::to_model`).
     pub fn sample(
@@ -229,7 +283,8 @@ impl CheckVlaPolicy {
             flow_steps: req.flow_steps,
         };
         let mut draw = || -> Vec<f32> { (0..h * m).map(|_| StandardNormal.sample(rng)).collect() };
-        let noise0 = draw();
+        let k = self.runtime.consensus_samples.max(1);
+        let main_noise: Vec<Vec<f32>> = (0..k).map(|_| draw()).collect();
         let extra_noise: Vec<Vec<f32>> = (0..extra).map(|_| draw()).collect();
         let mut field = ExpertField {
             model: &self.model,
@@ -237,7 +292,10 @@ impl CheckVlaPolicy {
             acts: &mut self.acts,
             proprio: &inputs.proprio,
         };
-        let mut y = integrate(&mut field, &noise0, h, m, &guidance, &sampler, None)?;
+        let mut candidates = Vec::with_capacity(k);
+        for n in &main_noise {
+            candidates.push(integrate(&mut field, n, h, m, &guidance, &sampler, None)?);
+        }
         let mut samples = Vec::with_capacity(extra);
         let mut paths = Vec::with_capacity(extra);
         for n in &extra_noise {
@@ -247,16 +305,36 @@ impl CheckVlaPolicy {
             samples.push(s);
             paths.push(path);
         }
+        // each candidate in environment units: clamped, the executing prefix restored
+        let prefix = req.prefix_len.min(req.reference_len).min(h) * m;
+        for y in candidates
+            .iter_mut()
+            .filter(|y| y.iter().all(|x| x.is_finite()))
+        {
+            self.normalizer.from_model(y);
+            self.normalizer.denormalize(y);
+            for a in y.iter_mut() {
+                *a = a.clamp(-1.0, 1.0);
+            }
+            y[..prefix].copy_from_slice(&req.reference[..prefix]);
+        }
+        let y = if k == 1 {
+            candidates.pop().expect("one candidate")
+        } else {
+            let normalised: Vec<Vec<f32>> = candidates
+                .iter()
+                .map(|c| {
+                    let mut c = c.clone();
+                    self.normalizer.normalize(&mut c);
+                    c
+                })
+                .collect();
+            let best = medoid(&normalised, h, m);
+            candidates.swap_remove(best)
+        };
         if y.iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFiniteOutput);
         }
-        self.normalizer.from_model(&mut y);
-        self.normalizer.denormalize(&mut y);
-        for a in y.iter_mut() {
-            *a = a.clamp(-1.0, 1.0);
-        }
-        let prefix = req.prefix_len.min(req.reference_len).min(h) * m;
-        y[..prefix].copy_from_slice(&req.reference[..prefix]);
         Ok(SampledChunk {
             actions: y,
             extra_samples: samples,
@@ -344,5 +422,31 @@ impl ChunkPolicy<Observation> for CheckVlaPolicy {
         rng: &mut ChaCha8Rng,
     ) -> Result<Chunk, BoxError> {
         self.commit_inner(obs, bank, request, rng)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::medoid;
+
+    #[test]
+    fn the_medoid_is_the_draw_nearest_the_others_and_never_a_non_finite_one() {
+        // (H, M) = (3, 1): running sums 0.1,0.2,0.3 | 0.2,0.4,0.6 | 0.9,1.8,2.7
+        let a = vec![0.1, 0.1, 0.1];
+        let b = vec![0.2, 0.2, 0.2];
+        let c = vec![0.9, 0.9, 0.9];
+        assert_eq!(medoid(&[a.clone(), b.clone(), c.clone()], 3, 1), 1);
+        assert_eq!(medoid(&[c.clone(), a.clone(), b.clone()], 3, 1), 2);
+        // the sums matter, not the per-tick values: a late pulse equals an early one per tick
+        // but not in where it leaves the robot along the way
+        let early = vec![1.0, 0.0, 0.0];
+        let late = vec![0.0, 0.0, 1.0];
+        let mid = vec![0.0, 1.0, 0.0];
+        assert_eq!(medoid(&[early, late, mid], 3, 1), 2);
+        let nan = vec![f32::NAN, 0.2, 0.2];
+        assert_eq!(medoid(&[nan.clone(), b.clone(), a.clone()], 3, 1), 1);
+        // ties: the earliest
+        assert_eq!(medoid(&[a.clone(), a], 3, 1), 0);
+        assert_eq!(medoid(&[nan, b], 3, 1), 1);
     }
 }

@@ -620,3 +620,83 @@ fn fine_tuning_starts_from_the_initial_weights_and_refuses_another_model() {
     .unwrap_err();
     assert!(err.to_string().contains("model configuration"), "{err}");
 }
+
+#[test]
+fn consensus_executes_the_medoid_of_its_draws_and_keeps_the_hard_prefix() {
+    let cfg = small_config(proprio_dim());
+    let ckpt = random_policy_ckpt(&[]);
+    let obs = synthetic_demo(6, 1).observations.remove(0);
+    let k = 4;
+    let rt = |consensus_samples: usize| PolicyRuntimeConfig {
+        detector_samples: 0,
+        consensus_samples,
+        ..Default::default()
+    };
+    let mut single = CheckVlaPolicy::new(ckpt.clone(), rt(1)).unwrap();
+    let mut consensus = CheckVlaPolicy::new(ckpt, rt(k)).unwrap();
+    let bank = empty_bank(&single);
+    let req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
+    // candidate i is what a single draw gives from the stream after i earlier draws
+    let candidates: Vec<Vec<f32>> = (0..k)
+        .map(|i| {
+            let mut rng = ChaCha8Rng::seed_from_u64(21);
+            for _ in 0..i * 50 * M {
+                let _: f32 =
+                    rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);
+            }
+            single
+                .commit(&obs, &bank, &req, &mut rng)
+                .unwrap()
+                .as_slice()
+                .to_vec()
+        })
+        .collect();
+    let chosen = consensus
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(21))
+        .unwrap();
+    // the medoid is taken in normalised units: compare against the normalised candidates
+    let normalised: Vec<Vec<f32>> = candidates
+        .iter()
+        .map(|c| {
+            let mut c = c.clone();
+            consensus.normalizer().normalize(&mut c);
+            c
+        })
+        .collect();
+    let best = checkvla_policy::medoid(&normalised, cfg.horizon, M);
+    assert_eq!(chosen.as_slice(), &candidates[best][..]);
+    assert!(
+        candidates.iter().any(|c| c != &candidates[best]),
+        "draws differ"
+    );
+    // one draw: the consensus policy equals the single-draw policy
+    let mut one = CheckVlaPolicy::new(random_policy_ckpt(&[]), rt(1)).unwrap();
+    let a = one
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(3))
+        .unwrap();
+    let b = single
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(3))
+        .unwrap();
+    assert_eq!(a, b);
+    // guided consensus keeps the executing prefix bit for bit
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let reference: Vec<f32> = (0..40 * M).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+    let w: Vec<f32> = (0..50 * M)
+        .map(|i| if i / M < 40 { 0.5 } else { 0.0 })
+        .collect();
+    let req = request(
+        RequestKind::Rewrite {
+            rule: RewriteRule::GuidedSuffix,
+        },
+        reference.clone(),
+        40,
+        3,
+        w,
+    );
+    let chunk = consensus
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(4))
+        .unwrap();
+    for (a, r) in chunk.as_slice()[..3 * M].iter().zip(&reference) {
+        assert_eq!(a.to_bits(), r.to_bits());
+    }
+}
