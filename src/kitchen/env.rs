@@ -70,9 +70,10 @@ pub struct EnvConfig {
     /// in where the robot begins, not only in the kitchen.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub init_base_jitter_m: Option<f64>,
-    /// initial torso lift uniform in [0, this], m (0: the torso starts fully down)
-    #[serde(skip_serializing_if = "is_zero")]
-    pub init_torso_max_m: f64,
+    /// initial torso lift uniform in [lo, hi], m (clamped to the joint's range); unset: the
+    /// home lift (0.40 m)
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_torso_range_m: Option<[f64; 2]>,
     /// render depth images into observations (64x48 head, 32x24 wrist)
     pub depth_images: bool,
     /// feed the current subtask prompt (from the task's own sequencing) to the policy
@@ -89,7 +90,7 @@ impl Default for EnvConfig {
             max_target_lead_m: 0.12,
             init_jitter_m: 0.02,
             init_base_jitter_m: None,
-            init_torso_max_m: 0.0,
+            init_torso_range_m: None,
             depth_images: false,
             subtask_prompts: true,
         }
@@ -109,12 +110,15 @@ impl EnvConfig {
         if let Some(b) = self.init_base_jitter_m {
             check("init_base_jitter_m", b)?;
         }
-        check("init_torso_max_m", self.init_torso_max_m)
+        if let Some([lo, hi]) = self.init_torso_range_m {
+            check("init_torso_range_m", lo)?;
+            check("init_torso_range_m", hi)?;
+            if lo > hi {
+                bail!("env.init_torso_range_m = [{lo}, {hi}]: the lower end must not exceed the upper");
+            }
+        }
+        Ok(())
     }
-}
-
-fn is_zero(x: &f64) -> bool {
-    *x == 0.0
 }
 
 /// Commanded targets of the arm controller (the controller's own state).
@@ -348,9 +352,9 @@ impl KitchenEnv {
             q[w.robot.base_y.qadr] = start.y_m;
             q[w.robot.base_yaw.qadr] = start.yaw_rad;
         }
-        if self.cfg.init_torso_max_m > 0.0 {
+        if let Some([a, b]) = self.cfg.init_torso_range_m {
             let (lo, hi) = w.robot.torso.range.unwrap_or((0.0, 0.6));
-            let z = rng.gen_range(0.0..=self.cfg.init_torso_max_m).clamp(lo, hi);
+            let z = rng.gen_range(a..=b).clamp(lo, hi);
             self.data.qpos_mut()[w.robot.torso.qadr] = z;
         }
         // fixtures

@@ -2226,7 +2226,7 @@ mod tests {
         let t = tasks::task("open-drawer").unwrap();
         let wide = EnvConfig {
             init_base_jitter_m: Some(0.06),
-            init_torso_max_m: 0.3,
+            init_torso_range_m: Some([0.0, 0.3]),
             ..EnvConfig::default()
         };
         let start = |cfg: &EnvConfig, seed: u64| {
@@ -2242,8 +2242,8 @@ mod tests {
             max - min
         };
         assert!(
-            narrow.iter().all(|(_, z)| z.abs() < 0.01),
-            "default: torso down"
+            narrow.iter().all(|(_, z)| (z - 0.40).abs() < 0.01),
+            "default: the home lift, {narrow:?}"
         );
         assert!(spread(&narrow) <= 0.04 + 1e-9);
         assert!(spread(&wider) > 0.05, "base x spread {}", spread(&wider));
@@ -2261,16 +2261,29 @@ mod tests {
             env.step(&a).unwrap();
         }
         assert_eq!(env.status, Status::Success);
-        // a negative jitter is refused by name, not a panic in the sampler
-        let bad = EnvConfig {
-            init_torso_max_m: -0.1,
-            ..EnvConfig::default()
-        };
-        let e = KitchenEnv::new(Arc::clone(&w), &t, 0, bad)
-            .err()
-            .unwrap()
-            .to_string();
-        assert!(e.contains("init_torso_max_m"), "{e}");
+        // an inverted range or a negative jitter is refused by name, not a panic in the sampler
+        for (bad, key) in [
+            (
+                EnvConfig {
+                    init_torso_range_m: Some([0.3, 0.1]),
+                    ..EnvConfig::default()
+                },
+                "init_torso_range_m",
+            ),
+            (
+                EnvConfig {
+                    init_base_jitter_m: Some(-0.1),
+                    ..EnvConfig::default()
+                },
+                "init_base_jitter_m",
+            ),
+        ] {
+            let e = KitchenEnv::new(Arc::clone(&w), &t, 0, bad)
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(e.contains(key), "{e}");
+        }
     }
 
     #[test]
