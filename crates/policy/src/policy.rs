@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::PolicyCheckpoint;
 use crate::detectors::{flow_path_variance, mc_action_entropy, sampling_disagreement};
 use crate::encode::encode_observation;
-use crate::model::{BankTokens, ModelActs, PolicyModel};
+use crate::model::{BankTokens, ExpertActs, ModelActs, PolicyModel, PrefixActs};
 use crate::normalize::ActionNormalizer;
 use crate::sampler::{integrate, FlowPath, Guidance, GuidanceMode, SamplerConfig, VelocityField};
 use crate::PolicyError;
@@ -110,16 +110,16 @@ pub fn medoid(chunks: &[Vec<f32>], h: usize, m: usize) -> usize {
 /// The velocity field of the experts under a fixed, already computed prefix.
 struct ExpertField<'a> {
     model: &'a PolicyModel,
-    p: Params<'a, f32>,
-    acts: &'a mut ModelActs<f32>,
+    p: &'a Params<'a, f32>,
+    prefix: &'a PrefixActs<f32>,
+    expert: &'a mut ExpertActs<f32>,
     proprio: &'a [f32],
 }
 
 impl VelocityField for ExpertField<'_> {
     fn velocity(&mut self, y: &[f32], u: f32, v: &mut [f32]) {
-        let ModelActs { prefix, expert, .. } = &mut *self.acts;
         self.model
-            .expert_forward(&self.p, prefix, expert, self.proprio, y, u, v);
+            .expert_forward(self.p, self.prefix, self.expert, self.proprio, y, u, v);
     }
 }
 
@@ -167,6 +167,8 @@ pub struct CheckVlaPolicy {
     feature_mean: Vec<f32>,
     runtime: PolicyRuntimeConfig,
     acts: ModelActs<f32>,
+    /// A second expert cache: consensus draws run on two threads when there are several.
+    spare: ExpertActs<f32>,
     last_scores: Option<PolicyScores>,
 }
 
@@ -174,6 +176,7 @@ impl CheckVlaPolicy {
     pub fn new(ckpt: PolicyCheckpoint, runtime: PolicyRuntimeConfig) -> Result<Self, PolicyError> {
         let model = ckpt.model()?;
         let acts = model.acts(runtime.max_bank_tokens);
+        let spare = acts.expert.clone();
         Ok(Self {
             model,
             store: ckpt.store,
@@ -181,6 +184,7 @@ impl CheckVlaPolicy {
             feature_mean: ckpt.feature_mean,
             runtime,
             acts,
+            spare,
             last_scores: None,
         })
     }
@@ -286,16 +290,40 @@ impl CheckVlaPolicy {
         let k = self.runtime.consensus_samples.max(1);
         let main_noise: Vec<Vec<f32>> = (0..k).map(|_| draw()).collect();
         let extra_noise: Vec<Vec<f32>> = (0..extra).map(|_| draw()).collect();
-        let mut field = ExpertField {
-            model: &self.model,
-            p,
-            acts: &mut self.acts,
-            proprio: &inputs.proprio,
+        let ModelActs { prefix, expert, .. } = &mut self.acts;
+        let (model, prefix, proprio) = (&self.model, &*prefix, &inputs.proprio[..]);
+        let (guidance, sampler) = (&guidance, &sampler);
+        // the consensus draws, split over two expert caches and threads (each draw depends
+        // only on its own noise, so the result is the same on any thread count)
+        let run = |expert: &mut ExpertActs<f32>, noises: &[Vec<f32>]| {
+            let mut field = ExpertField {
+                model,
+                p: &p,
+                prefix,
+                expert,
+                proprio,
+            };
+            noises
+                .iter()
+                .map(|n| integrate(&mut field, n, h, m, guidance, sampler, None))
+                .collect::<Result<Vec<_>, _>>()
         };
-        let mut candidates = Vec::with_capacity(k);
-        for n in &main_noise {
-            candidates.push(integrate(&mut field, n, h, m, &guidance, &sampler, None)?);
-        }
+        let (first, second) = main_noise.split_at(k.div_ceil(2));
+        let spare = &mut self.spare;
+        let (a, b) = if second.is_empty() {
+            (run(expert, first), Ok(Vec::new()))
+        } else {
+            rayon::join(|| run(expert, first), || run(spare, second))
+        };
+        let mut candidates = a?;
+        candidates.extend(b?);
+        let mut field = ExpertField {
+            model,
+            p: &p,
+            prefix,
+            expert,
+            proprio,
+        };
         let mut samples = Vec::with_capacity(extra);
         let mut paths = Vec::with_capacity(extra);
         for n in &extra_noise {
