@@ -328,7 +328,7 @@ impl CheckVlaPolicy {
         let mut paths = Vec::with_capacity(extra);
         for n in &extra_noise {
             let mut path = FlowPath::default();
-            let mut s = integrate(&mut field, n, h, m, &guidance, &sampler, Some(&mut path))?;
+            let mut s = integrate(&mut field, n, h, m, guidance, sampler, Some(&mut path))?;
             self.normalizer.from_model(&mut s);
             samples.push(s);
             paths.push(path);
