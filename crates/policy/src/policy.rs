@@ -116,6 +116,24 @@ struct ExpertField<'a> {
     proprio: &'a [f32],
 }
 
+impl<'a> ExpertField<'a> {
+    fn new(
+        model: &'a PolicyModel,
+        p: &'a Params<'a, f32>,
+        prefix: &'a PrefixActs<f32>,
+        expert: &'a mut ExpertActs<f32>,
+        proprio: &'a [f32],
+    ) -> Self {
+        Self {
+            model,
+            p,
+            prefix,
+            expert,
+            proprio,
+        }
+    }
+}
+
 impl VelocityField for ExpertField<'_> {
     fn velocity(&mut self, y: &[f32], u: f32, v: &mut [f32]) {
         self.model
@@ -296,13 +314,7 @@ impl CheckVlaPolicy {
         // the consensus draws, split over two expert caches and threads (each draw depends
         // only on its own noise, so the result is the same on any thread count)
         let run = |expert: &mut ExpertActs<f32>, noises: &[Vec<f32>]| {
-            let mut field = ExpertField {
-                model,
-                p: &p,
-                prefix,
-                expert,
-                proprio,
-            };
+            let mut field = ExpertField::new(model, &p, prefix, expert, proprio);
             noises
                 .iter()
                 .map(|n| integrate(&mut field, n, h, m, guidance, sampler, None))
@@ -317,13 +329,7 @@ impl CheckVlaPolicy {
         };
         let mut candidates = a?;
         candidates.extend(b?);
-        let mut field = ExpertField {
-            model,
-            p: &p,
-            prefix,
-            expert,
-            proprio,
-        };
+        let mut field = ExpertField::new(model, &p, prefix, expert, proprio);
         let mut samples = Vec::with_capacity(extra);
         let mut paths = Vec::with_capacity(extra);
         for n in &extra_noise {
