@@ -215,10 +215,10 @@ fn main() -> anyhow::Result<()> {
             dzs.join(" ")
         );
         let mut shifted = Vec::new();
+        let base = vertical_travel(&sample(&mut pol, &obs0, 0)?, m, VERTICAL_TICKS);
         for shift in [-0.1f32, 0.1] {
             let mut o = obs0.clone();
             o.entities.iter_mut().for_each(|e| e.p_in_base[2] += shift);
-            let base = vertical_travel(&sample(&mut pol, &obs0, 0)?, m, VERTICAL_TICKS);
             let moved = vertical_travel(&sample(&mut pol, &o, 0)?, m, VERTICAL_TICKS);
             shifted.push(format!("{shift:+.1} m → {:+.3} m", moved - base));
         }
