@@ -1065,12 +1065,8 @@ fn factories(
         .monitor
         .clone()
         .context("these modes need the verifier's monitor bundle")?;
-    checkvla_policy::CheckVlaPolicy::new(models.policy.clone(), models.runtime.clone())?;
     CheckVlaMonitor::new(std::sync::Arc::clone(&monitor), models.trigger.clone())?;
-    let make_policy = move || {
-        checkvla_policy::CheckVlaPolicy::new(models.policy.clone(), models.runtime.clone())
-            .expect("validated above")
-    };
+    let make_policy = move || models.new_policy();
     let make_monitor = move || {
         CheckVlaMonitor::new(std::sync::Arc::clone(&monitor), models.trigger.clone())
             .expect("validated above")

@@ -12,7 +12,7 @@ use checkvla_control::{
     MonitorOutput, SampleRequest,
 };
 use checkvla_memory::KeyframeBank;
-use checkvla_policy::{CheckVlaPolicy, PolicyCheckpoint, PolicyRuntimeConfig};
+use checkvla_policy::{CheckVlaPolicy, PolicyCheckpoint, PolicyRuntimeConfig, PolicyWeights};
 use checkvla_stats::binomial::clopper_pearson;
 use checkvla_verifier::monitor::{CheckVlaMonitor, MonitorModels, Trigger};
 use rand_chacha::ChaCha8Rng;
@@ -99,6 +99,8 @@ pub fn episode_specs(
 /// Everything the episodes of a run share.
 pub struct Models {
     pub policy: PolicyCheckpoint,
+    /// The policy's frozen parts, built once for every episode's instance.
+    pub policy_weights: PolicyWeights,
     pub runtime: PolicyRuntimeConfig,
     pub monitor: Option<Arc<MonitorModels>>,
     pub trigger: Trigger,
@@ -126,11 +128,19 @@ impl Models {
             (None, Trigger::Shadow)
         };
         Ok(Models {
+            policy_weights: PolicyWeights::new(policy.clone())?,
             policy,
             runtime: settings.policy.runtime(),
             monitor,
             trigger,
         })
+    }
+}
+
+impl Models {
+    /// A fresh policy instance (own caches, shared weights).
+    pub fn new_policy(&self) -> CheckVlaPolicy {
+        CheckVlaPolicy::from_weights(&self.policy_weights, self.runtime.clone())
     }
 }
 
@@ -142,7 +152,7 @@ pub fn run_spec(
     models: &Models,
     log: Option<&std::path::Path>,
 ) -> Result<EpisodeResult> {
-    let mut policy = CheckVlaPolicy::new(models.policy.clone(), models.runtime.clone())?;
+    let mut policy = models.new_policy();
     let r = match &models.monitor {
         Some(m) => {
             let mut monitor = CheckVlaMonitor::new(Arc::clone(m), models.trigger.clone())?;
@@ -169,10 +179,7 @@ pub fn run_spec_recording_ctrl(
     ComponentTimes,
 )> {
     use super::episode::{run_in_env, Recording};
-    let mut policy = Timed::new(CheckVlaPolicy::new(
-        models.policy.clone(),
-        models.runtime.clone(),
-    )?);
+    let mut policy = Timed::new(models.new_policy());
     let rec = Recording {
         ctrl: true,
         sequential,

@@ -95,7 +95,7 @@ impl AdaLn {
         &self,
         p: &Params<'_, T>,
         acts: &mut AdaLnActs<T>,
-        mut out: MatMut<'_, T>,
+        out: MatMut<'_, T>,
         x: MatRef<'_, T>,
         cond: MatRef<'_, T>,
     ) {
@@ -106,10 +106,56 @@ impl AdaLn {
             nc > 0 && n % nc == 0,
             "adaln: {n} tokens do not split into {nc} conditions"
         );
+        self.modulate(p, acts, cond);
+        self.apply(acts, out, x, nc);
+    }
+
+    /// The modulation `[shift; scale; gate] = W cond + b` into `acts.modv` (the first half of
+    /// [`Self::forward`]; a caller whose conditioning repeats may store and restore `modv`).
+    ///
+    /// cond: (cond_dim, N_c)
+    #[track_caller]
+    pub fn modulate<T: Scalar>(
+        &self,
+        p: &Params<'_, T>,
+        acts: &mut AdaLnActs<T>,
+        cond: MatRef<'_, T>,
+    ) {
+        let (c, nc) = (self.dim, cond.ncols());
+        self.modulation
+            .forward(p, acts.modv.mat_mut(self.k() * c, nc), cond);
+    }
+
+    /// The modulation buffer `(k*C, N_c)` that [`Self::modulate`] fills.
+    pub fn modulation_mut<'a, T: Scalar>(
+        &self,
+        acts: &'a mut AdaLnActs<T>,
+        n_cond: usize,
+    ) -> &'a mut [T] {
+        acts.modv.slice_mut(self.k() * self.dim * n_cond)
+    }
+
+    /// The second half of [`Self::forward`]: normalise `x` and modulate it with the `N_c`
+    /// columns already in `acts.modv`.
+    ///
+    /// out: (C, N), x: (C, N)
+    #[track_caller]
+    pub fn apply<T: Scalar>(
+        &self,
+        acts: &mut AdaLnActs<T>,
+        mut out: MatMut<'_, T>,
+        x: MatRef<'_, T>,
+        nc: usize,
+    ) {
+        let (c, n) = (self.dim, x.ncols());
+        assert_eq!(x.nrows(), c, "adaln input rows");
+        assert_eq!(out.shape(), x.shape(), "adaln output shape");
+        assert!(
+            nc > 0 && n % nc == 0,
+            "adaln: {n} tokens do not split into {nc} conditions"
+        );
         let group = n / nc;
         let k = self.k();
-        self.modulation
-            .forward(p, acts.modv.mat_mut(k * c, nc), cond);
         layernorm_stats(&mut acts.ln, x, self.norm.eps);
         let modv = acts.modv.mat(k * c, nc);
         let mean = acts.ln.mean.slice(n);

@@ -77,11 +77,21 @@ pub fn attention_forward<T: Scalar>(
             let vh = v.submatrix(h * dh, b * tk, dh, tk);
             let mut p = MatMut::from_column_major_slice_mut(&mut probs[off..off + tk * tq], tk, tq);
             gemm(p.rb_mut(), Accum::Replace, kh.transpose(), qh, scale);
-            for i in 0..tq {
-                masked_softmax(col_mut(&mut p, i), mask, i);
+            match mask {
+                // one long elementwise loop over the head's (Tk, Tq) scores
+                Mask::None => crate::simd::dispatch(
+                    #[inline(always)]
+                    || softmax_columns(&mut probs[off..off + tk * tq], tk),
+                ),
+                _ => {
+                    for i in 0..tq {
+                        masked_softmax(col_mut(&mut p, i), mask, i);
+                    }
+                }
             }
+            let p = MatRef::from_column_major_slice(&probs[off..off + tk * tq], tk, tq);
             let oh = out.rb_mut().submatrix_mut(h * dh, b * tq, dh, tq);
-            gemm(oh, Accum::Replace, vh, p.rb(), T::ONE);
+            gemm(oh, Accum::Replace, vh, p, T::ONE);
         }
     }
 }
@@ -208,9 +218,42 @@ fn masked_softmax<T: Scalar>(s: &mut [T], mask: &Mask, i: usize) {
     }
 }
 
+/// [`softmax_in_place`] of every column of a column-major `(rows, len / rows)` score block:
+/// column maxima, then the exponentials as one loop over the whole block, then per-column
+/// sums. Bit for bit the per-column function (same operations per element, same sums).
+#[inline(always)]
+pub(crate) fn softmax_columns<T: Scalar>(s: &mut [T], rows: usize) {
+    if rows == 0 {
+        return;
+    }
+    let n = s.len() / rows;
+    let mut maxes = [T::ZERO; 64];
+    for start in (0..n).step_by(maxes.len()) {
+        let cols = (n - start).min(maxes.len());
+        let block = &mut s[start * rows..(start + cols) * rows];
+        for (m, c) in maxes.iter_mut().zip(block.chunks_exact(rows)) {
+            *m = max_lanes(c);
+        }
+        for (c, &m) in block.chunks_exact_mut(rows).zip(&maxes) {
+            for x in c.iter_mut() {
+                *x -= m;
+            }
+        }
+        for x in block.iter_mut() {
+            *x = x.exp();
+        }
+        for c in block.chunks_exact_mut(rows) {
+            let inv = T::ONE / sum_lanes(c);
+            for x in c.iter_mut() {
+                *x *= inv;
+            }
+        }
+    }
+}
+
 /// Plain softmax of a contiguous score slice (no-op on an empty slice).
 #[inline]
-fn softmax_in_place<T: Scalar>(s: &mut [T]) {
+pub(crate) fn softmax_in_place<T: Scalar>(s: &mut [T]) {
     if s.is_empty() {
         return;
     }
@@ -225,7 +268,7 @@ fn softmax_in_place<T: Scalar>(s: &mut [T]) {
 }
 
 /// Maximum of a non-empty slice, with 8 independent lanes so the loop vectorises.
-#[inline]
+#[inline(always)]
 fn max_lanes<T: Scalar>(s: &[T]) -> T {
     let mut acc = [s[0]; 8];
     let mut chunks = s.chunks_exact(8);
@@ -245,7 +288,7 @@ fn max_lanes<T: Scalar>(s: &[T]) -> T {
 }
 
 /// Sum of a slice with 8 independent lanes so the loop vectorises.
-#[inline]
+#[inline(always)]
 fn sum_lanes<T: Scalar>(s: &[T]) -> T {
     let mut acc = [T::ZERO; 8];
     let mut chunks = s.chunks_exact(8);

@@ -2,6 +2,7 @@
 //! No parameters and no cache: backward recomputes from the input.
 
 use crate::buf::{col, col_mut};
+use crate::simd::dispatch;
 use crate::Scalar;
 use faer::{MatMut, MatRef};
 
@@ -12,8 +13,16 @@ const COEF: f64 = 0.044_715;
 ///
 /// out: (D, N), inp: (D, N)
 #[track_caller]
-pub fn gelu_forward<T: Scalar>(mut out: MatMut<'_, T>, inp: MatRef<'_, T>) {
+pub fn gelu_forward<T: Scalar>(out: MatMut<'_, T>, inp: MatRef<'_, T>) {
     assert_eq!(out.shape(), inp.shape());
+    dispatch(
+        #[inline(always)]
+        || gelu_forward_body(out, inp),
+    )
+}
+
+#[inline(always)]
+pub(crate) fn gelu_forward_body<T: Scalar>(mut out: MatMut<'_, T>, inp: MatRef<'_, T>) {
     let s = T::from_f64(SQRT_2_OVER_PI);
     let c = T::from_f64(COEF);
     let half = T::from_f64(0.5);
@@ -29,9 +38,21 @@ pub fn gelu_forward<T: Scalar>(mut out: MatMut<'_, T>, inp: MatRef<'_, T>) {
 ///
 /// dinp: (D, N), dout: (D, N), inp: (D, N)
 #[track_caller]
-pub fn gelu_backward<T: Scalar>(mut dinp: MatMut<'_, T>, dout: MatRef<'_, T>, inp: MatRef<'_, T>) {
+pub fn gelu_backward<T: Scalar>(dinp: MatMut<'_, T>, dout: MatRef<'_, T>, inp: MatRef<'_, T>) {
     assert_eq!(dinp.shape(), inp.shape());
     assert_eq!(dout.shape(), inp.shape());
+    dispatch(
+        #[inline(always)]
+        || gelu_backward_body(dinp, dout, inp),
+    )
+}
+
+#[inline(always)]
+pub(crate) fn gelu_backward_body<T: Scalar>(
+    mut dinp: MatMut<'_, T>,
+    dout: MatRef<'_, T>,
+    inp: MatRef<'_, T>,
+) {
     let s = T::from_f64(SQRT_2_OVER_PI);
     let c = T::from_f64(COEF);
     let c3 = T::from_f64(3.0 * COEF);

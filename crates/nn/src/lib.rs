@@ -69,6 +69,7 @@ pub mod mha;
 pub mod params;
 pub mod scalar;
 pub mod silu;
+pub mod simd;
 pub mod time_embedding;
 
 pub use adaln::{AdaLn, AdaLnActs};

@@ -1,7 +1,8 @@
 //! Benchmark: chunk inference (10 flow steps, batch 1, one thread) p50/p95 with a full bank and
 //! training throughput (samples/s). Run: `cargo run --release -p checkvla-policy --example
-//! policy_bench [-- D_MODEL D_FF]` (the crate's default sizes without arguments; the shipped
-//! policy is 128 256, see configs/presets/full.toml).
+//! policy_bench [-- D_MODEL D_FF [K]]` (the crate's default sizes without arguments; K consensus
+//! draws per chunk, default 1, in two batches on two threads when K > 1; the shipped policy's
+//! sizes are in assets/checkpoints/policy.json).
 
 use std::time::Instant;
 
@@ -54,7 +55,7 @@ fn main() {
     let obs = observation(0, 12, &mut rng);
     let args: Vec<usize> = std::env::args()
         .skip(1)
-        .map(|a| a.parse().expect("arguments: D_MODEL D_FF"))
+        .map(|a| a.parse().expect("arguments: D_MODEL D_FF [K]"))
         .collect();
     let base = PolicyConfig::default();
     let cfg = PolicyConfig {
@@ -84,6 +85,7 @@ fn main() {
         ckpt.clone(),
         PolicyRuntimeConfig {
             detector_samples: 0,
+            consensus_samples: args.get(2).copied().unwrap_or(1),
             ..Default::default()
         },
     )

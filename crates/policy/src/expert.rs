@@ -90,6 +90,18 @@ pub struct JointActs<T> {
     pub datt: Buf<T>,  // (C, Ta) scratch
     pub dprob: Buf<T>, // (Tk, Ta) scratch
     dims: Option<(AttnDims, usize)>,
+    /// Set-major copies for batched attention (see [`JointBlock::acts_batch`]).
+    gather: Option<SetGather<T>>,
+}
+
+/// Set-major queries, keys, values and attention output of a batched forward.
+#[derive(Clone, Debug)]
+pub struct SetGather<T> {
+    batch: usize,
+    q: Buf<T>,   // (C, B Ta)
+    k: Buf<T>,   // (C, B (Tp + Ta))
+    v: Buf<T>,   // (C, B (Tp + Ta))
+    att: Buf<T>, // (C, B Ta)
 }
 
 impl JointBlock {
@@ -163,7 +175,36 @@ impl JointBlock {
             datt: Buf::new(c * ta),
             dprob: Buf::new(tk * ta),
             dims: None,
+            gather: None,
         }
+    }
+
+    /// Caches for [`Self::forward_premodulated`] over `batch` token sets of `one`'s split
+    /// each, with up to `max_tp` prefix tokens (inference: backward scratch is not sized for
+    /// the batch).
+    pub fn acts_batch<T: Scalar>(
+        &self,
+        one: ExpertSplit,
+        max_tp: usize,
+        batch: usize,
+    ) -> JointActs<T> {
+        let split = ExpertSplit {
+            len: one.len.map(|l| l * batch),
+        };
+        let mut a = self.acts(split, max_tp);
+        if batch > 1 {
+            let c = self.d_model;
+            let (ta1, tk1) = (one.total(), max_tp + one.total());
+            a.probs = Buf::new(self.n_heads * batch * tk1 * ta1);
+            a.gather = Some(SetGather {
+                batch,
+                q: Buf::new(c * batch * ta1),
+                k: Buf::new(c * batch * tk1),
+                v: Buf::new(c * batch * tk1),
+                att: Buf::new(c * batch * ta1),
+            });
+        }
+        a
     }
 
     /// out: (C, Ta), x: (C, Ta) expert tokens laid out by `split`, cond: (C, 2) one flow-time
@@ -173,18 +214,78 @@ impl JointBlock {
         &self,
         p: &Params<'_, T>,
         acts: &mut JointActs<T>,
-        mut out: MatMut<'_, T>,
+        out: MatMut<'_, T>,
         x: MatRef<'_, T>,
         cond: MatRef<'_, T>,
         kp: MatRef<'_, T>,
         vp: MatRef<'_, T>,
         split: ExpertSplit,
     ) {
+        self.modulate(p, acts, cond);
+        self.forward_premodulated(p, acts, out, x, kp, vp, split, 1);
+    }
+
+    /// Both experts' AdaLN modulations from `cond` (C, 2) into `acts` (the part of
+    /// [`Self::forward`] that depends on the flow time only).
+    pub fn modulate<T: Scalar>(
+        &self,
+        p: &Params<'_, T>,
+        acts: &mut JointActs<T>,
+        cond: MatRef<'_, T>,
+    ) {
+        for e in 0..N_EXPERTS {
+            let (w, sa) = (&self.sides[e], &mut acts.sides[e]);
+            let ce = cond.subcols(e, 1);
+            w.norm1.modulate(p, &mut sa.ada1, ce);
+            w.norm2.modulate(p, &mut sa.ada2, ce);
+        }
+    }
+
+    /// The modulation buffers [`Self::modulate`] fills, in a fixed order (for a cache).
+    pub fn modulations_mut<'a, T: Scalar>(
+        &self,
+        acts: &'a mut JointActs<T>,
+    ) -> impl Iterator<Item = &'a mut [T]> + 'a {
+        let [s0, s1] = &mut acts.sides;
+        let (a, b) = (&self.sides[0], &self.sides[1]);
+        [
+            a.norm1.modulation_mut(&mut s0.ada1, 1),
+            a.norm2.modulation_mut(&mut s0.ada2, 1),
+            b.norm1.modulation_mut(&mut s1.ada1, 1),
+            b.norm2.modulation_mut(&mut s1.ada2, 1),
+        ]
+        .into_iter()
+    }
+
+    /// [`Self::forward`] with the modulations already in `acts` ([`Self::modulate`]).
+    ///
+    /// With `batch` B > 1 (inference only: no backward), `x` holds B independent token sets
+    /// that share the prefix and the flow time: `split` is B times one set's split, and each
+    /// expert's columns hold the sets one after another (set b of expert e at
+    /// `split.off(e) + b * split.len[e] / B`). Every layer but attention acts column by
+    /// column, so it runs over all sets at once; attention runs per set, over the prefix and
+    /// that set's tokens only (`acts` from [`Self::acts_batch`] with the same B).
+    #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+    pub fn forward_premodulated<T: Scalar>(
+        &self,
+        p: &Params<'_, T>,
+        acts: &mut JointActs<T>,
+        mut out: MatMut<'_, T>,
+        x: MatRef<'_, T>,
+        kp: MatRef<'_, T>,
+        vp: MatRef<'_, T>,
+        split: ExpertSplit,
+        batch: usize,
+    ) {
         let (c, f) = (self.d_model, self.d_ff);
         let ta = split.total();
         let tp = kp.ncols();
         let tk = tp + ta;
         assert_eq!(x.shape(), (c, ta), "joint block input shape");
+        assert!(
+            batch >= 1 && split.len.iter().all(|l| l % batch == 0),
+            "joint block: {split:?} does not hold {batch} token sets"
+        );
         let JointActs {
             sides,
             q,
@@ -193,6 +294,7 @@ impl JointBlock {
             att,
             probs,
             dims,
+            gather,
             ..
         } = acts;
         let mut qm = q.mat_mut(c, ta);
@@ -204,36 +306,95 @@ impl JointBlock {
             let (off, te) = (split.off(e), split.len[e]);
             let (w, sa) = (&self.sides[e], &mut sides[e]);
             let xe = x.subcols(off, te);
-            let ce = cond.subcols(e, 1);
-            w.norm1
-                .forward(p, &mut sa.ada1, sa.n1.mat_mut(c, te), xe, ce);
+            w.norm1.apply(&mut sa.ada1, sa.n1.mat_mut(c, te), xe, 1);
             let n1 = sa.n1.mat(c, te);
             w.wq.forward(p, qm.rb_mut().subcols_mut(off, te), n1);
             w.wk.forward(p, km.rb_mut().subcols_mut(tp + off, te), n1);
             w.wv.forward(p, vm.rb_mut().subcols_mut(tp + off, te), n1);
         }
-        let d = AttnDims {
-            n_heads: self.n_heads,
-            n_seq: 1,
-            tq: ta,
-            tk,
-        };
-        *dims = Some((d, tp));
-        attention_forward(
-            att.mat_mut(c, ta),
-            probs.slice_mut(d.probs_len()),
-            qm.rb(),
-            km.rb(),
-            vm.rb(),
-            &Mask::None,
-            d,
-        );
+        if batch == 1 {
+            let d = AttnDims {
+                n_heads: self.n_heads,
+                n_seq: 1,
+                tq: ta,
+                tk,
+            };
+            *dims = Some((d, tp));
+            attention_forward(
+                att.mat_mut(c, ta),
+                probs.slice_mut(d.probs_len()),
+                qm.rb(),
+                km.rb(),
+                vm.rb(),
+                &Mask::None,
+                d,
+            );
+        } else {
+            *dims = None;
+            let g = gather
+                .as_mut()
+                .filter(|g| g.batch == batch)
+                .expect("joint block: acts built for this batch (acts_batch)");
+            // set-major copies: set b's queries [mob; man] and keys/values [prefix; mob; man]
+            let one = ExpertSplit {
+                len: split.len.map(|l| l / batch),
+            };
+            let (ta1, tk1) = (one.total(), tp + one.total());
+            let mut qd = g.q.mat_mut(c, batch * ta1);
+            let mut kd = g.k.mat_mut(c, batch * tk1);
+            let mut vd = g.v.mat_mut(c, batch * tk1);
+            for b in 0..batch {
+                copy(kd.rb_mut().subcols_mut(b * tk1, tp), kp);
+                copy(vd.rb_mut().subcols_mut(b * tk1, tp), vp);
+                for e in 0..N_EXPERTS {
+                    let (te, src) = (one.len[e], split.off(e) + b * one.len[e]);
+                    let dst = one.off(e);
+                    copy(
+                        qd.rb_mut().subcols_mut(b * ta1 + dst, te),
+                        qm.rb().subcols(src, te),
+                    );
+                    copy(
+                        kd.rb_mut().subcols_mut(b * tk1 + tp + dst, te),
+                        km.rb().subcols(tp + src, te),
+                    );
+                    copy(
+                        vd.rb_mut().subcols_mut(b * tk1 + tp + dst, te),
+                        vm.rb().subcols(tp + src, te),
+                    );
+                }
+            }
+            let d = AttnDims {
+                n_heads: self.n_heads,
+                n_seq: batch,
+                tq: ta1,
+                tk: tk1,
+            };
+            attention_forward(
+                g.att.mat_mut(c, batch * ta1),
+                probs.slice_mut(d.probs_len()),
+                qd.rb(),
+                kd.rb(),
+                vd.rb(),
+                &Mask::None,
+                d,
+            );
+            let ad = g.att.mat(c, batch * ta1);
+            let mut am = att.mat_mut(c, ta);
+            for b in 0..batch {
+                for e in 0..N_EXPERTS {
+                    let te = one.len[e];
+                    copy(
+                        am.rb_mut().subcols_mut(split.off(e) + b * te, te),
+                        ad.subcols(b * ta1 + one.off(e), te),
+                    );
+                }
+            }
+        }
         let attm = att.mat(c, ta);
         for e in 0..N_EXPERTS {
             let (off, te) = (split.off(e), split.len[e]);
             let (w, sa) = (&self.sides[e], &mut sides[e]);
             let xe = x.subcols(off, te);
-            let ce = cond.subcols(e, 1);
             w.wo.forward(p, sa.a.mat_mut(c, te), attm.subcols(off, te));
             gated_residual(
                 sa.h.mat_mut(c, te),
@@ -242,7 +403,7 @@ impl JointBlock {
                 w.norm1.gate(&sa.ada1, 1),
             );
             w.norm2
-                .forward(p, &mut sa.ada2, sa.n2.mat_mut(c, te), sa.h.mat(c, te), ce);
+                .apply(&mut sa.ada2, sa.n2.mat_mut(c, te), sa.h.mat(c, te), 1);
             w.fc1.forward(p, sa.f1.mat_mut(f, te), sa.n2.mat(c, te));
             gelu_forward(sa.f1g.mat_mut(f, te), sa.f1.mat(f, te));
             w.fc2.forward(p, sa.f2.mat_mut(c, te), sa.f1g.mat(f, te));

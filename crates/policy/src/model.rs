@@ -245,15 +245,52 @@ impl PolicyModel {
         2 + self.cfg.max_entities + self.cfg.pooled_tokens
     }
 
+    /// Expert caches for `batch` flow states sampled together under one prefix of up to
+    /// `tp` tokens (batch 1: the training and single-draw layout).
+    pub fn expert_acts<T: Scalar>(&self, tp: usize, batch: usize) -> ExpertActs<T> {
+        let cfg = &self.cfg;
+        let c = cfg.d_model;
+        let one = self.split();
+        let split = ExpertSplit {
+            len: one.len.map(|l| l * batch),
+        };
+        let ta = split.total();
+        let n_tok = cfg.action_tokens() * batch;
+        let pc = |e: usize| cfg.patch * self.experts[e].channels;
+        ExpertActs {
+            batch,
+            time_memo: TimeMemo::default(),
+            temb: Buf::new(cfg.time_dim),
+            t1: Buf::new(c * N_EXPERTS),
+            t1s: Buf::new(c * N_EXPERTS),
+            cond: Buf::new(c * N_EXPERTS),
+            sin: [0, 1].map(|e| Buf::new(self.experts[e].state_range.len())),
+            ain: [0, 1].map(|e| Buf::new(pc(e) * n_tok)),
+            zs: (0..=cfg.expert_layers).map(|_| Buf::new(c * ta)).collect(),
+            blocks: self
+                .blocks
+                .iter()
+                .map(|b| b.acts_batch(one, tp, batch))
+                .collect(),
+            ada_out: [0, 1].map(|e| self.experts[e].norm_out.acts(split.len[e], 1)),
+            zo: Buf::new(c * ta),
+            vout: [0, 1].map(|e| Buf::new(pc(e) * n_tok)),
+            dza: Buf::new(c * ta),
+            dzb: Buf::new(c * ta),
+            dzo: Buf::new(c * ta),
+            dcond: Buf::new(c * N_EXPERTS),
+            dt1s: Buf::new(c * N_EXPERTS),
+            dt1: Buf::new(c * N_EXPERTS),
+            dvout: [0, 1].map(|e| Buf::new(pc(e) * n_tok)),
+        }
+    }
+
     /// Caches for one call reading up to `max_mem_tokens` bank tokens.
     pub fn acts<T: Scalar>(&self, max_mem_tokens: usize) -> ModelActs<T> {
         let cfg = &self.cfg;
         let c = cfg.d_model;
         let tp0 = 2 + cfg.max_entities;
         let tp = self.max_prefix_tokens();
-        let split = self.split();
-        let ta = split.total();
-        let n_tok = cfg.action_tokens();
         let s = max_mem_tokens.max(1);
         let prefix = PrefixActs {
             tp0: 0,
@@ -289,27 +326,7 @@ impl PolicyModel {
             dpq: Buf::new(c * cfg.pooled_tokens),
             dmem: Buf::new(c * s),
         };
-        let pc = |e: usize| cfg.patch * self.experts[e].channels;
-        let expert = ExpertActs {
-            temb: Buf::new(cfg.time_dim),
-            t1: Buf::new(c * N_EXPERTS),
-            t1s: Buf::new(c * N_EXPERTS),
-            cond: Buf::new(c * N_EXPERTS),
-            sin: [0, 1].map(|e| Buf::new(self.experts[e].state_range.len())),
-            ain: [0, 1].map(|e| Buf::new(pc(e) * n_tok)),
-            zs: (0..=cfg.expert_layers).map(|_| Buf::new(c * ta)).collect(),
-            blocks: self.blocks.iter().map(|b| b.acts(split, tp)).collect(),
-            ada_out: [0, 1].map(|e| self.experts[e].norm_out.acts(split.len[e], 1)),
-            zo: Buf::new(c * ta),
-            vout: [0, 1].map(|e| Buf::new(pc(e) * n_tok)),
-            dza: Buf::new(c * ta),
-            dzb: Buf::new(c * ta),
-            dzo: Buf::new(c * ta),
-            dcond: Buf::new(c * N_EXPERTS),
-            dt1s: Buf::new(c * N_EXPERTS),
-            dt1: Buf::new(c * N_EXPERTS),
-            dvout: [0, 1].map(|e| Buf::new(pc(e) * n_tok)),
-        };
+        let expert = self.expert_acts(tp, 1);
         let n = cfg.horizon * cfg.action_dim;
         ModelActs {
             prefix,
@@ -481,6 +498,24 @@ impl PolicyModel {
         u: T,
         v: &mut [T],
     ) {
+        self.expert_forward_batch(p, pa, ea, proprio, &[y], u, &mut [v]);
+    }
+
+    /// [`Self::expert_forward`] of B = `ys.len()` flow states at the same flow time under the
+    /// same prefix, in one pass (`ea` from [`Self::expert_acts`] with batch B; B > 1 is
+    /// inference only). Each state's velocity is what a forward of that state alone computes:
+    /// attention runs per state; every other layer acts column by column.
+    #[allow(clippy::too_many_arguments)]
+    pub fn expert_forward_batch<T: Scalar>(
+        &self,
+        p: &Params<'_, T>,
+        pa: &PrefixActs<T>,
+        ea: &mut ExpertActs<T>,
+        proprio: &[T],
+        ys: &[&[T]],
+        u: T,
+        vs: &mut [&mut [T]],
+    ) {
         let cfg = &self.cfg;
         let (c, td, n_tok, m) = (
             cfg.d_model,
@@ -488,94 +523,174 @@ impl PolicyModel {
             cfg.action_tokens(),
             cfg.action_dim,
         );
-        let split = self.split();
+        let batch = ys.len();
+        assert_eq!(batch, ea.batch, "expert caches built for another batch");
+        assert_eq!(vs.len(), batch, "one velocity buffer per flow state");
+        let one = self.split();
+        let split = ExpertSplit {
+            len: one.len.map(|l| l * batch),
+        };
         let ta = split.total();
         let tp = pa.tp;
-        self.time_emb.forward(ea.temb.mat_mut(td, 1), &[u]);
+        let key = u.to_f64().to_bits();
+        if !self.restore_time(ea, key) {
+            self.time_emb.forward(ea.temb.mat_mut(td, 1), &[u]);
+            for e in 0..N_EXPERTS {
+                let x = &self.experts[e];
+                let mut t1 = ea.t1.mat_mut(c, N_EXPERTS);
+                x.time1
+                    .forward(p, t1.rb_mut().subcols_mut(e, 1), ea.temb.mat(td, 1));
+                let mut t1s = ea.t1s.mat_mut(c, N_EXPERTS);
+                silu_forward(t1s.rb_mut().subcols_mut(e, 1), t1.rb().subcols(e, 1));
+                let mut cond = ea.cond.mat_mut(c, N_EXPERTS);
+                x.time2
+                    .forward(p, cond.rb_mut().subcols_mut(e, 1), t1s.rb().subcols(e, 1));
+            }
+            for (l, b) in self.blocks.iter().enumerate() {
+                b.modulate(p, &mut ea.blocks[l], ea.cond.mat(c, N_EXPERTS));
+            }
+            for e in 0..N_EXPERTS {
+                let cond = ea.cond.mat(c, N_EXPERTS);
+                self.experts[e]
+                    .norm_out
+                    .modulate(p, &mut ea.ada_out[e], cond.subcols(e, 1));
+            }
+            self.store_time(ea, key);
+        }
         for e in 0..N_EXPERTS {
             let x = &self.experts[e];
-            let mut t1 = ea.t1.mat_mut(c, N_EXPERTS);
-            x.time1
-                .forward(p, t1.rb_mut().subcols_mut(e, 1), ea.temb.mat(td, 1));
-            let mut t1s = ea.t1s.mat_mut(c, N_EXPERTS);
-            silu_forward(t1s.rb_mut().subcols_mut(e, 1), t1.rb().subcols(e, 1));
-            let mut cond = ea.cond.mat_mut(c, N_EXPERTS);
-            x.time2
-                .forward(p, cond.rb_mut().subcols_mut(e, 1), t1s.rb().subcols(e, 1));
-            // inputs
+            let te = one.len[e];
+            let off = split.off(e);
+            // inputs: the state token (the same for every flow state) and the action patches
             let sr = x.state_range.clone();
             ea.sin[e]
                 .slice_mut(sr.len())
                 .copy_from_slice(&proprio[sr.clone()]);
             let pc = cfg.patch * x.channels;
             {
-                let a = ea.ain[e].slice_mut(pc * n_tok);
-                for j in 0..n_tok {
-                    for k in 0..cfg.patch {
-                        let h = j * cfg.patch + k;
-                        for ch in 0..x.channels {
-                            a[j * pc + k * x.channels + ch] = y[h * m + x.c0 + ch];
+                let a = ea.ain[e].slice_mut(pc * n_tok * batch);
+                for (b, y) in ys.iter().enumerate() {
+                    let a = &mut a[b * pc * n_tok..(b + 1) * pc * n_tok];
+                    for j in 0..n_tok {
+                        for k in 0..cfg.patch {
+                            let h = j * cfg.patch + k;
+                            for ch in 0..x.channels {
+                                a[j * pc + k * x.channels + ch] = y[h * m + x.c0 + ch];
+                            }
                         }
                     }
                 }
             }
-            let off = split.off(e);
             let mut z0 = ea.zs[0].mat_mut(c, ta);
             x.state_in.forward(
                 p,
                 z0.rb_mut().subcols_mut(off, 1),
                 ea.sin[e].mat(sr.len(), 1),
             );
-            x.action_in.forward(
-                p,
-                z0.rb_mut().subcols_mut(off + 1, n_tok),
-                ea.ain[e].mat(pc, n_tok),
-            );
+            for b in 1..batch {
+                let (first, rest) = z0.rb_mut().split_at_col_mut(off + b * te);
+                copy(rest.subcols_mut(0, 1), first.rb().subcols(off, 1));
+            }
             let pos = p.mat(x.pos);
-            let mut zt = z0.subcols_mut(off + 1, n_tok);
-            add_assign(zt.rb_mut(), pos);
+            for b in 0..batch {
+                let mut zt = z0.rb_mut().subcols_mut(off + b * te + 1, n_tok);
+                x.action_in.forward(
+                    p,
+                    zt.rb_mut(),
+                    ea.ain[e].mat(pc, n_tok * batch).subcols(b * n_tok, n_tok),
+                );
+                add_assign(zt, pos);
+            }
         }
         for (l, b) in self.blocks.iter().enumerate() {
             let (lo, hi) = ea.zs.split_at_mut(l + 1);
-            b.forward(
+            b.forward_premodulated(
                 p,
                 &mut ea.blocks[l],
                 hi[0].mat_mut(c, ta),
                 lo[l].mat(c, ta),
-                ea.cond.mat(c, N_EXPERTS),
                 pa.kp[l].mat(c, tp),
                 pa.vp[l].mat(c, tp),
                 split,
+                batch,
             );
         }
         let zl = ea.zs[cfg.expert_layers].mat(c, ta);
         for e in 0..N_EXPERTS {
             let x = &self.experts[e];
             let (off, te) = (split.off(e), split.len[e]);
+            let te1 = one.len[e];
             let mut zo = ea.zo.mat_mut(c, ta);
-            x.norm_out.forward(
-                p,
+            x.norm_out.apply(
                 &mut ea.ada_out[e],
                 zo.rb_mut().subcols_mut(off, te),
                 zl.subcols(off, te),
-                ea.cond.mat(c, N_EXPERTS).subcols(e, 1),
+                1,
             );
             let pc = cfg.patch * x.channels;
-            x.head.forward(
-                p,
-                ea.vout[e].mat_mut(pc, n_tok),
-                zo.rb().subcols(off + 1, n_tok),
-            );
-            let o = ea.vout[e].slice(pc * n_tok);
-            for j in 0..n_tok {
-                for k in 0..cfg.patch {
-                    let h = j * cfg.patch + k;
-                    for ch in 0..x.channels {
-                        v[h * m + x.c0 + ch] = o[j * pc + k * x.channels + ch];
+            for (b, v) in vs.iter_mut().enumerate() {
+                x.head.forward(
+                    p,
+                    ea.vout[e].mat_mut(pc, n_tok),
+                    zo.rb().subcols(off + b * te1 + 1, n_tok),
+                );
+                let o = ea.vout[e].slice(pc * n_tok);
+                for j in 0..n_tok {
+                    for k in 0..cfg.patch {
+                        let h = j * cfg.patch + k;
+                        for ch in 0..x.channels {
+                            v[h * m + x.c0 + ch] = o[j * pc + k * x.channels + ch];
+                        }
                     }
                 }
             }
         }
+    }
+
+    /// Visits every buffer that depends on the flow time alone (the conditioning and all
+    /// AdaLN modulations), in a fixed order.
+    fn for_each_time_buffer<T: Scalar>(&self, ea: &mut ExpertActs<T>, mut f: impl FnMut(&mut [T])) {
+        let c = self.cfg.d_model;
+        f(ea.cond.slice_mut(c * N_EXPERTS));
+        for (b, acts) in self.blocks.iter().zip(ea.blocks.iter_mut()) {
+            for buf in b.modulations_mut(acts) {
+                f(buf);
+            }
+        }
+        for e in 0..N_EXPERTS {
+            f(self.experts[e]
+                .norm_out
+                .modulation_mut(&mut ea.ada_out[e], 1));
+        }
+    }
+
+    /// Restores the time-dependent buffers of flow time `key` from the memo; false if absent
+    /// (or the memo is off).
+    fn restore_time<T: Scalar>(&self, ea: &mut ExpertActs<T>, key: u64) -> bool {
+        if !ea.time_memo.enabled {
+            return false;
+        }
+        let Some(i) = ea.time_memo.entries.iter().position(|(k, _)| *k == key) else {
+            return false;
+        };
+        let stored = std::mem::take(&mut ea.time_memo.entries[i].1);
+        let mut at = 0;
+        self.for_each_time_buffer(ea, |buf| {
+            buf.copy_from_slice(&stored[at..at + buf.len()]);
+            at += buf.len();
+        });
+        ea.time_memo.entries[i].1 = stored;
+        true
+    }
+
+    /// Stores the time-dependent buffers under `key` (when the memo is on and not full).
+    fn store_time<T: Scalar>(&self, ea: &mut ExpertActs<T>, key: u64) {
+        if !ea.time_memo.enabled || ea.time_memo.entries.len() >= TimeMemo::<T>::MAX_ENTRIES {
+            return;
+        }
+        let mut stored = Vec::new();
+        self.for_each_time_buffer(ea, |buf| stored.extend_from_slice(buf));
+        ea.time_memo.entries.push((key, stored));
     }
 
     /// Backward of [`Self::expert_forward`] from `dv` (H, M): accumulates parameter gradients
@@ -974,6 +1089,12 @@ impl<T: Scalar> PrefixActs<T> {
 /// Expert caches of one velocity evaluation (see [`PolicyModel::expert_forward`]).
 #[derive(Clone, Debug)]
 pub struct ExpertActs<T> {
+    /// Flow states one forward takes (see [`PolicyModel::expert_forward_batch`]).
+    pub batch: usize,
+    /// Inference only: the time-dependent buffers of each flow time seen (the Euler grid
+    /// repeats every call). Off by default; training needs `temb`, `t1`, `t1s` of every
+    /// forward, which a memo hit does not recompute.
+    pub time_memo: TimeMemo<T>,
     pub temb: Buf<T>,             // (time_dim, 1)
     pub t1: Buf<T>,               // (C, 2) time MLP hidden per expert
     pub t1s: Buf<T>,              // (C, 2) SiLU(t1)
@@ -992,6 +1113,41 @@ pub struct ExpertActs<T> {
     pub dt1s: Buf<T>,               // (C, 2) scratch
     pub dt1: Buf<T>,                // (C, 2) scratch
     pub dvout: [Buf<T>; N_EXPERTS], // (patch ch_e, n_tok) scratch
+}
+
+/// The memo of [`ExpertActs::time_memo`]: flow time (f64 bits) → the conditioning and every
+/// AdaLN modulation at that time. Bit for bit what a forward computes (same parameters, same
+/// input); it must be cleared if the parameters change.
+#[derive(Clone, Debug, Default)]
+pub struct TimeMemo<T> {
+    pub enabled: bool,
+    entries: Vec<(u64, Vec<T>)>,
+}
+
+impl<T> TimeMemo<T> {
+    /// At most this many flow times are stored (the sampler uses `flow_steps` of them).
+    pub const MAX_ENTRIES: usize = 128;
+
+    /// An enabled, empty memo.
+    pub fn on() -> Self {
+        Self {
+            enabled: true,
+            entries: Vec::new(),
+        }
+    }
+
+    pub fn clear(&mut self) {
+        self.entries.clear();
+    }
+
+    /// Flow times stored.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
 }
 
 /// All caches of one policy call.
@@ -1247,5 +1403,82 @@ pub(crate) mod tests {
         model.expert_forward(&p, prefix, expert, &inputs.proprio, &y, 0.3, &mut v);
         assert_eq!(kp0, prefix.kp[0].slice(cfg.d_model * prefix.tp));
         assert!(v.iter().all(|x| x.is_finite()));
+    }
+
+    /// A batched expert pass gives each flow state the velocity of its own single pass, and
+    /// the flow-time memo gives what recomputing the conditioning gives.
+    #[test]
+    fn batched_and_memoised_expert_passes_equal_single_passes() {
+        let cfg = tiny_config();
+        let mut store = ParamStore::<f32>::new();
+        let model = PolicyModel::new(&mut store, &cfg).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        store.init(&mut rng);
+        for v in store.values_mut() {
+            *v += rng.gen_range(-0.3..0.3);
+        }
+        let inputs = random_inputs(&cfg, 2, &mut rng);
+        let mut acts = model.acts::<f32>(4);
+        let p = store.params();
+        let mut bank = BankTokens::empty();
+        let toks: Vec<f32> = (0..2 * cfg.d_model)
+            .map(|_| rng.gen_range(-1.0..1.0))
+            .collect();
+        bank.push_entry(0, &toks, cfg.d_model).unwrap();
+        model
+            .prefix_forward(&p, &mut acts.prefix, &inputs, &bank)
+            .unwrap();
+        let n = cfg.horizon * cfg.action_dim;
+        let ys: Vec<Vec<f32>> = (0..3)
+            .map(|_| (0..n).map(|_| rng.gen_range(-2.0..2.0)).collect())
+            .collect();
+        let ModelActs { prefix, expert, .. } = &mut acts;
+        for u in [0.0f32, 0.4, 0.9] {
+            let singles: Vec<Vec<f32>> = ys
+                .iter()
+                .map(|y| {
+                    let mut v = vec![0.0f32; n];
+                    model.expert_forward(&p, prefix, expert, &inputs.proprio, y, u, &mut v);
+                    v
+                })
+                .collect();
+            // a different state in between: the batch must not see it
+            let mut scratch = vec![0.0f32; n];
+            model.expert_forward(
+                &p,
+                prefix,
+                expert,
+                &inputs.proprio,
+                &ys[0],
+                0.77,
+                &mut scratch,
+            );
+            let mut batched = model.expert_acts::<f32>(model.max_prefix_tokens(), ys.len());
+            batched.time_memo = TimeMemo::on();
+            for _repeat in 0..2 {
+                let y_refs: Vec<&[f32]> = ys.iter().map(|y| &y[..]).collect();
+                let mut out = vec![vec![0.0f32; n]; ys.len()];
+                let mut v_refs: Vec<&mut [f32]> = out.iter_mut().map(|v| &mut v[..]).collect();
+                model.expert_forward_batch(
+                    &p,
+                    prefix,
+                    &mut batched,
+                    &inputs.proprio,
+                    &y_refs,
+                    u,
+                    &mut v_refs,
+                );
+                for (b, (got, want)) in out.iter().zip(&singles).enumerate() {
+                    for (g, w) in got.iter().zip(want) {
+                        assert!(
+                            (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                            "state {b} at u {u}: batched {g} against single {w}"
+                        );
+                    }
+                }
+            }
+            // the second repeat above restored the conditioning from the memo
+            assert!(batched.time_memo.len() == 1);
+        }
     }
 }

@@ -4,6 +4,8 @@
 //! policy-side detector scores. It does not decide when to call or what W is (the loop does).
 
 use checkvla_control::{BoxError, Chunk, ChunkPolicy, RequestKind, RewriteRule, SampleRequest};
+use std::sync::Arc;
+
 use checkvla_memory::KeyframeBank;
 use checkvla_nn::{ParamStore, Params};
 use checkvla_obs::Observation;
@@ -16,7 +18,10 @@ use crate::detectors::{flow_path_variance, mc_action_entropy, sampling_disagreem
 use crate::encode::encode_observation;
 use crate::model::{BankTokens, ExpertActs, ModelActs, PolicyModel, PrefixActs};
 use crate::normalize::ActionNormalizer;
-use crate::sampler::{integrate, FlowPath, Guidance, GuidanceMode, SamplerConfig, VelocityField};
+use crate::sampler::{
+    integrate, integrate_batch, BatchVelocityField, FlowPath, Guidance, GuidanceMode,
+    SamplerConfig, VelocityField,
+};
 use crate::PolicyError;
 
 /// Inference-time settings (not part of the checkpoint).
@@ -141,6 +146,13 @@ impl VelocityField for ExpertField<'_> {
     }
 }
 
+impl BatchVelocityField for ExpertField<'_> {
+    fn velocities(&mut self, ys: &[&[f32]], u: f32, vs: &mut [&mut [f32]]) {
+        self.model
+            .expert_forward_batch(self.p, self.prefix, self.expert, self.proprio, ys, u, vs);
+    }
+}
+
 /// What to sample: the request's guidance in the environment's action units.
 #[derive(Clone, Debug)]
 pub struct ChunkRequest<'a> {
@@ -177,34 +189,74 @@ pub struct SampledChunk {
     pub extra_paths: Vec<FlowPath>,
 }
 
+/// The frozen parts of a policy (model structure, weights, normalisation), built once and
+/// shared by every episode's [`CheckVlaPolicy`] (building the model re-registers every tensor).
+#[derive(Clone, Debug)]
+pub struct PolicyWeights {
+    model: Arc<PolicyModel>,
+    store: Arc<ParamStore<f32>>,
+    normalizer: Arc<ActionNormalizer>,
+    feature_mean: Arc<Vec<f32>>,
+}
+
+impl PolicyWeights {
+    pub fn new(ckpt: PolicyCheckpoint) -> Result<Self, PolicyError> {
+        Ok(Self {
+            model: Arc::new(ckpt.model()?),
+            store: Arc::new(ckpt.store),
+            normalizer: Arc::new(ckpt.normalizer),
+            feature_mean: Arc::new(ckpt.feature_mean),
+        })
+    }
+}
+
 /// The trained flow-matching policy.
 pub struct CheckVlaPolicy {
-    model: PolicyModel,
-    store: ParamStore<f32>,
-    normalizer: ActionNormalizer,
-    feature_mean: Vec<f32>,
+    model: Arc<PolicyModel>,
+    store: Arc<ParamStore<f32>>,
+    normalizer: Arc<ActionNormalizer>,
+    feature_mean: Arc<Vec<f32>>,
     runtime: PolicyRuntimeConfig,
     acts: ModelActs<f32>,
-    /// A second expert cache: consensus draws run on two threads when there are several.
-    spare: ExpertActs<f32>,
+    /// Expert caches of the consensus draws: two halves, each integrated as one batch, on two
+    /// threads (empty when there is a single draw).
+    halves: Vec<ExpertActs<f32>>,
     last_scores: Option<PolicyScores>,
 }
 
 impl CheckVlaPolicy {
     pub fn new(ckpt: PolicyCheckpoint, runtime: PolicyRuntimeConfig) -> Result<Self, PolicyError> {
-        let model = ckpt.model()?;
-        let acts = model.acts(runtime.max_bank_tokens);
-        let spare = acts.expert.clone();
-        Ok(Self {
-            model,
-            store: ckpt.store,
-            normalizer: ckpt.normalizer,
-            feature_mean: ckpt.feature_mean,
+        Ok(Self::from_weights(&PolicyWeights::new(ckpt)?, runtime))
+    }
+
+    /// A policy (with its own caches) on shared weights.
+    pub fn from_weights(w: &PolicyWeights, runtime: PolicyRuntimeConfig) -> Self {
+        let mut acts = w.model.acts(runtime.max_bank_tokens);
+        // the parameters are fixed from here on: the flow-time conditioning can be memoised
+        acts.expert.time_memo = crate::model::TimeMemo::on();
+        let k = runtime.consensus_samples.max(1);
+        let halves = if k == 1 {
+            Vec::new()
+        } else {
+            [k.div_ceil(2), k / 2]
+                .into_iter()
+                .map(|b| {
+                    let mut ea = w.model.expert_acts(w.model.max_prefix_tokens(), b);
+                    ea.time_memo = crate::model::TimeMemo::on();
+                    ea
+                })
+                .collect()
+        };
+        Self {
+            model: Arc::clone(&w.model),
+            store: Arc::clone(&w.store),
+            normalizer: Arc::clone(&w.normalizer),
+            feature_mean: Arc::clone(&w.feature_mean),
             runtime,
             acts,
-            spare,
+            halves,
             last_scores: None,
-        })
+        }
     }
 
     pub fn config(&self) -> &crate::config::PolicyConfig {
@@ -233,7 +285,7 @@ impl CheckVlaPolicy {
         self.acts
             .prefix
             .features(self.model.cfg.d_model, self.model.cfg.pooled_tokens, out);
-        for (x, m) in out.iter_mut().zip(&self.feature_mean) {
+        for (x, m) in out.iter_mut().zip(self.feature_mean.iter()) {
             *x -= *m;
         }
         Ok(())
@@ -311,24 +363,38 @@ impl CheckVlaPolicy {
         let ModelActs { prefix, expert, .. } = &mut self.acts;
         let (model, prefix, proprio) = (&self.model, &*prefix, &inputs.proprio[..]);
         let (guidance, sampler) = (&guidance, &sampler);
-        // the consensus draws, split over two expert caches and threads (each draw depends
-        // only on its own noise, so the result is the same on any thread count)
-        let run = |expert: &mut ExpertActs<f32>, noises: &[Vec<f32>]| {
+        let mut candidates = if k == 1 {
             let mut field = ExpertField::new(model, &p, prefix, expert, proprio);
-            noises
-                .iter()
-                .map(|n| integrate(&mut field, n, h, m, guidance, sampler, None))
-                .collect::<Result<Vec<_>, _>>()
-        };
-        let (first, second) = main_noise.split_at(k.div_ceil(2));
-        let spare = &mut self.spare;
-        let (a, b) = if second.is_empty() {
-            (run(expert, first), Ok(Vec::new()))
+            vec![integrate(
+                &mut field,
+                &main_noise[0],
+                h,
+                m,
+                guidance,
+                sampler,
+                None,
+            )?]
         } else {
-            rayon::join(|| run(expert, first), || run(spare, second))
+            // the consensus draws in two batches on two threads (each draw depends only on
+            // its own noise, so the result is the same on any thread count)
+            let run = |ea: &mut ExpertActs<f32>, noises: &[Vec<f32>]| {
+                let mut field = ExpertField::new(model, &p, prefix, ea, proprio);
+                let noises: Vec<&[f32]> = noises.iter().map(|z| &z[..]).collect();
+                integrate_batch(&mut field, &noises, h, m, guidance, sampler, None)
+            };
+            let (first, second) = main_noise.split_at(k.div_ceil(2));
+            let [ea, eb] = &mut self.halves[..] else {
+                unreachable!("two halves for several draws")
+            };
+            let (a, b) = if second.is_empty() {
+                (run(ea, first), Ok(Vec::new()))
+            } else {
+                rayon::join(|| run(ea, first), || run(eb, second))
+            };
+            let mut candidates = a?;
+            candidates.extend(b?);
+            candidates
         };
-        let mut candidates = a?;
-        candidates.extend(b?);
         let mut field = ExpertField::new(model, &p, prefix, expert, proprio);
         let mut samples = Vec::with_capacity(extra);
         let mut paths = Vec::with_capacity(extra);

@@ -93,6 +93,24 @@ pub struct FlowPath {
     pub velocities: Vec<Vec<f32>>,
 }
 
+/// A velocity field evaluated on several flow states at the same flow time in one call
+/// (e.g. one batched network pass). Each state's velocity must not depend on the others.
+pub trait BatchVelocityField {
+    /// Write v_θ(ys[b], u) into `vs[b]` for every b; each `(H, M)`.
+    fn velocities(&mut self, ys: &[&[f32]], u: f32, vs: &mut [&mut [f32]]);
+}
+
+/// A [`VelocityField`] as a batch field (one state at a time).
+struct OneByOne<'f>(&'f mut dyn VelocityField);
+
+impl BatchVelocityField for OneByOne<'_> {
+    fn velocities(&mut self, ys: &[&[f32]], u: f32, vs: &mut [&mut [f32]]) {
+        for (y, v) in ys.iter().zip(vs.iter_mut()) {
+            self.0.velocity(y, u, v);
+        }
+    }
+}
+
 /// Integrate from `noise` (`(H, M)`, the flow state at u = 0) to a chunk. Deterministic given
 /// its inputs: all randomness is in `noise`. When `path` is given, the velocities are recorded.
 pub fn integrate(
@@ -102,10 +120,34 @@ pub fn integrate(
     action_dim: usize,
     guidance: &Guidance<'_>,
     config: &SamplerConfig,
-    mut path: Option<&mut FlowPath>,
+    path: Option<&mut FlowPath>,
 ) -> Result<Vec<f32>, SamplerError> {
+    let mut out = integrate_batch(
+        &mut OneByOne(field),
+        std::slice::from_ref(&noise),
+        horizon,
+        action_dim,
+        guidance,
+        config,
+        path.map(std::slice::from_mut),
+    )?;
+    Ok(out.pop().expect("one state"))
+}
+
+/// [`integrate`] of several noises in lockstep under the same guidance: at every Euler step
+/// one [`BatchVelocityField`] call gives all velocities, then each state takes its own guided
+/// step. Chunk b is the chunk [`integrate`] gives from `noises[b]` with the same field.
+pub fn integrate_batch(
+    field: &mut dyn BatchVelocityField,
+    noises: &[&[f32]],
+    horizon: usize,
+    action_dim: usize,
+    guidance: &Guidance<'_>,
+    config: &SamplerConfig,
+    mut paths: Option<&mut [FlowPath]>,
+) -> Result<Vec<Vec<f32>>, SamplerError> {
     let n = horizon * action_dim;
-    if noise.len() != n {
+    if let Some(noise) = noises.iter().find(|z| z.len() != n) {
         return Err(SamplerError::NoiseShape {
             got: noise.len(),
             want: n,
@@ -134,72 +176,104 @@ pub fn integrate(
             reference: guidance.reference_len,
         });
     }
+    if let Some(p) = paths.as_deref() {
+        assert_eq!(p.len(), noises.len(), "one flow path per noise");
+    }
     let prefix = guidance.prefix_len.min(horizon) * action_dim;
     let with_ref = ref_len * action_dim;
     let a_ref = &guidance.reference[..with_ref];
 
-    let mut y = noise.to_vec(); // (H, M)
-    let mut v = vec![0.0f32; n]; // (H, M)
-                                 // the hard prefix holds from the start, so the network always sees the executing prefix
-    y[..prefix].copy_from_slice(&a_ref[..prefix]);
+    // the hard prefix holds from the start, so the network always sees the executing prefix
+    let mut ys: Vec<Vec<f32>> = noises
+        .iter()
+        .map(|z| {
+            let mut y = z.to_vec(); // (H, M)
+            y[..prefix].copy_from_slice(&a_ref[..prefix]);
+            y
+        })
+        .collect();
+    let mut vs = vec![vec![0.0f32; n]; noises.len()]; // (H, M) each
     let steps = config.flow_steps;
     let du = 1.0 / steps as f32;
     for k in 0..steps {
         let u = k as f32 * du;
-        field.velocity(&y, u, &mut v);
-        match guidance.mode {
-            GuidanceMode::VelocityMix => {
-                // y_next = (1 − W)(y + Δu v_θ) + W (y + c (A_ref − y)),  c = Δu / max(1 − u, Δu).
-                // Written this way, c = 1 on the last step gives exactly A_ref where W = 1.
-                // 1 − u = (steps − k) Δu exactly, so c = 1 / (steps − k): 1 on the last step.
-                let c = 1.0 / (steps - k) as f32;
-                for i in 0..with_ref {
-                    let w = guidance.weights[i];
-                    if w == 0.0 {
-                        y[i] += du * v[i];
-                        continue;
-                    }
-                    let toward = if c >= 1.0 {
-                        a_ref[i]
-                    } else {
-                        y[i] + c * (a_ref[i] - y[i])
-                    };
-                    let free = y[i] + du * v[i];
-                    let next = if w == 1.0 {
-                        toward
-                    } else {
-                        (1.0 - w) * free + w * toward
-                    };
-                    v[i] = (next - y[i]) / du;
-                    y[i] = next;
-                }
-                for i in with_ref..n {
-                    y[i] += du * v[i];
-                }
-            }
-            GuidanceMode::RtcInpainting { beta_clip } => {
-                let one_m = 1.0 - u;
-                let r2 = one_m * one_m / (u * u + one_m * one_m);
-                let gain = if u <= 0.0 {
-                    beta_clip
-                } else {
-                    (one_m / (u * r2)).min(beta_clip)
-                };
-                for i in 0..with_ref {
-                    let a_hat = y[i] + one_m * v[i];
-                    v[i] += gain * guidance.weights[i] * (a_ref[i] - a_hat);
-                }
-                for i in 0..n {
-                    y[i] += du * v[i];
-                }
-            }
+        {
+            let y_refs: Vec<&[f32]> = ys.iter().map(|y| &y[..]).collect();
+            let mut v_refs: Vec<&mut [f32]> = vs.iter_mut().map(|v| &mut v[..]).collect();
+            field.velocities(&y_refs, u, &mut v_refs);
         }
-        y[..prefix].copy_from_slice(&a_ref[..prefix]);
-        if let Some(p) = path.as_deref_mut() {
-            p.velocities.push(v.clone());
+        for (b, (y, v)) in ys.iter_mut().zip(vs.iter_mut()).enumerate() {
+            guided_step(y, v, k, steps, guidance, a_ref);
+            y[..prefix].copy_from_slice(&a_ref[..prefix]);
+            if let Some(p) = paths.as_deref_mut() {
+                p[b].velocities.push(v.clone());
+            }
         }
     }
-    Ok(y)
+    Ok(ys)
+}
+
+/// Euler step `k` of `steps` of one state `y` with the network's velocity `v` (replaced by
+/// the guided velocity actually used).
+fn guided_step(
+    y: &mut [f32],
+    v: &mut [f32],
+    k: usize,
+    steps: usize,
+    guidance: &Guidance<'_>,
+    a_ref: &[f32],
+) {
+    let n = y.len();
+    let with_ref = a_ref.len();
+    let du = 1.0 / steps as f32;
+    let u = k as f32 * du;
+    match guidance.mode {
+        GuidanceMode::VelocityMix => {
+            // y_next = (1 − W)(y + Δu v_θ) + W (y + c (A_ref − y)),  c = Δu / max(1 − u, Δu).
+            // Written this way, c = 1 on the last step gives exactly A_ref where W = 1.
+            // 1 − u = (steps − k) Δu exactly, so c = 1 / (steps − k): 1 on the last step.
+            let c = 1.0 / (steps - k) as f32;
+            for i in 0..with_ref {
+                let w = guidance.weights[i];
+                if w == 0.0 {
+                    y[i] += du * v[i];
+                    continue;
+                }
+                let toward = if c >= 1.0 {
+                    a_ref[i]
+                } else {
+                    y[i] + c * (a_ref[i] - y[i])
+                };
+                let free = y[i] + du * v[i];
+                let next = if w == 1.0 {
+                    toward
+                } else {
+                    (1.0 - w) * free + w * toward
+                };
+                v[i] = (next - y[i]) / du;
+                y[i] = next;
+            }
+            for i in with_ref..n {
+                y[i] += du * v[i];
+            }
+        }
+        GuidanceMode::RtcInpainting { beta_clip } => {
+            let one_m = 1.0 - u;
+            let r2 = one_m * one_m / (u * u + one_m * one_m);
+            let gain = if u <= 0.0 {
+                beta_clip
+            } else {
+                (one_m / (u * r2)).min(beta_clip)
+            };
+            for i in 0..with_ref {
+                let a_hat = y[i] + one_m * v[i];
+                v[i] += gain * guidance.weights[i] * (a_ref[i] - a_hat);
+            }
+            for i in 0..n {
+                y[i] += du * v[i];
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -465,5 +539,59 @@ mod tests {
             None
         )
         .is_err());
+    }
+
+    /// A batch field that evaluates states one by one and counts its calls.
+    struct Counting<F> {
+        f: F,
+        calls: usize,
+    }
+
+    impl<F: FnMut(&[f32], f32, &mut [f32])> BatchVelocityField for Counting<F> {
+        fn velocities(&mut self, ys: &[&[f32]], u: f32, vs: &mut [&mut [f32]]) {
+            self.calls += 1;
+            for (y, v) in ys.iter().zip(vs.iter_mut()) {
+                (self.f)(y, u, v);
+            }
+        }
+    }
+
+    #[test]
+    fn lockstep_batches_equal_single_integrations_bit_for_bit() {
+        let (h, m) = (12, 3);
+        let n = h * m;
+        let reference: Vec<f32> = (0..8 * m).map(|i| (i as f32 * 0.21).sin()).collect();
+        let w: Vec<f32> = (0..n).map(|i| (i % 5) as f32 / 4.0).collect();
+        let field = |y: &[f32], u: f32, v: &mut [f32]| {
+            for i in 0..y.len() {
+                v[i] = (y[i] * 1.3 - u).sin() + 0.1 * i as f32;
+            }
+        };
+        let noises: Vec<Vec<f32>> = (0..4).map(|s| noise(n, 10 + s)).collect();
+        for mode in [
+            GuidanceMode::VelocityMix,
+            GuidanceMode::RtcInpainting { beta_clip: 5.0 },
+        ] {
+            let g = Guidance {
+                reference: &reference,
+                reference_len: 8,
+                prefix_len: 2,
+                weights: &w,
+                mode,
+            };
+            let cfg = SamplerConfig::default();
+            let mut batch = Counting { f: field, calls: 0 };
+            let refs: Vec<&[f32]> = noises.iter().map(|z| &z[..]).collect();
+            let mut paths = vec![FlowPath::default(); noises.len()];
+            let got = integrate_batch(&mut batch, &refs, h, m, &g, &cfg, Some(&mut paths)).unwrap();
+            assert_eq!(batch.calls, cfg.flow_steps, "one field call per Euler step");
+            for (b, z) in noises.iter().enumerate() {
+                let mut f = field;
+                let mut path = FlowPath::default();
+                let want = integrate(&mut f, z, h, m, &g, &cfg, Some(&mut path)).unwrap();
+                assert_eq!(got[b], want, "draw {b}, {mode:?}");
+                assert_eq!(paths[b].velocities, path.velocities);
+            }
+        }
     }
 }
