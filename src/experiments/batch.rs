@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 use std::fs::OpenOptions;
 use std::io::{BufRead, BufReader, IsTerminal, Write};
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
@@ -72,8 +73,10 @@ impl Progress {
     }
 }
 
-/// Run `f` on every job id in `jobs` in parallel. With `results` set, finished jobs are
-/// appended to that JSONL file and jobs already present there are not run again.
+/// Run `f` on every job id in `jobs` in parallel, the workers taking jobs in the order of
+/// `jobs` (longest first keeps the cores busy to the end). With `results` set, finished jobs
+/// are appended to that JSONL file and jobs already present there are not run again. The
+/// first error stops the workers from taking new jobs and is returned.
 pub fn run_jobs<T, F>(
     label: &str,
     jobs: &[u64],
@@ -132,20 +135,43 @@ where
     };
     let progress = Mutex::new(Progress::new(label, jobs.len()));
     progress.lock().unwrap().inc(jobs.len() - todo.len());
-    let fresh: Vec<(u64, T)> = todo
-        .par_iter()
-        .map(|&job| -> Result<(u64, T)> {
-            let r = f(job).with_context(|| format!("{label}: job {job}"))?;
-            if let Some(w) = &writer {
-                let line = serde_json::to_string(&Line { job, result: &r })?;
-                let mut w = w.lock().unwrap();
-                writeln!(w, "{line}")?;
-                w.flush()?;
+    // The workers take the jobs in the order given (a caller that knows which jobs are long
+    // puts them first, so that no core is left idle behind one long job at the end).
+    let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
+    let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    let finished: Mutex<Vec<(u64, T)>> = Mutex::new(Vec::with_capacity(todo.len()));
+    let run_one = |job: u64| -> Result<(u64, T)> {
+        let r = f(job).with_context(|| format!("{label}: job {job}"))?;
+        if let Some(w) = &writer {
+            let line = serde_json::to_string(&Line { job, result: &r })?;
+            let mut w = w.lock().unwrap();
+            writeln!(w, "{line}")?;
+            w.flush()?;
+        }
+        progress.lock().unwrap().inc(1);
+        Ok((job, r))
+    };
+    let workers = rayon::current_num_threads().clamp(1, todo.len().max(1));
+    (0..workers).into_par_iter().for_each(|_| loop {
+        if failed.load(Ordering::SeqCst) {
+            break;
+        }
+        let i = next.fetch_add(1, Ordering::SeqCst);
+        let Some(&job) = todo.get(i) else { break };
+        match run_one(job) {
+            Ok(r) => finished.lock().unwrap().push(r),
+            Err(e) => {
+                failed.store(true, Ordering::SeqCst);
+                first_error.lock().unwrap().get_or_insert(e);
+                break;
             }
-            progress.lock().unwrap().inc(1);
-            Ok((job, r))
-        })
-        .collect::<Result<Vec<_>>>()?;
+        }
+    });
+    if let Some(e) = first_error.into_inner().unwrap() {
+        return Err(e);
+    }
+    let fresh = finished.into_inner().unwrap();
     done.extend(fresh);
     Ok(done.into_iter().filter(|(k, _)| jobs.contains(k)).collect())
 }

@@ -269,33 +269,43 @@ pub fn split_rollouts(
     (train, held)
 }
 
-/// Shadow-mode nominal episodes on calibration-split kitchens, their risk trajectories.
-#[allow(clippy::too_many_arguments)]
-pub fn shadow_pool(
+/// Shadow-mode nominal episodes on calibration-split kitchens and their risk trajectories,
+/// for pools given as (first episode seed, episodes); returned pool by pool, in job order.
+pub fn shadow_pools(
     ckpt: &PolicyCheckpoint,
     monitor: &Arc<MonitorModels>,
     tasks: &[crate::kitchen::tasks::TaskDef],
     settings: &Settings,
-    n: usize,
+    pools: &[(u64, usize)],
     kitchens: usize,
-    seed_base: u64,
     label: &str,
-) -> Result<Vec<ShadowEpisode>> {
+) -> Result<Vec<Vec<ShadowEpisode>>> {
+    // every pool's episodes in one parallel batch: one tail of idle cores, not one per pool
+    const POOL_STRIDE: u64 = 1 << 32;
     let cache = WorldCache::default();
+    let weights = checkvla_policy::PolicyWeights::new(ckpt.clone())?;
     let runtime = settings.policy.runtime();
-    let jobs: Vec<u64> = (0..n as u64).collect();
-    let out = run_jobs(label, &jobs, None, |j| {
+    let mut jobs: Vec<u64> = pools
+        .iter()
+        .enumerate()
+        .flat_map(|(p, &(_, n))| (0..n as u64).map(move |j| p as u64 * POOL_STRIDE + j))
+        .collect();
+    // longest tasks first (most episodes run to the horizon): the last jobs are short ones
+    let horizon = |id: u64| tasks[(id % POOL_STRIDE) as usize % tasks.len()].horizon_ticks();
+    jobs.sort_by_key(|&id| (std::cmp::Reverse(horizon(id)), id));
+    let out = run_jobs(label, &jobs, None, |id| {
+        let (p, j) = ((id / POOL_STRIDE) as usize, id % POOL_STRIDE);
         let task = &tasks[j as usize % tasks.len()];
         let ks = host_kitchens(task, Split::Calib, kitchens.max(1));
         let spec = EpisodeSpec {
             task: task.name.to_string(),
             kitchen_seed: ks[(j as usize / tasks.len()) % ks.len().max(1)],
-            episode_seed: seed_base + j,
+            episode_seed: pools[p].0 + j,
             mode: ExecutionMode::Shadow,
             perturbation: None,
         };
         let world = cache.get(spec.kitchen_seed)?;
-        let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
+        let mut policy = CheckVlaPolicy::from_weights(&weights, runtime.clone());
         let mut mon = CheckVlaMonitor::new(Arc::clone(monitor), Trigger::Shadow)?;
         let mut risks = Vec::new();
         let (r, rec) = run_episode_traced(&world, &spec, settings, &mut policy, &mut mon)?;
@@ -310,7 +320,11 @@ pub fn shadow_pool(
             risks,
         })
     })?;
-    Ok(out.into_values().collect())
+    let mut by_pool: Vec<Vec<ShadowEpisode>> = pools.iter().map(|_| Vec::new()).collect();
+    for (id, e) in out {
+        by_pool[(id / POOL_STRIDE) as usize].push(e);
+    }
+    Ok(by_pool)
 }
 
 fn run_episode_traced(
@@ -347,36 +361,17 @@ pub fn calibrate_stage(
     cfg: &CalibrateConfig,
 ) -> Result<CalibrationReport> {
     let seeds = pool_seeds(cfg);
-    let fit = shadow_pool(
+    let [fit, cal, hold]: [Vec<ShadowEpisode>; 3] = shadow_pools(
         ckpt,
         monitor,
         tasks,
         settings,
-        seeds[0].1,
+        &seeds,
         cfg.kitchens,
-        seeds[0].0,
-        "fit pool",
-    )?;
-    let cal = shadow_pool(
-        ckpt,
-        monitor,
-        tasks,
-        settings,
-        seeds[1].1,
-        cfg.kitchens,
-        seeds[1].0,
-        "calibration pool",
-    )?;
-    let hold = shadow_pool(
-        ckpt,
-        monitor,
-        tasks,
-        settings,
-        seeds[2].1,
-        cfg.kitchens,
-        seeds[2].0,
-        "held-out pool",
-    )?;
+        "fit, calibration and held-out pools",
+    )?
+    .try_into()
+    .map_err(|_| anyhow::anyhow!("three pools"))?;
     let mut prov = assets::provenance(policy_hash, monitor, &settings.hash());
     prov.insert(
         "seed_ranges".into(),

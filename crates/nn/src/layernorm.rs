@@ -163,11 +163,33 @@ impl LayerNorm {
 
 /// Mean and reciprocal standard deviation of each column of `inp`.
 pub(crate) fn layernorm_stats<T: Scalar>(cache: &mut LnCache<T>, inp: MatRef<'_, T>, eps: f64) {
+    crate::simd::dispatch(
+        #[inline(always)]
+        || layernorm_stats_body(cache, inp, eps),
+    )
+}
+
+/// Per column: the mean, then the variance about it, each a plain left-to-right sum over
+/// the rows. Blocks of 16, 8 and 4 columns are summed side by side (lane l holds column l's
+/// running sum, so every column's additions happen in the same order as alone), the rest one
+/// by one. Both give the same bits.
+#[inline(always)]
+pub(crate) fn layernorm_stats_body<T: Scalar>(
+    cache: &mut LnCache<T>,
+    inp: MatRef<'_, T>,
+    eps: f64,
+) {
     let n = inp.ncols();
     let c = inp.nrows();
+    let mut j = 0;
+    if c > 0 {
+        j = stats_blocks::<T, 16>(cache, inp, eps, j);
+        j = stats_blocks::<T, 8>(cache, inp, eps, j);
+        j = stats_blocks::<T, 4>(cache, inp, eps, j);
+    }
     let inv_c = T::from_f64(1.0 / c as f64);
     let eps = T::from_f64(eps);
-    for j in 0..n {
+    for j in j..n {
         let x = col(inp, j);
         let mut m = T::ZERO;
         for &v in x {
@@ -183,4 +205,47 @@ pub(crate) fn layernorm_stats<T: Scalar>(cache: &mut LnCache<T>, inp: MatRef<'_,
         cache.mean.slice_mut(n)[j] = m;
         cache.rstd.slice_mut(n)[j] = T::ONE / (var + eps).sqrt();
     }
+}
+
+/// Statistics of the columns from `j0` on, `L` side by side, while a whole block is left;
+/// returns the first column not done.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // row i of L columns at once
+fn stats_blocks<T: Scalar, const L: usize>(
+    cache: &mut LnCache<T>,
+    inp: MatRef<'_, T>,
+    eps: f64,
+    mut j0: usize,
+) -> usize {
+    let (c, n) = (inp.nrows(), inp.ncols());
+    let inv_c = T::from_f64(1.0 / c as f64);
+    let eps = T::from_f64(eps);
+    while j0 + L <= n {
+        let cols: [&[T]; L] = std::array::from_fn(|l| col(inp, j0 + l));
+        let mut m = [T::ZERO; L];
+        for i in 0..c {
+            let row: [T; L] = std::array::from_fn(|l| cols[l][i]);
+            for l in 0..L {
+                m[l] += row[l];
+            }
+        }
+        for v in m.iter_mut() {
+            *v *= inv_c;
+        }
+        let mut var = [T::ZERO; L];
+        for i in 0..c {
+            let row: [T; L] = std::array::from_fn(|l| cols[l][i]);
+            for l in 0..L {
+                let d = row[l] - m[l];
+                var[l] += d * d;
+            }
+        }
+        cache.mean.slice_mut(n)[j0..j0 + L].copy_from_slice(&m);
+        let rstd = cache.rstd.slice_mut(n);
+        for l in 0..L {
+            rstd[j0 + l] = T::ONE / (var[l] * inv_c + eps).sqrt();
+        }
+        j0 += L;
+    }
+    j0
 }

@@ -166,4 +166,24 @@ mod tests {
             b.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
         );
     }
+
+    #[test]
+    fn side_by_side_layernorm_statistics_equal_column_by_column_ones() {
+        let (r, c) = (64, 47); // blocks of 16, 8 and 4 lanes and a remainder
+        let x = inputs(r, c, 4);
+        let mut whole = crate::LnCache::<f32>::new(c);
+        dispatch(|| crate::layernorm::layernorm_stats_body(&mut whole, x.as_ref(), 1e-5));
+        for j in 0..c {
+            let mut one = crate::LnCache::<f32>::new(1);
+            crate::layernorm::layernorm_stats_body(&mut one, x.as_ref().subcols(j, 1), 1e-5);
+            assert_eq!(
+                whole.mean.slice(c)[j].to_bits(),
+                one.mean.slice(1)[0].to_bits()
+            );
+            assert_eq!(
+                whole.rstd.slice(c)[j].to_bits(),
+                one.rstd.slice(1)[0].to_bits()
+            );
+        }
+    }
 }
