@@ -99,15 +99,9 @@ impl AdaLn {
         x: MatRef<'_, T>,
         cond: MatRef<'_, T>,
     ) {
-        let (c, n, nc) = (self.dim, x.ncols(), cond.ncols());
-        assert_eq!(x.nrows(), c, "adaln input rows");
-        assert_eq!(out.shape(), x.shape(), "adaln output shape");
-        assert!(
-            nc > 0 && n % nc == 0,
-            "adaln: {n} tokens do not split into {nc} conditions"
-        );
+        // `apply` checks the shapes
         self.modulate(p, acts, cond);
-        self.apply(acts, out, x, nc);
+        self.apply(acts, out, x, cond.ncols());
     }
 
     /// The modulation `[shift; scale; gate] = W cond + b` into `acts.modv` (the first half of
