@@ -120,6 +120,8 @@ struct Mem {
     carry_from_z: f64,
     /// clear: tick (of the stage) at which the fingers let go and the back-off began
     released_at: Option<u64>,
+    /// thin objects (straws): the grasp point frozen when the fingers start to close (world)
+    close_ee: Option<[f64; 3]>,
 }
 
 /// Drive route state.
@@ -551,6 +553,14 @@ impl Expert {
             GraspMode::TopDown
         };
         self.mem.mode = Some(mode);
+        // straws: a top-down pinch across a 1 cm capsule lying on a slab
+        let thin = mode == GraspMode::TopDown && matches!(ospec.shape, Shape::Capsule { .. });
+        // the closed-hand command while the object is held
+        let shut = if thin {
+            finger_action(thin_radius(&ospec.shape) - THIN_PINCH_M)
+        } else {
+            -1.0
+        };
         let pitch = match mode {
             GraspMode::TopDown => -FRAC_PI_2,
             GraspMode::Side => 0.0,
@@ -590,7 +600,11 @@ impl Expert {
                 self.mem.open_yaw = opening_yaw(env, oid.body, &ospec.shape);
                 let support = support_floor_z(env, o, &ospec.shape);
                 let hh = rest_half_height(&ospec.shape);
-                let gz = grasp_height(mode, o[2], hh, support, &ospec.shape);
+                let gz = if thin {
+                    thin_grasp_height(env, o, oid.body, support)
+                } else {
+                    grasp_height(mode, o[2], hh, support, &ospec.shape)
+                };
                 self.mem.grasp_ee = [o[0], o[1], gz];
                 if self.cfg.trace {
                     eprintln!(
@@ -630,6 +644,21 @@ impl Expert {
                     let dz = self.mem.grasp_ee[2] - self.mem.obj_at_plan[2];
                     [o[0], o[1], o[2] + dz]
                 };
+                // thin objects: never below the planned height (the pad tips would press the
+                // straw into the slab), and frozen once the fingers close (a straw nudged by
+                // the first pad must not drag the hand after it)
+                let gp = if thin {
+                    if self.stage == Stage::Close {
+                        if self.stage_ticks == 0 || self.mem.close_ee.is_none() {
+                            self.mem.close_ee = Some([gp[0], gp[1], self.mem.grasp_ee[2]]);
+                        }
+                        self.mem.close_ee.expect("set")
+                    } else {
+                        [gp[0], gp[1], self.mem.grasp_ee[2]]
+                    }
+                } else {
+                    gp
+                };
                 let pre = match mode {
                     GraspMode::TopDown => add(gp, [0.0, 0.0, 0.12]),
                     GraspMode::Side => add(gp, scale(heading(self.mem.approach_yaw), -0.13)),
@@ -648,17 +677,19 @@ impl Expert {
                     ee: env.to_base(target),
                     pitch,
                     roll,
-                    grip: if self.stage == Stage::Close {
-                        -1.0
-                    } else {
-                        1.0
+                    grip: match self.stage {
+                        Stage::Close if thin => thin_close_grip(&ospec.shape, self.stage_ticks),
+                        Stage::Close => -1.0,
+                        _ => 1.0,
                     },
                     torso,
                 };
-                let speed = if self.stage == Stage::PreGrasp {
-                    1.0
-                } else {
-                    0.45
+                let speed = match self.stage {
+                    Stage::PreGrasp => 1.0,
+                    // the last centimetres slowly: an overshoot of a few mm puts the pad tips
+                    // on the slab
+                    _ if thin && dist3(env.ee_in_base(), g.ee) < 0.03 => 0.15,
+                    _ => 0.45,
                 };
                 self.arm(env, &g, speed, &mut a);
                 match self.stage {
@@ -691,7 +722,8 @@ impl Expert {
                         }
                     }
                     _ => {
-                        if held && self.stage_ticks >= 4 {
+                        let settle = if thin { THIN_CLOSE_TICKS + 2 } else { 4 };
+                        if held && self.stage_ticks >= settle {
                             let ee = env.ee_world();
                             self.mem.ee_above_obj = ee[2] - o[2];
                             self.mem.hold_ee = env.ee_in_base();
@@ -721,7 +753,7 @@ impl Expert {
                     ee: goal,
                     pitch,
                     roll: env.targets.wrist_roll,
-                    grip: -1.0,
+                    grip: shut,
                     torso: env.targets.torso,
                 };
                 self.arm(env, &g, 0.6, &mut a);
@@ -743,7 +775,7 @@ impl Expert {
                 self.mem.base_goal = Some(base);
                 self.mem.approach_yaw = approach;
                 self.goto(Stage::DrivePlace);
-                a[action::GRIPPER] = -1.0;
+                a[action::GRIPPER] = shut as f32;
             }
             Stage::DrivePlace => {
                 let base = self.mem.base_goal.expect("planned");
@@ -765,7 +797,7 @@ impl Expert {
                     ee: [0.40, 0.0, carry_z],
                     pitch,
                     roll: env.targets.wrist_roll,
-                    grip: -1.0,
+                    grip: shut,
                     torso: if drawn_in {
                         torso_for(mode, carry_z)
                     } else {
@@ -790,7 +822,15 @@ impl Expert {
             Stage::PrePlace | Stage::Insert | Stage::Lower => {
                 let base = self.mem.base_goal.expect("planned");
                 self.base_to(env, base, 0.3, &mut a);
-                let hh = rest_half_height(&ospec.shape);
+                // thin objects: the depth of the lowest point below the centre (a straw tilts
+                // about the pinch axis in the hand), and set down almost touching: a straw
+                // dropped from 1 cm sinks through the 3 cm slab (soft contact against a 1 cm
+                // capsule) and is lost inside it
+                let (hh, gap) = if thin {
+                    (thin_low_depth(env, oid.body, &ospec.shape), 0.0015)
+                } else {
+                    (rest_half_height(&ospec.shape), 0.012)
+                };
                 let above = self.ee_above(env, &obj);
                 let ee_w = env.ee_world();
                 // ee horizontal offset from the object centre (in-hand offset)
@@ -800,7 +840,7 @@ impl Expert {
                     [
                         s[0] + off[0],
                         s[1] + off[1],
-                        self.mem.region_floor_z + hh + 0.012 + above,
+                        self.mem.region_floor_z + hh + gap + above,
                     ]
                 };
                 let target = match (mode, self.stage) {
@@ -819,23 +859,24 @@ impl Expert {
                     ee: env.to_base(target),
                     pitch,
                     roll: env.targets.wrist_roll,
-                    grip: -1.0,
+                    grip: shut,
                     torso: torso_for(mode, target[2]),
                 };
-                let speed = if self.stage == Stage::PrePlace {
-                    0.8
-                } else {
-                    0.4
+                let speed = match self.stage {
+                    Stage::PrePlace => 0.8,
+                    _ if thin && dist3(env.ee_in_base(), g.ee) < 0.03 => 0.15,
+                    _ => 0.4,
                 };
                 self.arm(env, &g, speed, &mut a);
-                let tol = if self.stage == Stage::Lower {
-                    0.01
-                } else {
-                    0.02
+                let tol = match self.stage {
+                    Stage::Lower if thin => 0.003,
+                    Stage::Lower => 0.01,
+                    _ => 0.02,
                 };
                 let reached = Self::ee_at(env, g.ee, tol);
+                let touch_gap = if thin { 0.003 } else { 0.006 };
                 let touching =
-                    self.stage == Stage::Lower && o[2] - hh - self.mem.region_floor_z < 0.006;
+                    self.stage == Stage::Lower && o[2] - hh - self.mem.region_floor_z < touch_gap;
                 if reached || touching || self.stage_ticks > 50 {
                     let next = match (mode, self.stage) {
                         (GraspMode::Side, Stage::PrePlace) => Stage::Insert,
@@ -859,7 +900,7 @@ impl Expert {
                     pitch,
                     roll: env.targets.wrist_roll,
                     grip: if self.stage_ticks < SETTLE_TICKS {
-                        -1.0
+                        shut
                     } else {
                         1.0
                     },
@@ -1955,6 +1996,76 @@ fn grasp_height(mode: GraspMode, z: f64, hh: f64, floor: f64, shape: &Shape) -> 
             g.max(floor + 0.042)
         }
     }
+}
+
+/// Close stage ticks of a thin object's staged close (fingers brought in, then the pinch).
+const THIN_CLOSE_TICKS: u64 = 4;
+
+/// Gripper command of a thin object's close at `tick` of the stage: the fingers come in to
+/// just outside the capsule in steps, then pinch with a finger target THIN_PINCH_M inside the
+/// capsule's surface. A full close (target −2 cm, fingers at ~1.5 m/s, 7.5 mm per 5 ms
+/// physics step) tunnels the pads through a 1 cm straw: the jaw shuts on the straw's axis and
+/// holds it only by a degenerate contact that lets go at the first jolt of the base.
+fn thin_close_grip(shape: &Shape, tick: u64) -> f64 {
+    let r = thin_radius(shape);
+    let q = match tick {
+        0 => 0.03,
+        1 => r + 0.012,
+        2 => r + 0.004,
+        3 => r + 0.001,
+        _ => r - THIN_PINCH_M,
+    };
+    finger_action(q)
+}
+
+/// Finger target inside a thin capsule's surface while it is held: the pinch force is the
+/// finger servo's kp (300 N/m) times this, 1.5 N a pad (the grasp test wants 0.5 N).
+const THIN_PINCH_M: f64 = 0.005;
+
+/// Depth of a thin capsule's lowest point below its centre, at its current tilt.
+fn thin_low_depth(env: &KitchenEnv, body: crate::mujoco::BodyId, shape: &Shape) -> f64 {
+    match *shape {
+        Shape::Capsule {
+            radius_m,
+            half_length_m,
+        } => env.data.xmat(body)[6].abs() * half_length_m + radius_m,
+        _ => shape.half_height_m(),
+    }
+}
+
+fn thin_radius(shape: &Shape) -> f64 {
+    match *shape {
+        Shape::Capsule { radius_m, .. } => radius_m,
+        _ => 0.0,
+    }
+}
+
+/// The gripper action whose finger position target is `q` (m per finger): the env maps the
+/// action a to the target −0.02 + (a + 1)/2 · (FINGER_MAX_M + 0.02).
+fn finger_action(q: f64) -> f64 {
+    let g = (q + 0.02) / (super::robot::FINGER_MAX_M + 0.02);
+    (2.0 * g - 1.0).clamp(-1.0, 1.0)
+}
+
+/// ee height for a top-down pinch of a thin capsule centred at `o`: the pad tips (3 cm past the
+/// ee) 1.5 mm above the surface under the capsule (found by a ray rather than assumed one
+/// radius below the centre, which is wrong for a straw that is tilted or lies on something),
+/// and at most 2.4 cm above the centre, so the pads meet the capsule on their faces.
+fn thin_grasp_height(env: &KitchenEnv, o: [f64; 3], body: crate::mujoco::BodyId, rest: f64) -> f64 {
+    // the surface under the centre: static and fixture geoms (group 0) only
+    let surface = env
+        .data
+        .ray(
+            [o[0], o[1], o[2] + 0.05],
+            [0.0, 0.0, -1.0],
+            Some(body),
+            Some([1, 0, 0, 0, 0, 0]),
+            true,
+        )
+        .map(|(d, _)| o[2] + 0.05 - d)
+        .filter(|z| *z <= o[2] + 0.001)
+        .unwrap_or(rest);
+    (o[2] + 0.024).max(surface + 0.0315)
 }
 
 /// A free spot for the object centre in `region`: (spot, floor z, pre-place clearance).
