@@ -1164,7 +1164,7 @@ impl WorldView for KitchenEnv {
         let bp = self.data.xpos(r.body);
         let bm = self.data.xmat(r.body);
         let local = mat_t_vec(&bm, [p[0] - bp[0], p[1] - bp[1], p[2] - bp[2]]);
-        (0..3).all(|i| (local[i] - r.center_in_body[i]).abs() <= r.half_size_m[i] - margin_m)
+        super::layout::box_contains(r.center_in_body, r.half_size_m, local, margin_m)
     }
     fn articulation(&self, name: &str) -> f64 {
         let Some(a) = self.world.articulation(name) else {

@@ -160,13 +160,19 @@ pub struct Region {
 }
 
 impl Region {
-    /// Whether a point (in the region's body frame) lies inside the box shrunk by `margin_m`
-    /// on every side (a negative margin grows it).
+    /// Whether a point (in the region's body frame) lies inside the box, see [`box_contains`].
     pub fn contains_in_body(&self, p_in_body: [f64; 3], margin_m: f64) -> bool {
-        (0..3).all(|i| {
-            (p_in_body[i] - self.center_in_body[i]).abs() <= self.half_size_m[i] - margin_m
-        })
+        box_contains(self.center_in_body, self.half_size_m, p_in_body, margin_m)
     }
+}
+
+/// Whether an object's centre `p` lies inside a region box (`z` up): at least `margin_m` inside
+/// each side wall (a negative margin grows the box), and between its floor and top. The floor
+/// is the supporting surface, so vertically there is no margin: a thin object lying on the
+/// floor has its centre one radius above it, which can be less than the margin (a straw).
+pub fn box_contains(center: [f64; 3], half: [f64; 3], p: [f64; 3], margin_m: f64) -> bool {
+    (0..2).all(|i| (p[i] - center[i]).abs() <= half[i] - margin_m)
+        && (p[2] - center[2]).abs() <= half[2]
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]

@@ -12,7 +12,8 @@ use super::layout::{
 pub trait WorldView {
     /// object body position in the world frame
     fn object_pos(&self, object: &str) -> [f64; 3];
-    /// is world point `p` inside `region` shrunk by `margin_m` (region frames move with drawers)
+    /// is world point `p` inside `region`, `margin_m` inside its side walls and between floor
+    /// and top (`layout::box_contains`; region frames move with drawers)
     fn in_region(&self, region: &str, p_in_world: [f64; 3], margin_m: f64) -> bool;
     /// normalised articulation state in [0, 1] (0 closed/off, 1 open/on)
     fn articulation(&self, name: &str) -> f64;
@@ -825,7 +826,7 @@ mod tests {
         }
         fn in_region(&self, r: &str, p: [f64; 3], margin: f64) -> bool {
             let (c, h) = self.regions[r];
-            (0..3).all(|i| (p[i] - c[i]).abs() <= h[i] - margin)
+            crate::kitchen::layout::box_contains(c, h, p, margin)
         }
         fn articulation(&self, n: &str) -> f64 {
             self.joints[n]
@@ -871,6 +872,19 @@ mod tests {
         w.objects.insert("cup".into(), [1.198, 0.0, 0.9]); // inside, but within the margin
         assert!(!in_sink().holds(&w));
         w.objects.insert("cup".into(), [1.5, 0.0, 0.9]);
+        assert!(!in_sink().holds(&w));
+    }
+
+    #[test]
+    fn a_thin_object_lying_on_the_region_floor_is_inside() {
+        let mut w = world();
+        // sink floor at z 0.75: a straw of radius 4 mm lying on it has its centre 4 mm up,
+        // closer to the floor than the side-wall margin
+        w.objects.insert("cup".into(), [1.0, 0.0, 0.754]);
+        assert!(in_sink().holds(&w));
+        w.objects.insert("cup".into(), [1.0, 0.0, 0.749]); // below the floor
+        assert!(!in_sink().holds(&w));
+        w.objects.insert("cup".into(), [1.0, 0.0, 0.951]); // above the top
         assert!(!in_sink().holds(&w));
     }
 
