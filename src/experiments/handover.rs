@@ -143,6 +143,7 @@ pub fn collect_handover(
 ) -> Result<CollectReport> {
     let cache = WorldCache::default();
     let runtime = settings.policy.runtime();
+    let weights = checkvla_policy::PolicyWeights::new(ckpt.clone())?;
     let env_cfg = &settings.env;
     let quota = Quota {
         label: "handover",
@@ -156,7 +157,7 @@ pub fn collect_handover(
         &quota,
         |a| (seed ^ 0x6861_6e64).wrapping_mul(1_000_003).wrapping_add(a),
         |task, kitchen, es| {
-            let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
+            let mut policy = CheckVlaPolicy::from_weights(&weights, runtime.clone());
             handover_episode(cache.get(kitchen)?, task, es, &mut policy, cfg, env_cfg)
         },
     )

@@ -239,10 +239,11 @@ pub fn rollouts_stage(
         })
         .collect();
     let jobs: Vec<u64> = (0..specs.len() as u64).collect();
+    let weights = checkvla_policy::PolicyWeights::new(ckpt.clone())?;
     let out = run_jobs("rollouts", &jobs, None, |j| {
         let spec = &specs[j as usize];
         let world = cache.get(spec.kitchen_seed)?;
-        let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
+        let mut policy = CheckVlaPolicy::from_weights(&weights, runtime.clone());
         let mut monitor = ScriptedMonitor::new([], 0.0);
         Ok(rollout(&world, spec, settings, &mut policy, &mut monitor)?.0)
     })?;
@@ -764,10 +765,11 @@ pub fn memory_summaries(
     use checkvla_control::ChunkPolicy;
     use rayon::prelude::*;
     let runtime = settings.policy.runtime();
+    let weights = checkvla_policy::PolicyWeights::new(ckpt.clone())?;
     trajs
         .par_iter()
         .map(|t| -> Result<Vec<Vec<f32>>> {
-            let mut policy = CheckVlaPolicy::new(ckpt.clone(), runtime.clone())?;
+            let mut policy = CheckVlaPolicy::from_weights(&weights, runtime.clone());
             let mut bank =
                 checkvla_memory::KeyframeBank::new(settings.memory.clone(), policy.token_dim())?;
             let mut feature = Vec::new();

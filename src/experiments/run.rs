@@ -135,9 +135,7 @@ impl Models {
             trigger,
         })
     }
-}
 
-impl Models {
     /// A fresh policy instance (own caches, shared weights).
     pub fn new_policy(&self) -> CheckVlaPolicy {
         CheckVlaPolicy::from_weights(&self.policy_weights, self.runtime.clone())

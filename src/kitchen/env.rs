@@ -779,8 +779,7 @@ impl KitchenEnv {
         let (lo, hi) = r.arm[3].range.unwrap_or((-2.0, 2.0));
         t.q_cmd[3] = (t.hand_pitch - t.q_cmd[1] - t.q_cmd[2]).clamp(lo, hi);
         t.q_cmd[4] = t.wrist_roll;
-        let fmax = super::robot::FINGER_MAX_M;
-        let finger = -0.02 + t.gripper * (fmax + 0.02);
+        let finger = super::robot::finger_target(t.gripper);
         let (q_cmd, torso) = (t.q_cmd, t.torso);
         let ctrl = self.data.ctrl_mut();
         for k in 0..5 {

@@ -2040,11 +2040,9 @@ fn thin_radius(shape: &Shape) -> f64 {
     }
 }
 
-/// The gripper action whose finger position target is `q` (m per finger): the env maps the
-/// action a to the target −0.02 + (a + 1)/2 · (FINGER_MAX_M + 0.02).
+/// The gripper action in [−1, 1] whose finger position target is `q` (m per finger).
 fn finger_action(q: f64) -> f64 {
-    let g = (q + 0.02) / (super::robot::FINGER_MAX_M + 0.02);
-    (2.0 * g - 1.0).clamp(-1.0, 1.0)
+    2.0 * super::robot::gripper_for_finger_target(q) - 1.0
 }
 
 /// ee height for a top-down pinch of a thin capsule centred at `o`: the pad tips (3 cm past the

@@ -43,6 +43,20 @@ pub const FOREARM_M: f64 = 0.40;
 pub const WRIST_TO_EE_M: f64 = 0.115;
 /// each finger's travel; the jaw opening is 2 q
 pub const FINGER_MAX_M: f64 = 0.055;
+/// the fingers' lowest position target: below the joint limit at 0, so that a closed hand
+/// keeps a pinch force on thin objects
+pub const FINGER_TARGET_MIN_M: f64 = -0.02;
+
+/// Finger position target (m per finger) of a gripper command `g` in [0, 1] (0 closed).
+pub fn finger_target(g: f64) -> f64 {
+    FINGER_TARGET_MIN_M + g * (FINGER_MAX_M - FINGER_TARGET_MIN_M)
+}
+
+/// The gripper command in [0, 1] whose finger target is `q` (the inverse of
+/// [`finger_target`], clamped).
+pub fn gripper_for_finger_target(q: f64) -> f64 {
+    ((q - FINGER_TARGET_MIN_M) / (FINGER_MAX_M - FINGER_TARGET_MIN_M)).clamp(0.0, 1.0)
+}
 pub const HEAD_CAM_PITCH_RAD: f64 = 0.6;
 
 /// Which policy action group an actuator belongs to (the rewriter's λ_m uses it).
@@ -303,7 +317,7 @@ pub fn robot_spec(base_pose_in_world: Pose2) -> RobotSpec {
             "finger_l",
             300.0,
             0.0,
-            [-0.02, FINGER_MAX_M],
+            [FINGER_TARGET_MIN_M, FINGER_MAX_M],
             15.0,
             Manipulation,
         ),
@@ -311,7 +325,7 @@ pub fn robot_spec(base_pose_in_world: Pose2) -> RobotSpec {
             "finger_r",
             300.0,
             0.0,
-            [-0.02, FINGER_MAX_M],
+            [FINGER_TARGET_MIN_M, FINGER_MAX_M],
             15.0,
             Manipulation,
         ),

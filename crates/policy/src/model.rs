@@ -1117,7 +1117,7 @@ pub struct ExpertActs<T> {
 
 /// The memo of [`ExpertActs::time_memo`]: flow time (f64 bits) → the conditioning and every
 /// AdaLN modulation at that time. Bit for bit what a forward computes (same parameters, same
-/// input); it must be cleared if the parameters change.
+/// input), so it is only for fixed parameters (inference).
 #[derive(Clone, Debug, Default)]
 pub struct TimeMemo<T> {
     pub enabled: bool,
@@ -1134,10 +1134,6 @@ impl<T> TimeMemo<T> {
             enabled: true,
             entries: Vec::new(),
         }
-    }
-
-    pub fn clear(&mut self) {
-        self.entries.clear();
     }
 
     /// Flow times stored.

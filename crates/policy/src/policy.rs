@@ -3,9 +3,9 @@
 //! the experts' field with the lead's guided sampler; optional Q extra samples give the
 //! policy-side detector scores. It does not decide when to call or what W is (the loop does).
 
-use checkvla_control::{BoxError, Chunk, ChunkPolicy, RequestKind, RewriteRule, SampleRequest};
 use std::sync::Arc;
 
+use checkvla_control::{BoxError, Chunk, ChunkPolicy, RequestKind, RewriteRule, SampleRequest};
 use checkvla_memory::KeyframeBank;
 use checkvla_nn::{ParamStore, Params};
 use checkvla_obs::Observation;
@@ -386,11 +386,7 @@ impl CheckVlaPolicy {
             let [ea, eb] = &mut self.halves[..] else {
                 unreachable!("two halves for several draws")
             };
-            let (a, b) = if second.is_empty() {
-                (run(ea, first), Ok(Vec::new()))
-            } else {
-                rayon::join(|| run(ea, first), || run(eb, second))
-            };
+            let (a, b) = rayon::join(|| run(ea, first), || run(eb, second));
             let mut candidates = a?;
             candidates.extend(b?);
             candidates
