@@ -113,6 +113,8 @@ struct Mem {
     roll_start: f64,
     /// doors: phase of the multi-step routine (0 pull, 1 push)
     door_step: u8,
+    /// doors: the stance beside the swing was clamped by more than 10 cm (a corner)
+    door_cornered: bool,
     waypoints: Vec<[f64; 3]>,
     hold_ee: [f64; 3],
     lost_ticks: u32,
@@ -129,6 +131,12 @@ struct Mem {
 struct Route {
     goal: Option<Pose2>,
     points: Vec<Pose2>,
+    /// the first point is a back-off point where the base turns to the goal heading before
+    /// going on
+    turn_first: bool,
+    /// stall watch: best progress measure so far and ticks since it last improved
+    best: f64,
+    since_best: u32,
 }
 
 /// The scripted expert. Create one per episode; call [`Expert::act`] once per tick.
@@ -401,17 +409,25 @@ impl Expert {
             self.route = Route {
                 goal: Some(goal),
                 points: plan_route(env, goal),
+                turn_first: false,
+                best: f64::INFINITY,
+                since_best: 0,
             };
         }
         while self.route.points.len() > 1 {
             let p = env.base_pose();
             let w = self.route.points[0];
-            if (w.x_m - p.x_m).hypot(w.y_m - p.y_m) < 0.12 {
+            let d = (w.x_m - p.x_m).hypot(w.y_m - p.y_m);
+            let turned = wrap(goal.yaw_rad - p.yaw_rad).abs() < 0.1;
+            if (!self.route.turn_first && d < 0.12) || (self.route.turn_first && d < 0.05 && turned)
+            {
                 self.route.points.remove(0);
+                self.route.turn_first = false;
             } else {
                 break;
             }
         }
+        self.watch_stall(env, goal);
         let w = self.route.points.first().copied().unwrap_or(goal);
         if self.route.points.len() > 1 {
             // through a waypoint at full speed, already turning toward the final heading
@@ -435,6 +451,47 @@ impl Expert {
         }
     }
 
+    /// Arm pose for driving. The folded arm's elbow rides about 0.4 m above the shoulder; with
+    /// an upper-cabinet door open the torso goes down so the elbow passes under the door panel
+    /// (bottom edge about 1.45 m) when the base crosses the door's swing.
+    /// Stall recovery for [`Expert::drive`]: when neither the distance to the next point nor
+    /// the heading error has improved for [`DRIVE_STALL_TICKS`] (the arm caught on a fixture
+    /// while the base turns beside it), back off 0.35 m toward the middle of the room, turn to
+    /// the goal heading there, and go on.
+    fn watch_stall(&mut self, env: &KitchenEnv, goal: Pose2) {
+        let p = env.base_pose();
+        let w = self.route.points.first().copied().unwrap_or(goal);
+        let m = (w.x_m - p.x_m).hypot(w.y_m - p.y_m) + 0.3 * wrap(goal.yaw_rad - p.yaw_rad).abs();
+        if m < self.route.best - 0.01 {
+            self.route.best = m;
+            self.route.since_best = 0;
+            return;
+        }
+        self.route.since_best += 1;
+        if self.route.since_best < DRIVE_STALL_TICKS || m < 0.05 {
+            return;
+        }
+        let fa = env.world.spec.room.free_area_in_world;
+        let c = [0.5 * (fa[0] + fa[2]), 0.5 * (fa[1] + fa[3])];
+        let (dx, dy) = (c[0] - p.x_m, c[1] - p.y_m);
+        let n = dx.hypot(dy).max(1e-9);
+        let back = clamp_to_free(
+            env,
+            Pose2 {
+                x_m: p.x_m + 0.35 * dx / n,
+                y_m: p.y_m + 0.35 * dy / n,
+                yaw_rad: goal.yaw_rad,
+            },
+        );
+        if self.cfg.trace {
+            eprintln!("    drive stalled at {p:?}: backing off to {back:?}");
+        }
+        self.route.points.insert(0, back);
+        self.route.turn_first = true;
+        self.route.best = f64::INFINITY;
+        self.route.since_best = 0;
+    }
+
     fn tuck(&self, env: &KitchenEnv, mode: GraspMode) -> ArmGoal {
         ArmGoal {
             ee: [0.36, 0.0, 1.02],
@@ -444,7 +501,11 @@ impl Expert {
             },
             roll: 0.0,
             grip: if env.targets.gripper > 0.5 { 1.0 } else { -1.0 },
-            torso: 0.4,
+            torso: if upper_door_open(env) {
+                TUCK_TORSO_UNDER_DOOR
+            } else {
+                0.4
+            },
         }
     }
 
@@ -1194,6 +1255,12 @@ impl Expert {
         st.world_from_station.apply(local)
     }
 
+    /// Whether a door at joint value `q` leaves the hand room to pass behind its free edge
+    /// (about 10 cm between the edge and the carcass).
+    fn door_gap(&self, sa: &super::layout::Articulation, q: f64) -> bool {
+        sa.size_m[1] * (q - sa.range[0]).abs().sin() >= 0.10
+    }
+
     fn door(&mut self, env: &KitchenEnv, i: usize, name: &str) -> [f32; action::DIM] {
         let mut a = [0.0f32; action::DIM];
         let Step::Articulate { open, .. } = env.task.subgoals[i].step else {
@@ -1224,8 +1291,28 @@ impl Expert {
         // low doors (the microwave) are closed reaching over their top edge with the hand
         // pointing down, from the free side (the hinge side may be a corner)
         let top = 0.5 * sa.size_m[2];
-        let over = !open && st.world_from_station.apply(sa.pos_in_station)[2] + top < 1.35;
+        let over = !open && door_top_z(st, sa) < LOW_DOOR_TOP_M;
         let over_b = [t + 0.045, s * push_r, top - 0.06];
+        // cornered closing (the hinge side is blocked): the hand reaches round the free edge
+        // and pushes near it, and the base follows that contact point at a fixed offset
+        let tip_push_b = [t + 0.045, s * (door_w - 0.10), hz];
+        let cornered_close = !open && !over && self.mem.door_cornered;
+        let follow_base = |qq: f64| -> Pose2 {
+            let c = st
+                .world_from_station
+                .apply_inverse(Self::door_point(st, sa, qq, tip_push_b));
+            let bx = (c[0] + CORNER_PUSH_FORWARD_M).max(0.55);
+            let by = c[1] + s * CORNER_PUSH_LATERAL_M;
+            let bw = st.world_from_station.apply([bx, by, 0.0]);
+            clamp_to_free(
+                env,
+                Pose2 {
+                    x_m: bw[0],
+                    y_m: bw[1],
+                    yaw_rad: face,
+                },
+            )
+        };
         let tangent_yaw = {
             let p0 = Self::door_point(st, sa, q, [0.0, 0.0, 0.0]);
             let p1 = Self::door_point(st, sa, q, [0.0, 1.0, 0.0]);
@@ -1275,6 +1362,12 @@ impl Expert {
                         Self::door_point(st, sa, q, front_b)
                     );
                 }
+                self.mem.door_cornered = (base.x_m - bw[0]).hypot(base.y_m - bw[1]) > 0.10;
+                let base = if !open && !over && self.mem.door_cornered {
+                    follow_base(q)
+                } else {
+                    base
+                };
                 self.mem.base_goal = Some(base);
                 self.mem.door_step = if open && qn < 0.35 { 0 } else { 1 };
                 self.goto(Stage::Drive);
@@ -1359,7 +1452,19 @@ impl Expert {
             }
             Stage::Actuate => {
                 // pull the handle along its arc to `pull_to`
-                let base = self.mem.base_goal.expect("planned");
+                let mut base = self.mem.base_goal.expect("planned");
+                if self.stage_ticks == 0 {
+                    self.mem.q_start = q;
+                }
+                if self.mem.door_cornered {
+                    // cornered: the base stands in front of the swing and backs away with the
+                    // handle, so the arm keeps its reach while the door comes toward it
+                    let h0 = Self::door_point(st, sa, self.mem.q_start, handle_b);
+                    let h = Self::door_point(st, sa, q, handle_b);
+                    base.x_m += h[0] - h0[0];
+                    base.y_m += h[1] - h0[1];
+                    base = clamp_to_free(env, base);
+                }
                 self.base_to(env, base, 0.3, &mut a);
                 let qc = (q + 0.12).min(pull_to + 0.05);
                 let target = Self::door_point(st, sa, qc, handle_b);
@@ -1375,6 +1480,8 @@ impl Expert {
                 // pulled far enough, too long, or the handle slipped out of the fingers
                 let lost = f[0] < 0.05 && f[1] < 0.05 && self.stage_ticks > 3;
                 if q >= pull_to || self.stage_ticks > 60 || lost {
+                    // a cornered base goes round and pushes from where the pull left it
+                    self.mem.base_goal = Some(base);
                     self.mem.door_step = 1;
                     self.mem.hold_ee = env.ee_in_base();
                     self.goto(Stage::Release);
@@ -1393,13 +1500,26 @@ impl Expert {
                 self.arm(env, &g, 0.5, &mut a);
                 if self.stage_ticks >= 4 {
                     self.mem.waypoints.clear();
-                    self.goto(Stage::GoAround);
+                    if open && !self.door_gap(sa, q) {
+                        // the handle slipped early and the door swung back: pull again
+                        self.mem.door_step = 0;
+                        self.retry(Stage::PreGrasp);
+                    } else {
+                        self.goto(Stage::GoAround);
+                    }
                 }
             }
             Stage::GoAround => {
                 // waypoints (door-local, at the current angle): out in front of the door, past
                 // its free edge, to the face to push
-                let base = self.mem.base_goal.expect("planned");
+                let mut base = self.mem.base_goal.expect("planned");
+                if cornered_close && self.mem.door_step <= 2 {
+                    // stand back while the hand crosses beyond the free edge, which at full
+                    // opening sticks out to the base's front
+                    base.x_m -= CORNER_CROSS_BACK_M * face.cos();
+                    base.y_m -= CORNER_CROSS_BACK_M * face.sin();
+                    base = clamp_to_free(env, base);
+                }
                 self.base_to(env, base, 0.3, &mut a);
                 let pts_b: Vec<[f64; 3]> = if open {
                     vec![
@@ -1407,6 +1527,15 @@ impl Expert {
                         [t + 0.14, s * (door_w + 0.10), hz],
                         [-0.10, s * (door_w + 0.10), hz],
                         [back_b[0] - 0.04, back_b[1], hz],
+                    ]
+                } else if cornered_close {
+                    // cross the door's plane well beyond its free edge, then slide in along
+                    // the front face
+                    vec![
+                        [-0.08, s * (door_w + 0.15), hz],
+                        [t + 0.10, s * (door_w + 0.10), hz],
+                        [t + 0.10, s * (door_w - 0.08), hz],
+                        [tip_push_b[0] - 0.015, tip_push_b[1], hz],
                     ]
                 } else if over {
                     vec![
@@ -1422,6 +1551,12 @@ impl Expert {
                 };
                 let k = (self.mem.door_step as usize).saturating_sub(1);
                 let k = k.min(pts_b.len() - 1);
+                if open && k < 2 && !self.door_gap(sa, q) {
+                    // knocked shut on the way round the free edge: pull it open again
+                    self.mem.door_step = 0;
+                    self.retry(Stage::PreGrasp);
+                    return self.hold(env);
+                }
                 let target = Self::door_point(st, sa, q, pts_b[k]);
                 let g = ArmGoal {
                     ee: env.to_base(target),
@@ -1443,7 +1578,9 @@ impl Expert {
             }
             Stage::Push => {
                 let mut base = self.mem.base_goal.expect("planned");
-                if !open && !over {
+                if cornered_close {
+                    base = follow_base(q);
+                } else if !open && !over {
                     // step in as the door closes (the contact point recedes toward the front)
                     let k = 0.28 * (1.0 - (q - lo) / (hi - lo)).clamp(0.0, 1.0);
                     base.x_m += k * face.cos();
@@ -1453,6 +1590,8 @@ impl Expert {
                 self.base_to(env, base, 0.3, &mut a);
                 let (qc, pb) = if open {
                     ((q + 0.15).min(hi + 0.1), back_b)
+                } else if cornered_close {
+                    ((q - 0.15).max(lo - 0.1), tip_push_b)
                 } else if over {
                     ((q - 0.15).max(lo - 0.1), over_b)
                 } else {
@@ -1778,6 +1917,40 @@ impl YawNow for super::layout::ObjectSpec {
 }
 
 /// Keep a base pose inside the free floor area (shrunk by the base radius and a margin).
+/// Cornered door closing: where the base stands relative to the contact near the free edge
+/// (station frame: out from the front, and toward the free side).
+const CORNER_PUSH_FORWARD_M: f64 = 0.62;
+const CORNER_PUSH_LATERAL_M: f64 = 0.33;
+/// Cornered closing: how much farther out the base stands while the hand crosses the door's
+/// plane beyond its free edge.
+const CORNER_CROSS_BACK_M: f64 = 0.15;
+
+/// Drive ticks without progress before the base backs off and turns in the open.
+const DRIVE_STALL_TICKS: u32 = 15;
+
+/// Torso lift of the driving pose while an upper-cabinet door stands open.
+const TUCK_TORSO_UNDER_DOOR: f64 = 0.1;
+
+/// Doors whose top edge is below this height are reached over the top (the microwave); the
+/// others are upper-cabinet doors that hang above the arm.
+const LOW_DOOR_TOP_M: f64 = 1.35;
+
+/// Height of a door's top edge in the world.
+fn door_top_z(st: &Station, a: &super::layout::Articulation) -> f64 {
+    st.world_from_station.apply(a.pos_in_station)[2] + 0.5 * a.size_m[2]
+}
+
+/// Whether any upper-cabinet door is open beyond 5 % of its range.
+fn upper_door_open(env: &KitchenEnv) -> bool {
+    env.world.spec.stations.iter().any(|st| {
+        st.articulations.iter().any(|a| {
+            a.kind == super::layout::ArticulationKind::Door
+                && door_top_z(st, a) >= LOW_DOOR_TOP_M
+                && env.articulation(&a.name) > 0.05
+        })
+    })
+}
+
 fn clamp_to_free(env: &KitchenEnv, p: Pose2) -> Pose2 {
     let fa = env.world.spec.room.free_area_in_world;
     let m = super::robot::BASE_RADIUS_M + 0.04;

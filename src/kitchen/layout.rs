@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::robot::{self, RobotSpec};
 
 /// Bumped whenever the same seed would give a different layout or MJCF.
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 
 /// Planar pose: position on the floor and heading about world +z.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -631,6 +631,10 @@ pub fn generate_spec(seed: u64) -> KitchenSpec {
         free_area_in_world,
     };
 
+    for st in &mut stations {
+        limit_door_swings(st, &room);
+    }
+
     let objects = place_objects(&stations, &mut rng);
 
     // Robot starts in the middle of the free area, facing a random direction.
@@ -658,6 +662,57 @@ pub fn generate_spec(seed: u64) -> KitchenSpec {
         stations,
         objects,
         robot,
+    }
+}
+
+/// Clearance that a door's panel and handle keep from the room walls at full opening: room
+/// for a hand to reach round the free edge of a door hinged beside a wall.
+pub const DOOR_WALL_CLEARANCE_M: f64 = 0.08;
+
+/// Shrink the opening range of doors that would swing into a room wall (a door hinged next to
+/// the south wall, at the end of a side wall): the open limit becomes the widest angle, in
+/// 5 mrad steps, at which every corner of the panel and of the handle keeps
+/// [`DOOR_WALL_CLEARANCE_M`] from the walls. Consumes no randomness.
+fn limit_door_swings(st: &mut Station, room: &Room) {
+    let pose = st.world_from_station;
+    for a in &mut st.articulations {
+        if a.kind != ArticulationKind::Door {
+            continue;
+        }
+        let s = -a.hinge_side; // the door extends from the hinge toward s * y (body)
+        let w = a.size_m[1];
+        let hy = a.handle_in_body[1];
+        let hx = DOOR_HANDLE_STANDOFF_M + 0.01; // handle capsule radius 1 cm
+        let corners = [
+            [0.0, 0.0],
+            [DOOR_M, 0.0],
+            [0.0, s * w],
+            [DOOR_M, s * w],
+            [hx, hy - 0.01],
+            [hx, hy + 0.01],
+        ];
+        let axis = if a.hinge_side > 0.0 { 1.0 } else { -1.0 };
+        let clear = |q: f64| {
+            let (sn, c) = (axis * q).sin_cos();
+            corners.iter().all(|b| {
+                let local = [
+                    a.pos_in_station[0] + c * b[0] - sn * b[1],
+                    a.pos_in_station[1] + sn * b[0] + c * b[1],
+                    0.0,
+                ];
+                let p = pose.apply(local);
+                let m = DOOR_WALL_CLEARANCE_M;
+                p[0] >= m && p[0] <= room.size_x_m - m && p[1] >= m && p[1] <= room.size_y_m - m
+            })
+        };
+        let hi = a.range[1];
+        let mut q = 0.0;
+        while q + 0.005 <= hi && clear(q + 0.005) {
+            q += 0.005;
+        }
+        if q < hi {
+            a.range[1] = q4(q);
+        }
     }
 }
 
