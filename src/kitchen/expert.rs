@@ -423,6 +423,9 @@ impl Expert {
             {
                 self.route.points.remove(0);
                 self.route.turn_first = false;
+                // progress is measured to the next point from here on
+                self.route.best = f64::INFINITY;
+                self.route.since_best = 0;
             } else {
                 break;
             }
@@ -2499,6 +2502,25 @@ mod tests {
             let (o, _) =
                 run_expert_episode(Arc::clone(&w), &t, 1, 0.0, &ExpertConfig::default()).unwrap();
             assert!(o.success, "{name} in kitchen 3: {o:?}");
+        }
+    }
+
+    #[test]
+    fn the_expert_recovers_in_cornered_and_cramped_kitchens() {
+        // close-cabinet 299: the door stands open by the south wall and the stance on its
+        // hinge side is 43 cm out of reach; open-cabinet 497: the pull backs the base away;
+        // pick-counter-to-microwave 152: the first turn catches a finger on the microwave and
+        // the drive stalls
+        for (name, kitchen, seed) in [
+            ("close-cabinet", 299, 3962023812499842551),
+            ("open-cabinet", 497, 3962023812499842565),
+            ("pick-counter-to-microwave", 152, 3962023812499842538),
+        ] {
+            let t = tasks::task(name).unwrap();
+            let (o, _) =
+                run_expert_episode(world(kitchen), &t, seed, 0.0, &ExpertConfig::default())
+                    .unwrap();
+            assert!(o.success, "{name} in kitchen {kitchen}: {o:?}");
         }
     }
 

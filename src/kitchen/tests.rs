@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use super::layout::Pose2;
+use super::layout::{Pose2, DOOR_M, DOOR_WALL_CLEARANCE_M};
 use super::robot::{self, FOREARM_M, SHOULDER_X_M, SHOULDER_Z0_M, UPPER_ARM_M, WRIST_TO_EE_M};
 use super::*;
 use crate::mujoco::{Data, Model};
@@ -298,6 +298,53 @@ fn cabinet_and_microwave_doors_swing_open_outward_on_their_hinges() {
                 "seed {seed}: {} did not close ({q})",
                 a.name
             );
+        }
+    }
+}
+
+#[test]
+fn doors_hinged_beside_a_wall_stop_short_of_it() {
+    // kitchens 5, 14 (cabinet) and 26, 34 (microwave) have a door hinged near the south wall
+    for seed in [5u64, 14, 26, 34] {
+        let spec = generate_spec(seed);
+        let (model, mut data) = load(&spec);
+        let room = &spec.room;
+        let limited: Vec<_> = spec
+            .articulations()
+            .filter(|a| a.kind == ArticulationKind::Door && a.range[1] < 1.7)
+            .collect();
+        assert!(
+            !limited.is_empty(),
+            "seed {seed}: no door limited by a wall"
+        );
+        for a in limited {
+            let q = push_joint(&model, &mut data, &a.joint, 3.0, 1.5);
+            assert!(
+                (q - a.range[1]).abs() < 0.03,
+                "seed {seed}: {} at {q}",
+                a.name
+            );
+            let body = model.body(&a.body).unwrap();
+            let (o, m) = (data.xpos(body), data.xmat(body));
+            let s = -a.hinge_side;
+            let edge = [DOOR_M, s * a.size_m[1], 0.0];
+            let edge_w = [
+                o[0] + m[0] * edge[0] + m[1] * edge[1],
+                o[1] + m[3] * edge[0] + m[4] * edge[1],
+            ];
+            let h = data.site_xpos(model.site(&a.handle_site).unwrap());
+            for p in [edge_w, [h[0], h[1]]] {
+                let gap = p[0]
+                    .min(room.size_x_m - p[0])
+                    .min(p[1])
+                    .min(room.size_y_m - p[1]);
+                assert!(
+                    gap > DOOR_WALL_CLEARANCE_M - 0.02,
+                    "seed {seed}: {} open at {q:.3} comes {gap:.3} m from a wall",
+                    a.name
+                );
+            }
+            push_joint(&model, &mut data, &a.joint, -3.0, 1.5);
         }
     }
 }
