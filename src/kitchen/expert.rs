@@ -708,6 +708,20 @@ impl Expert {
                     let dz = self.mem.grasp_ee[2] - self.mem.obj_at_plan[2];
                     [o[0], o[1], o[2] + dz]
                 };
+                // side grasps of deep objects stop with the palm short of the near face: the
+                // goal follows the object, so a palm touching it would chase it along the slab
+                let gp = match mode {
+                    GraspMode::Side => {
+                        let depth = depth_along(
+                            &ospec.shape,
+                            ospec.yaw_rad_now(env, oid.body),
+                            self.mem.approach_yaw,
+                        );
+                        let short = (depth + PALM_CLEARANCE_M - PALM_TO_EE_M).max(0.0);
+                        add(gp, scale(heading(self.mem.approach_yaw), -short))
+                    }
+                    GraspMode::TopDown => gp,
+                };
                 // thin objects: never below the planned height (the pad tips would press the
                 // straw into the slab), and frozen once the fingers close (a straw nudged by
                 // the first pad must not drag the hand after it)
@@ -1919,7 +1933,24 @@ impl YawNow for super::layout::ObjectSpec {
     }
 }
 
-/// Keep a base pose inside the free floor area (shrunk by the base radius and a margin).
+/// Distance from the palm's front face back from the ee site (between the pads).
+const PALM_TO_EE_M: f64 = super::robot::WRIST_TO_EE_M - 0.08;
+/// Gap kept between the palm and a side-grasped object's near face.
+const PALM_CLEARANCE_M: f64 = 0.008;
+
+/// Half extent of an object along the horizontal heading `yaw` (its footprint's support).
+fn depth_along(shape: &Shape, obj_yaw: f64, yaw: f64) -> f64 {
+    match shape {
+        Shape::Box { half_size_m } => {
+            let d = yaw - obj_yaw;
+            d.cos().abs() * half_size_m[0] + d.sin().abs() * half_size_m[1]
+        }
+        // straws: only the radius is known to face the palm (the axis may lie either way)
+        Shape::Capsule { radius_m, .. } => *radius_m,
+        other => other.footprint_radius_m(),
+    }
+}
+
 /// Cornered door closing: where the base stands relative to the contact near the free edge
 /// (station frame: out from the front, and toward the free side).
 const CORNER_PUSH_FORWARD_M: f64 = 0.62;
@@ -1954,6 +1985,7 @@ fn upper_door_open(env: &KitchenEnv) -> bool {
     })
 }
 
+/// Keep a base pose inside the free floor area (shrunk by the base radius and a margin).
 fn clamp_to_free(env: &KitchenEnv, p: Pose2) -> Pose2 {
     let fa = env.world.spec.room.free_area_in_world;
     let m = super::robot::BASE_RADIUS_M + 0.04;
@@ -2085,7 +2117,9 @@ fn pick_pose(
                     }
                     best
                 }
-                _ => face,
+                // round objects: any heading grips; prefer facing the station, but turn up to
+                // 35 degrees to keep a neighbour off the hand's path
+                _ => clear_approach(env, o, face),
             };
             // shoulder on the approach line through the object, 0.58 m from it
             let local = st.world_from_station.apply_inverse(o);
@@ -2109,6 +2143,55 @@ fn pick_pose(
             )
         }
     }
+}
+
+/// Half width of the corridor a side-grasping hand sweeps (palm 15 cm wide, and a margin).
+const HAND_CORRIDOR_M: f64 = 0.09;
+
+/// Clearance of the straight path by which a side-grasping hand comes in at heading `yaw` to
+/// the object at `o`: the least distance from another object on the same surface to the last
+/// 0.35 m of the path, less that object's footprint radius.
+fn approach_clearance(env: &KitchenEnv, o: [f64; 3], yaw: f64) -> f64 {
+    let h = heading(yaw);
+    env.world
+        .spec
+        .objects
+        .iter()
+        .filter_map(|other| {
+            let p = env.object_pos(&other.name);
+            let rel = [p[0] - o[0], p[1] - o[1]];
+            if (p[2] - o[2]).abs() > 0.15 || rel[0].hypot(rel[1]) < 1e-6 {
+                return None; // another surface, or the object itself
+            }
+            // distance to the segment from o back to o - 0.35 h
+            let t = (-(rel[0] * h[0] + rel[1] * h[1])).clamp(0.0, 0.35);
+            let c = [-h[0] * t, -h[1] * t];
+            let d = (rel[0] - c[0]).hypot(rel[1] - c[1]);
+            Some(d - other.shape.footprint_radius_m())
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Approach heading for a round object: `face` when its path is clear, else the heading
+/// within ±35° (5° steps, nearest first) with a clear path, else the clearest one.
+fn clear_approach(env: &KitchenEnv, o: [f64; 3], face: f64) -> f64 {
+    let mut best = (face, approach_clearance(env, o, face));
+    if best.1 >= HAND_CORRIDOR_M {
+        return face;
+    }
+    for k in 1..=7 {
+        for sign in [1.0, -1.0] {
+            let yaw = wrap(face + sign * k as f64 * 5f64.to_radians());
+            let c = approach_clearance(env, o, yaw);
+            if c >= HAND_CORRIDOR_M {
+                return yaw;
+            }
+            if c > best.1 {
+                best = (yaw, c);
+            }
+        }
+    }
+    best.0
 }
 
 /// Base pose and approach heading for placing at `spot` (object centre) in `region`.
