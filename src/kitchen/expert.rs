@@ -868,6 +868,17 @@ impl Expert {
                     GraspMode::TopDown => (release_z + self.mem.preplace_clear).max(1.12),
                     GraspMode::Side => (release_z + 0.02).max(self.mem.carry_from_z),
                 };
+                // an open upper-cabinet door stands out into the room at the height of its
+                // shelf: carry below its bottom edge until the base is nearly there
+                let carry_z = {
+                    let p = env.base_pose();
+                    let far = (p.x_m - base.x_m).hypot(p.y_m - base.y_m) > 0.30;
+                    if far && upper_door_open(env) {
+                        carry_z.min(CARRY_UNDER_DOOR_M)
+                    } else {
+                        carry_z
+                    }
+                };
                 // side grasps come out of enclosures: draw the hand in at a steady height
                 // first (moving the torso meanwhile dips the hand onto the enclosure's floor)
                 let drawn_in = mode == GraspMode::TopDown || env.ee_in_base()[0] < 0.5;
@@ -1961,6 +1972,10 @@ const CORNER_CROSS_BACK_M: f64 = 0.15;
 
 /// Drive ticks without progress before the base backs off and turns in the open.
 const DRIVE_STALL_TICKS: u32 = 15;
+
+/// Highest carry of the ee while an upper-cabinet door stands open and the base is still on
+/// its way (the door panels' bottom edges are at about 1.37 m).
+const CARRY_UNDER_DOOR_M: f64 = 1.2;
 
 /// Torso lift of the driving pose while an upper-cabinet door stands open.
 const TUCK_TORSO_UNDER_DOOR: f64 = 0.1;
