@@ -406,10 +406,11 @@ impl Expert {
     /// wall, cross the room, approach straight); true on arrival.
     fn drive(&mut self, env: &KitchenEnv, goal: Pose2, a: &mut [f32; action::DIM]) -> bool {
         if self.route.goal != Some(goal) {
+            let (points, turn_first) = plan_route(env, goal);
             self.route = Route {
                 goal: Some(goal),
-                points: plan_route(env, goal),
-                turn_first: false,
+                points,
+                turn_first,
                 best: f64::INFINITY,
                 since_best: 0,
             };
@@ -474,18 +475,7 @@ impl Expert {
         if self.route.since_best < DRIVE_STALL_TICKS || m < 0.05 {
             return;
         }
-        let fa = env.world.spec.room.free_area_in_world;
-        let c = [0.5 * (fa[0] + fa[2]), 0.5 * (fa[1] + fa[3])];
-        let (dx, dy) = (c[0] - p.x_m, c[1] - p.y_m);
-        let n = dx.hypot(dy).max(1e-9);
-        let back = clamp_to_free(
-            env,
-            Pose2 {
-                x_m: p.x_m + 0.35 * dx / n,
-                y_m: p.y_m + 0.35 * dy / n,
-                yaw_rad: goal.yaw_rad,
-            },
-        );
+        let back = back_off_point(env, goal.yaw_rad);
         if self.cfg.trace {
             eprintln!("    drive stalled at {p:?}: backing off to {back:?}");
         }
@@ -1970,6 +1960,9 @@ const CORNER_PUSH_LATERAL_M: f64 = 0.33;
 /// plane beyond its free edge.
 const CORNER_CROSS_BACK_M: f64 = 0.15;
 
+/// Heading change above which a short drive first backs off and turns in the open.
+const TURN_IN_OPEN_RAD: f64 = 0.8;
+
 /// Drive ticks without progress before the base backs off and turns in the open.
 const DRIVE_STALL_TICKS: u32 = 15;
 
@@ -2013,11 +2006,17 @@ fn clamp_to_free(env: &KitchenEnv, p: Pose2) -> Pose2 {
 
 /// Waypoints from the current base pose to `goal`: straight when both are close, otherwise back
 /// off from the current wall, cross at ≥ 0.95 m from the walls, approach the goal straight.
-fn plan_route(env: &KitchenEnv, goal: Pose2) -> Vec<Pose2> {
+/// A short move with a large turn first backs off toward the middle of the room and turns
+/// there (the arm, and whatever it holds, sweeps a 0.5 m circle that catches fixtures in a
+/// corner); the flag says so.
+fn plan_route(env: &KitchenEnv, goal: Pose2) -> (Vec<Pose2>, bool) {
     let p = env.base_pose();
     let d = (goal.x_m - p.x_m).hypot(goal.y_m - p.y_m);
     if d < 0.5 {
-        return vec![goal];
+        if wrap(goal.yaw_rad - p.yaw_rad).abs() > TURN_IN_OPEN_RAD {
+            return (vec![back_off_point(env, goal.yaw_rad), goal], true);
+        }
+        return (vec![goal], false);
     }
     let fa = env.world.spec.room.free_area_in_world;
     let inner = |x: f64, y: f64| -> Pose2 {
@@ -2041,7 +2040,24 @@ fn plan_route(env: &KitchenEnv, goal: Pose2) -> Vec<Pose2> {
         pts.push(b);
     }
     pts.push(goal);
-    pts
+    (pts, false)
+}
+
+/// A point 0.35 m from the base toward the middle of the free floor, with heading `yaw`.
+fn back_off_point(env: &KitchenEnv, yaw: f64) -> Pose2 {
+    let p = env.base_pose();
+    let fa = env.world.spec.room.free_area_in_world;
+    let c = [0.5 * (fa[0] + fa[2]), 0.5 * (fa[1] + fa[3])];
+    let (dx, dy) = (c[0] - p.x_m, c[1] - p.y_m);
+    let n = dx.hypot(dy).max(1e-9);
+    clamp_to_free(
+        env,
+        Pose2 {
+            x_m: p.x_m + 0.35 * dx / n,
+            y_m: p.y_m + 0.35 * dy / n,
+            yaw_rad: yaw,
+        },
+    )
 }
 
 /// The station whose regions hold point `p` (grown by 5 cm), else the one whose front centre is
