@@ -1498,8 +1498,17 @@ impl Expert {
                 // pulled far enough, too long, or the handle slipped out of the fingers
                 let lost = f[0] < 0.05 && f[1] < 0.05 && self.stage_ticks > 3;
                 if q >= pull_to || self.stage_ticks > 60 || lost {
-                    // a cornered base goes round and pushes from where the pull left it
-                    self.mem.base_goal = Some(base);
+                    // a cornered base goes round and pushes from where the pull left it, but
+                    // no more than CORNER_PULL_KEEP_M from its stance (farther back, the points
+                    // behind the free edge are out of reach)
+                    let b0 = self.mem.base_goal.expect("planned");
+                    let (dx, dy) = (base.x_m - b0.x_m, base.y_m - b0.y_m);
+                    let k = (CORNER_PULL_KEEP_M / dx.hypot(dy).max(1e-9)).min(1.0);
+                    self.mem.base_goal = Some(Pose2 {
+                        x_m: b0.x_m + k * dx,
+                        y_m: b0.y_m + k * dy,
+                        ..base
+                    });
                     self.mem.door_step = 1;
                     self.mem.hold_ee = env.ee_in_base();
                     self.goto(Stage::Release);
@@ -1633,9 +1642,21 @@ impl Expert {
                         env.pad_forces(None)
                     );
                 }
+                if self.stage_ticks == 0 {
+                    self.mem.q_start = q;
+                }
                 if done || self.stage_ticks > 90 {
                     self.mem.hold_ee = env.ee_in_base();
                     self.goto(Stage::Retreat);
+                } else if open && self.stage_ticks % PUSH_STALL_TICKS == 0 && self.stage_ticks > 0 {
+                    // an opening push that has not moved the door in 2 s is wedged (the door
+                    // swung shut under the hand on the way round): pull it open again
+                    if q - self.mem.q_start < 0.05 {
+                        self.mem.door_step = 0;
+                        self.retry(Stage::PreGrasp);
+                    } else {
+                        self.mem.q_start = q;
+                    }
                 }
             }
             Stage::Retreat => {
@@ -1956,6 +1977,10 @@ fn depth_along(shape: &Shape, obj_yaw: f64, yaw: f64) -> f64 {
 /// (station frame: out from the front, and toward the free side).
 const CORNER_PUSH_FORWARD_M: f64 = 0.62;
 const CORNER_PUSH_LATERAL_M: f64 = 0.33;
+/// Ticks an opening push may go without moving the door 0.05 rad.
+const PUSH_STALL_TICKS: u64 = 20;
+/// Cornered opening: how far from its stance the base stays after backing away with the handle.
+const CORNER_PULL_KEEP_M: f64 = 0.28;
 /// Cornered closing: how much farther out the base stands while the hand crosses the door's
 /// plane beyond its free edge.
 const CORNER_CROSS_BACK_M: f64 = 0.15;
