@@ -431,7 +431,7 @@ impl Expert {
                 break;
             }
         }
-        self.watch_stall(env, goal);
+        let settled = self.watch_stall(env, goal);
         let w = self.route.points.first().copied().unwrap_or(goal);
         if self.route.points.len() > 1 {
             // through a waypoint at full speed, already turning toward the final heading
@@ -451,7 +451,7 @@ impl Expert {
             a[1] = (vb[1] * vmax).clamp(-1.0, 1.0) as f32;
             false
         } else {
-            self.base_to(env, goal, 1.0, a)
+            self.base_to(env, goal, 1.0, a) || settled
         }
     }
 
@@ -461,19 +461,23 @@ impl Expert {
     /// Stall recovery for [`Expert::drive`]: when neither the distance to the next point nor
     /// the heading error has improved for [`DRIVE_STALL_TICKS`] (the arm caught on a fixture
     /// while the base turns beside it), back off 0.35 m toward the middle of the room, turn to
-    /// the goal heading there, and go on.
-    fn watch_stall(&mut self, env: &KitchenEnv, goal: Pose2) {
+    /// the goal heading there, and go on. A base that stalls within a few centimetres of the
+    /// goal (a finger resting on a counter's edge) counts as arrived: returns true.
+    fn watch_stall(&mut self, env: &KitchenEnv, goal: Pose2) -> bool {
         let p = env.base_pose();
         let w = self.route.points.first().copied().unwrap_or(goal);
         let m = (w.x_m - p.x_m).hypot(w.y_m - p.y_m) + 0.3 * wrap(goal.yaw_rad - p.yaw_rad).abs();
         if m < self.route.best - 0.01 {
             self.route.best = m;
             self.route.since_best = 0;
-            return;
+            return false;
         }
         self.route.since_best += 1;
-        if self.route.since_best < DRIVE_STALL_TICKS || m < 0.05 {
-            return;
+        if self.route.since_best < DRIVE_STALL_TICKS {
+            return false;
+        }
+        if m < 0.05 {
+            return self.route.points.len() <= 1;
         }
         let back = back_off_point(env, goal.yaw_rad);
         if self.cfg.trace {
@@ -483,6 +487,7 @@ impl Expert {
         self.route.turn_first = true;
         self.route.best = f64::INFINITY;
         self.route.since_best = 0;
+        false
     }
 
     fn tuck(&self, env: &KitchenEnv, mode: GraspMode) -> ArmGoal {
