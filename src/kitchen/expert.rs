@@ -455,9 +455,6 @@ impl Expert {
         }
     }
 
-    /// Arm pose for driving. The folded arm's elbow rides about 0.4 m above the shoulder; with
-    /// an upper-cabinet door open the torso goes down so the elbow passes under the door panel
-    /// (bottom edge about 1.45 m) when the base crosses the door's swing.
     /// Stall recovery for [`Expert::drive`]: when neither the distance to the next point nor
     /// the heading error has improved for [`DRIVE_STALL_TICKS`] (the arm caught on a fixture
     /// while the base turns beside it), back off 0.35 m toward the middle of the room, turn to
@@ -490,6 +487,9 @@ impl Expert {
         false
     }
 
+    /// Arm pose for driving. The folded arm's elbow rides about 0.4 m above the shoulder; with
+    /// an upper-cabinet door open the torso goes down so the elbow passes under the door panel
+    /// (bottom edge about 1.37 m) when the base crosses the door's swing.
     fn tuck(&self, env: &KitchenEnv, mode: GraspMode) -> ArmGoal {
         ArmGoal {
             ee: [0.36, 0.0, 1.02],
@@ -1267,21 +1267,8 @@ impl Expert {
         q: f64,
         p_body: [f64; 3],
     ) -> [f64; 3] {
-        let axis = if a.hinge_side > 0.0 { 1.0 } else { -1.0 };
-        let th = axis * q;
-        let (s, c) = th.sin_cos();
-        let local = [
-            a.pos_in_station[0] + c * p_body[0] - s * p_body[1],
-            a.pos_in_station[1] + s * p_body[0] + c * p_body[1],
-            a.pos_in_station[2] + p_body[2],
-        ];
-        st.world_from_station.apply(local)
-    }
-
-    /// Whether a door at joint value `q` leaves the hand room to pass behind its free edge
-    /// (about 10 cm between the edge and the carcass).
-    fn door_gap(&self, sa: &super::layout::Articulation, q: f64) -> bool {
-        sa.size_m[1] * (q - sa.range[0]).abs().sin() >= 0.10
+        st.world_from_station
+            .apply(a.door_point_in_station(q, p_body))
     }
 
     fn door(&mut self, env: &KitchenEnv, i: usize, name: &str) -> [f32; action::DIM] {
@@ -1532,7 +1519,7 @@ impl Expert {
                 self.arm(env, &g, 0.5, &mut a);
                 if self.stage_ticks >= 4 {
                     self.mem.waypoints.clear();
-                    if open && !self.door_gap(sa, q) {
+                    if open && !door_gap(sa, q) {
                         // the handle slipped early and the door swung back: pull again
                         self.mem.door_step = 0;
                         self.retry(Stage::PreGrasp);
@@ -1583,7 +1570,7 @@ impl Expert {
                 };
                 let k = (self.mem.door_step as usize).saturating_sub(1);
                 let k = k.min(pts_b.len() - 1);
-                if open && k < 2 && !self.door_gap(sa, q) {
+                if open && k < 2 && !door_gap(sa, q) {
                     // knocked shut on the way round the free edge: pull it open again
                     self.mem.door_step = 0;
                     self.retry(Stage::PreGrasp);
@@ -2006,6 +1993,12 @@ const TUCK_TORSO_UNDER_DOOR: f64 = 0.1;
 /// Doors whose top edge is below this height are reached over the top (the microwave); the
 /// others are upper-cabinet doors that hang above the arm.
 const LOW_DOOR_TOP_M: f64 = 1.35;
+
+/// Whether a door at joint value `q` leaves the hand room to pass behind its free edge
+/// (about 10 cm between the edge and the carcass).
+fn door_gap(sa: &super::layout::Articulation, q: f64) -> bool {
+    sa.size_m[1] * (q - sa.range[0]).abs().sin() >= 0.10
+}
 
 /// Height of a door's top edge in the world.
 fn door_top_z(st: &Station, a: &super::layout::Articulation) -> f64 {

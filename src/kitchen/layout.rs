@@ -220,6 +220,18 @@ impl Articulation {
     pub fn normalised(&self, q: f64) -> f64 {
         (q - self.range[0]) / (self.range[1] - self.range[0])
     }
+
+    /// Doors: a point given in the door body's frame, in the station frame with the hinge at
+    /// joint value `q` (the hinge axis is +z for `hinge_side` > 0, −z otherwise, as in the MJCF).
+    pub fn door_point_in_station(&self, q: f64, p_body: [f64; 3]) -> [f64; 3] {
+        let axis = if self.hinge_side > 0.0 { 1.0 } else { -1.0 };
+        let (s, c) = (axis * q).sin_cos();
+        [
+            self.pos_in_station[0] + c * p_body[0] - s * p_body[1],
+            self.pos_in_station[1] + s * p_body[0] + c * p_body[1],
+            self.pos_in_station[2] + p_body[2],
+        ]
+    }
 }
 
 /// Kind-specific dimensions of a station, in its frame.
@@ -691,16 +703,9 @@ fn limit_door_swings(st: &mut Station, room: &Room) {
             [hx, hy - 0.01],
             [hx, hy + 0.01],
         ];
-        let axis = if a.hinge_side > 0.0 { 1.0 } else { -1.0 };
         let clear = |q: f64| {
-            let (sn, c) = (axis * q).sin_cos();
             corners.iter().all(|b| {
-                let local = [
-                    a.pos_in_station[0] + c * b[0] - sn * b[1],
-                    a.pos_in_station[1] + sn * b[0] + c * b[1],
-                    0.0,
-                ];
-                let p = pose.apply(local);
+                let p = pose.apply(a.door_point_in_station(q, [b[0], b[1], 0.0]));
                 let m = DOOR_WALL_CLEARANCE_M;
                 p[0] >= m && p[0] <= room.size_x_m - m && p[1] >= m && p[1] <= room.size_y_m - m
             })
