@@ -48,6 +48,7 @@ fn main() -> anyhow::Result<()> {
                         noise: &noise,
                         u,
                         clean_rows: 0,
+                        weight: 1.0,
                     };
                     *s +=
                         model.flow_loss(&p, None, &mut acts, &inputs, &BankTokens::empty(), &ft)?;

@@ -152,6 +152,7 @@ mod tests {
             label: TrajectoryLabel::Nominal,
             failure_tick: None,
             off_label_ticks: Vec::new(),
+            success_tick: None,
         }
     }
 

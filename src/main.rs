@@ -166,6 +166,10 @@ enum Command {
         /// (the expert's recovery is recorded; the push's ticks are off-label)
         #[arg(long, default_value_t = 0.0)]
         recovery_rate: f64,
+        /// ticks recorded after the task succeeds while the expert finishes its last subgoal
+        /// (49 = H − 1: every chunk window that starts before the success has real targets)
+        #[arg(long, default_value_t = 0)]
+        continue_ticks: usize,
         /// distinct training kitchens per task
         #[arg(long, default_value_t = 70)]
         kitchens: usize,
@@ -631,6 +635,7 @@ fn run(cli: Cli) -> Result<()> {
             noise,
             burst_rate,
             recovery_rate,
+            continue_ticks,
             kitchens,
             config,
             sets,
@@ -643,6 +648,7 @@ fn run(cli: Cli) -> Result<()> {
                 burst_rate_per_tick: burst_rate,
                 kitchens_per_task: kitchens,
                 recovery_rate,
+                continue_ticks,
                 ..Default::default()
             };
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;

@@ -48,6 +48,17 @@ pub struct CollectConfig {
     /// The impulse's ticks are off-label.
     #[serde(skip_serializing_if = "is_zero")]
     pub recovery_rate: f64,
+    /// Ticks recorded after the task succeeds, while the expert finishes its last subgoal
+    /// (`Expert::act_past_success`; no noise). With H − 1 of them every chunk window that
+    /// starts before the success has real targets; without them targets past the end repeat
+    /// the last action (a drive that keeps going past its goal). The trajectory's
+    /// `success_tick` marks where they begin.
+    #[serde(skip_serializing_if = "is_zero_usize")]
+    pub continue_ticks: usize,
+}
+
+fn is_zero_usize(x: &usize) -> bool {
+    *x == 0
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -65,6 +76,7 @@ impl Default for CollectConfig {
             kitchens_per_task: 70,
             chunk_len: 50,
             recovery_rate: 0.0,
+            continue_ticks: 0,
         }
     }
 }
@@ -143,6 +155,17 @@ pub fn demonstrate(
         return Ok((None, ticks));
     }
     let n = observations.len() as u64;
+    let success_tick = (cfg.continue_ticks > 0).then_some(n);
+    for _ in 0..cfg.continue_ticks {
+        let obs = env.observe();
+        let a = expert.act_past_success(&env);
+        if !env.step_past_end(&a)? {
+            // diverged while finishing: keep what was recorded before
+            break;
+        }
+        observations.push(obs);
+        actions.push(a.to_vec());
+    }
     Ok((
         Some(Trajectory {
             task: task.name.to_string(),
@@ -155,6 +178,7 @@ pub fn demonstrate(
             label: TrajectoryLabel::Nominal,
             failure_tick: None,
             off_label_ticks,
+            success_tick,
         }),
         ticks,
     ))
@@ -329,5 +353,68 @@ mod tests {
         // the key the pipeline stores stays what it was when the rate is 0
         let json = serde_json::to_string(&plain).unwrap();
         assert!(!json.contains("recovery_rate"), "{json}");
+    }
+
+    #[test]
+    fn demonstrations_recorded_past_the_success_show_the_expert_finishing() {
+        let env_cfg = EnvConfig::default();
+        let plain = CollectConfig::default();
+        let longer = CollectConfig {
+            continue_ticks: 49,
+            ..CollectConfig::default()
+        };
+        let speed = |o: &checkvla_obs::Observation| {
+            let v = o.proprio.base_vel;
+            (v[0] * v[0] + v[1] * v[1]).sqrt()
+        };
+        for name in ["navigate-to-sink", "open-drawer"] {
+            let task = crate::kitchen::tasks::task(name).unwrap();
+            let k = host_kitchens(&task, Split::Train, 1)[0];
+            let world = Arc::new(crate::kitchen::world::KitchenWorld::build(k).unwrap());
+            let (a, ta) = demonstrate(Arc::clone(&world), &task, 0, &plain, &env_cfg).unwrap();
+            let (b, tb) = demonstrate(Arc::clone(&world), &task, 0, &longer, &env_cfg).unwrap();
+            let (a, b) = (a.expect("expert succeeds"), b.expect("expert succeeds"));
+            let n = a.actions.len();
+            assert_eq!(ta, tb, "{name}: the episode's length is the success tick");
+            assert_eq!(a.success_tick, None);
+            assert_eq!(b.success_tick, Some(n as u64));
+            assert_eq!(a.window_starts(), n);
+            assert_eq!(
+                b.window_starts(),
+                n,
+                "{name}: windows start before the success"
+            );
+            // identical up to the success, then 49 more recorded ticks
+            assert_eq!(a.actions[..], b.actions[..n]);
+            assert_eq!(a.observations[..], b.observations[..n]);
+            assert_eq!((b.actions.len(), b.observations.len()), (n + 49, n + 49));
+            let last = b.observations.last().unwrap();
+            match name {
+                "navigate-to-sink" => {
+                    // the drive settles: it was still moving when the predicate first held
+                    let at_success = speed(&b.observations[n]);
+                    assert!(at_success > 0.05, "{name}: {at_success}");
+                    assert!(
+                        speed(last) < 0.02,
+                        "{name}: still moving at {}",
+                        speed(last)
+                    );
+                }
+                _ => {
+                    // the drawer goes on to its stop, past the 95 % of the predicate
+                    let drawer = |o: &checkvla_obs::Observation| {
+                        o.entities
+                            .iter()
+                            .filter(|e| e.category == "drawer handle")
+                            .map(|e| e.state)
+                            .fold(0.0f32, f32::max)
+                    };
+                    let (s0, s1) = (drawer(&b.observations[n]), drawer(last));
+                    assert!(s1 > s0 && s1 > 0.97, "{name}: drawer {s0} -> {s1}");
+                }
+            }
+        }
+        let json = serde_json::to_string(&plain).unwrap();
+        assert!(!json.contains("continue_ticks"), "{json}");
     }
 }

@@ -127,6 +127,7 @@ pub fn handover_episode(
         label: TrajectoryLabel::Nominal,
         failure_tick: None,
         off_label_ticks: (0..handover).collect(),
+        success_tick: None,
     }))
 }
 

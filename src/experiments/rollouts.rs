@@ -92,6 +92,7 @@ where
         label,
         failure_tick: (!result.success).then_some(result.ticks),
         off_label_ticks: Vec::new(),
+        success_tick: None,
     };
     Ok((traj, result))
 }

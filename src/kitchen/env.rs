@@ -910,6 +910,21 @@ impl KitchenEnv {
         Ok(events)
     }
 
+    /// One more tick after the episode ended (demonstrations record the expert finishing its
+    /// last subgoal past the success): the physics, the tick and the task state advance as in
+    /// [`Self::step`], and the status stays what it was. Returns false, with the status set to
+    /// `SimUnstable`, when the physics diverged.
+    pub fn step_past_end(&mut self, a: &[f32]) -> Result<bool> {
+        let ended = self.status;
+        self.status = Status::Running;
+        let r = self.step(a);
+        if self.status == Status::SimUnstable {
+            return r.map(|_| false);
+        }
+        self.status = ended;
+        r.map(|_| true)
+    }
+
     /// The head camera (visibility of entities is decided by its rays).
     pub fn head_camera(&self) -> &RayCamera {
         &self.head_cam

@@ -312,6 +312,24 @@ impl Expert {
         let Some(i) = cur else {
             return self.hold(env);
         };
+        self.act_subgoal(env, i)
+    }
+
+    /// After the task has succeeded: what the last subgoal's controller does next. The
+    /// success predicates hold before the expert's own targets are reached (a base within
+    /// 15 cm of its goal, a drawer 95 % open), and the controller goes on to finish: the base
+    /// settles on its goal pose, the drawer reaches its stop, the hand lets go and retreats.
+    /// Demonstrations record this, so chunk targets that run past the success are real
+    /// actions. Before any subgoal was acted on, the expert holds.
+    pub fn act_past_success(&mut self, env: &KitchenEnv) -> [f32; action::DIM] {
+        match self.subgoal {
+            Some(i) => self.act_subgoal(env, i),
+            None => self.hold(env),
+        }
+    }
+
+    /// One tick of subgoal `i`'s controller.
+    fn act_subgoal(&mut self, env: &KitchenEnv, i: usize) -> [f32; action::DIM] {
         let step = env.task.subgoals[i].step;
         let a = match step {
             Step::Navigate { .. } => self.navigate(env, i),

@@ -265,9 +265,23 @@ pub struct Trajectory {
     /// so policy training samples only such windows. Sorted; empty for most trajectories.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub off_label_ticks: Vec<u64>,
+    /// Demonstrations recorded past their success: the tick the task succeeded at. From it on
+    /// the expert goes on finishing its last subgoal (a drive settles on its goal pose, a
+    /// drawer is pulled to its stop, the hand retreats), so a chunk target that runs past the
+    /// success holds what the expert did instead of its last action repeated. Policy training
+    /// starts windows before this tick only. None: the trajectory ends where its episode did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub success_tick: Option<u64>,
 }
 
 impl Trajectory {
+    /// Ticks at which a training chunk window may start: every recorded tick, or those before
+    /// `success_tick`.
+    pub fn window_starts(&self) -> usize {
+        let n = self.observations.len().min(self.actions.len());
+        self.success_tick.map_or(n, |s| n.min(s as usize))
+    }
+
     /// Whether `actions[t..t + len]` contains no off-label tick.
     pub fn window_on_label(&self, t: u64, len: u64) -> bool {
         let i = self.off_label_ticks.partition_point(|&x| x < t);

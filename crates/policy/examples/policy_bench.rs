@@ -167,6 +167,7 @@ fn main() {
                 label: TrajectoryLabel::Nominal,
                 failure_tick: None,
                 off_label_ticks: Vec::new(),
+                success_tick: None,
             }
         })
         .collect();

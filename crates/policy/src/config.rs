@@ -49,6 +49,41 @@ pub struct PolicyConfig {
     /// rate command has taken the robot by each position) instead of per-tick values; see
     /// `ActionNormalizer`. Ascending, each < action_dim. Empty: every channel per tick.
     pub cumulative_channels: Vec<usize>,
+    /// What the denoising heads output: the velocity (default) or the clean chunk, from which
+    /// the velocity is derived. Left out of the serialised config when it is the default.
+    #[serde(skip_serializing_if = "Prediction::is_velocity")]
+    pub prediction: Prediction,
+}
+
+/// The quantity the denoising heads regress. Both give the sampler a velocity v(y, u); the
+/// training loss is the same velocity loss (Eq. S2) either way.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Prediction {
+    /// v_θ(y, u) directly (π0; Eq. S1-S2).
+    #[default]
+    Velocity,
+    /// The clean chunk Â_θ(y, u); v = (Â − y) / max(1 − u, [`SAMPLE_MIN_GAP`]). The heads need
+    /// not carry the noise through the network, which at u ≈ 0 is most of a velocity target
+    /// (x-prediction, as in Li and He 2025, "Back to Basics: Let Denoising Generative Models
+    /// Denoise"). On the Euler grid 1 − u ≥ Δu, so the clamp acts in training only.
+    Sample,
+}
+
+/// Floor of 1 − u in the sample → velocity map (it bounds the map's gain near the data).
+pub const SAMPLE_MIN_GAP: f64 = 0.05;
+
+impl Prediction {
+    pub fn is_velocity(&self) -> bool {
+        *self == Prediction::Velocity
+    }
+    /// The gain s of v = (head − y) · s (Sample), or None (Velocity: v = head).
+    pub fn sample_gain(self, u: f64) -> Option<f64> {
+        match self {
+            Prediction::Velocity => None,
+            Prediction::Sample => Some(1.0 / (1.0 - u).max(SAMPLE_MIN_GAP)),
+        }
+    }
 }
 
 impl Default for PolicyConfig {
@@ -73,6 +108,7 @@ impl Default for PolicyConfig {
             max_bank_entries: 8,
             time_dim: 32,
             cumulative_channels: Vec::new(),
+            prediction: Prediction::Velocity,
         }
     }
 }
@@ -181,6 +217,10 @@ pub struct PolicyTrainConfig {
     pub flow_samples: usize,
     /// How the flow time u of a sample is drawn.
     pub time_sampling: TimeSampling,
+    /// How a sample's velocity loss is weighted by its flow time (left out of the serialised
+    /// config when uniform).
+    #[serde(skip_serializing_if = "LossWeighting::is_uniform")]
+    pub loss_weighting: LossWeighting,
     /// Worker threads for the per-sample forward/backward (results do not depend on it).
     pub threads: usize,
 }
@@ -196,6 +236,33 @@ pub enum TimeSampling {
     /// noisy end, where the velocity field must commit to the observation's chunk, and none
     /// in the last 0.1 % before the data, where the target is dominated by the noise.
     Beta,
+}
+
+/// Weight of a training sample's velocity loss as a function of its flow time u.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossWeighting {
+    /// 1 for every u (Eq. S2).
+    #[default]
+    Uniform,
+    /// max(1 − u, [`SAMPLE_MIN_GAP`])²: the squared error of the implied clean chunk
+    /// Â = y + (1 − u) v (an x-loss). It moves the weight from nearly clean chunks, where the
+    /// target is mostly the noise, to noisy ones, where the chunk must be read from the
+    /// observation.
+    Sample,
+}
+
+impl LossWeighting {
+    pub fn is_uniform(&self) -> bool {
+        *self == LossWeighting::Uniform
+    }
+    /// The factor on the loss of a sample at flow time u.
+    pub fn weight(self, u: f64) -> f64 {
+        match self {
+            LossWeighting::Uniform => 1.0,
+            LossWeighting::Sample => (1.0 - u).max(SAMPLE_MIN_GAP).powi(2),
+        }
+    }
 }
 
 impl TimeSampling {
@@ -237,6 +304,7 @@ impl Default for PolicyTrainConfig {
             ema_decay: 0.999,
             flow_samples: 1,
             time_sampling: TimeSampling::Uniform,
+            loss_weighting: LossWeighting::Uniform,
             threads: 2,
         }
     }

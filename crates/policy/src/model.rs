@@ -282,6 +282,7 @@ impl PolicyModel {
             dt1s: Buf::new(c * N_EXPERTS),
             dt1: Buf::new(c * N_EXPERTS),
             dvout: [0, 1].map(|e| Buf::new(pc(e) * n_tok)),
+            out_gain: 1.0,
         }
     }
 
@@ -532,6 +533,8 @@ impl PolicyModel {
         };
         let ta = split.total();
         let tp = pa.tp;
+        let gain = cfg.prediction.sample_gain(u.to_f64()).map(T::from_f64);
+        ea.out_gain = gain.map_or(1.0, |s| s.to_f64());
         let key = u.to_f64().to_bits();
         if !self.restore_time(ea, key) {
             self.time_emb.forward(ea.temb.mat_mut(td, 1), &[u]);
@@ -635,11 +638,16 @@ impl PolicyModel {
                     zo.rb().subcols(off + b * te1 + 1, n_tok),
                 );
                 let o = ea.vout[e].slice(pc * n_tok);
+                let y = ys[b];
                 for j in 0..n_tok {
                     for k in 0..cfg.patch {
                         let h = j * cfg.patch + k;
                         for ch in 0..x.channels {
-                            v[h * m + x.c0 + ch] = o[j * pc + k * x.channels + ch];
+                            let (i, out) = (h * m + x.c0 + ch, o[j * pc + k * x.channels + ch]);
+                            v[i] = match gain {
+                                Some(s) => (out - y[i]) * s,
+                                None => out,
+                            };
                         }
                     }
                 }
@@ -713,6 +721,8 @@ impl PolicyModel {
         let split = self.split();
         let ta = split.total();
         let tp = pa.tp;
+        // dv/d(head) of the last forward: 1 (velocity) or the sample gain
+        let gain = T::from_f64(ea.out_gain);
         fill_zero(ea.dzo.mat_mut(c, ta));
         fill_zero(ea.dza.mat_mut(c, ta));
         fill_zero(ea.dcond.mat_mut(c, N_EXPERTS));
@@ -727,7 +737,7 @@ impl PolicyModel {
                     for k in 0..cfg.patch {
                         let h = j * cfg.patch + k;
                         for ch in 0..x.channels {
-                            d[j * pc + k * x.channels + ch] = dv[h * m + x.c0 + ch];
+                            d[j * pc + k * x.channels + ch] = dv[h * m + x.c0 + ch] * gain;
                         }
                     }
                 }
@@ -989,7 +999,9 @@ impl PolicyModel {
                 noise,
                 u,
                 clean_rows,
+                weight,
             } = *target;
+            let weight = weight as f64;
             let ut = T::from_f64(u as f64);
             for i in 0..h * m {
                 let (a, e) = (T::from_f64(actions[i] as f64), T::from_f64(noise[i] as f64));
@@ -1015,8 +1027,8 @@ impl PolicyModel {
                         let i = hh * m + ch;
                         let target = actions[i] as f64 - noise[i] as f64;
                         let d = v[i].to_f64() - target;
-                        loss += d * d / n;
-                        dv[i] = T::from_f64(2.0 * d / n);
+                        loss += weight * d * d / n;
+                        dv[i] = T::from_f64(2.0 * weight * d / n);
                     }
                 }
             }
@@ -1039,6 +1051,8 @@ pub struct FlowTarget<'a> {
     pub noise: &'a [f32],
     pub u: f32,
     pub clean_rows: usize,
+    /// Factor on this sample's loss (1: the plain velocity loss; see `LossWeighting`).
+    pub weight: f32,
 }
 
 /// Prefix caches of one call (see [`PolicyModel::prefix_forward`]).
@@ -1113,6 +1127,8 @@ pub struct ExpertActs<T> {
     pub dt1s: Buf<T>,               // (C, 2) scratch
     pub dt1: Buf<T>,                // (C, 2) scratch
     pub dvout: [Buf<T>; N_EXPERTS], // (patch ch_e, n_tok) scratch
+    /// dv/d(head output) of the last forward: 1, or the sample gain (`Prediction::Sample`).
+    pub out_gain: f64,
 }
 
 /// The memo of [`ExpertActs::time_memo`]: flow time (f64 bits) → the conditioning and every
@@ -1165,6 +1181,7 @@ fn fill_from<T: Scalar>(dst: &mut [T], src: &[f32]) {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::config::Prediction;
     use checkvla_nn::gradcheck::{check_gradient, Tolerance};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
@@ -1190,6 +1207,7 @@ pub(crate) mod tests {
             max_bank_entries: 2,
             time_dim: 4,
             cumulative_channels: Vec::new(),
+            prediction: Prediction::Velocity,
         }
     }
 
@@ -1204,7 +1222,20 @@ pub(crate) mod tests {
     }
 
     fn check_whole_model(bank_entries: usize, clean_rows: usize) {
-        let cfg = tiny_config();
+        check_whole_model_with(bank_entries, clean_rows, Prediction::Velocity, 0.37, 1.0);
+    }
+
+    fn check_whole_model_with(
+        bank_entries: usize,
+        clean_rows: usize,
+        prediction: Prediction,
+        u: f32,
+        weight: f32,
+    ) {
+        let cfg = PolicyConfig {
+            prediction,
+            ..tiny_config()
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let mut store = ParamStore::<f64>::new();
         let model = PolicyModel::new(&mut store, &cfg).unwrap();
@@ -1226,8 +1257,9 @@ pub(crate) mod tests {
         let target = FlowTarget {
             actions: &actions,
             noise: &noise,
-            u: 0.37,
+            u,
             clean_rows,
+            weight,
         };
         let mut acts = model.acts::<f64>(8);
         store.zero_grad();
@@ -1288,6 +1320,81 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn sample_prediction_backward_matches_finite_differences() {
+        // unclamped and clamped (1 - u < SAMPLE_MIN_GAP) sample gain, a weighted loss
+        check_whole_model_with(1, 0, Prediction::Sample, 0.37, 0.4);
+        check_whole_model_with(2, 1, Prediction::Sample, 0.98, 1.0);
+    }
+
+    #[test]
+    fn sample_prediction_maps_the_head_output_to_the_velocity_toward_it() {
+        // v = (Â − y) / (1 − u): one Euler step of length 1 − u from y lands on the head's
+        // output, whatever y is.
+        let cfg = PolicyConfig {
+            prediction: Prediction::Sample,
+            ..tiny_config()
+        };
+        let vel = PolicyConfig {
+            prediction: Prediction::Velocity,
+            ..tiny_config()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut store = ParamStore::<f64>::new();
+        let model = PolicyModel::new(&mut store, &cfg).unwrap();
+        store.init(&mut rng);
+        let mut store_v = ParamStore::<f64>::new();
+        let model_v = PolicyModel::new(&mut store_v, &vel).unwrap();
+        store_v.values_mut().copy_from_slice(store.values());
+        let inputs = random_inputs(&cfg, 2, &mut rng);
+        let bank = BankTokens::empty();
+        let n = cfg.horizon * cfg.action_dim;
+        let proprio: Vec<f64> = inputs.proprio.iter().map(|&x| x as f64).collect();
+        let u = 0.3;
+        let mut heads = Vec::new();
+        for trial in 0..2 {
+            let y: Vec<f64> = (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let (mut v, mut o) = (vec![0.0; n], vec![0.0; n]);
+            let mut acts = model.acts::<f64>(2);
+            model
+                .prefix_forward(&store.params(), &mut acts.prefix, &inputs, &bank)
+                .unwrap();
+            model.expert_forward(
+                &store.params(),
+                &acts.prefix,
+                &mut acts.expert,
+                &proprio,
+                &y,
+                u,
+                &mut v,
+            );
+            let mut acts_v = model_v.acts::<f64>(2);
+            let pv = store_v.params();
+            model_v
+                .prefix_forward(&pv, &mut acts_v.prefix, &inputs, &bank)
+                .unwrap();
+            model_v.expert_forward(
+                &pv,
+                &acts_v.prefix,
+                &mut acts_v.expert,
+                &proprio,
+                &y,
+                u,
+                &mut o,
+            );
+            let landed: Vec<f64> = (0..n).map(|i| y[i] + (1.0 - u) * v[i]).collect();
+            for i in 0..n {
+                assert!((landed[i] - o[i]).abs() < 1e-12, "trial {trial} entry {i}");
+            }
+            heads.push(o);
+        }
+        // the head output depends on y (it is a denoiser), but v is not the head output
+        assert!(heads[0]
+            .iter()
+            .zip(&heads[1])
+            .any(|(a, b)| (a - b).abs() > 1e-6));
+    }
+
+    #[test]
     fn shared_prefix_flow_samples_equal_the_sum_of_single_ones() {
         let cfg = tiny_config();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -1313,6 +1420,7 @@ pub(crate) mod tests {
                 noise,
                 u,
                 clean_rows,
+                weight: 1.0,
             })
             .collect();
         let mut acts = model.acts::<f64>(8);

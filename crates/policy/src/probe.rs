@@ -403,6 +403,7 @@ mod tests {
             label,
             failure_tick: (!success).then_some(9),
             off_label_ticks: Vec::new(),
+            success_tick: None,
         };
         let perturbed = |benign| TrajectoryLabel::Perturbed {
             family: "impulse".into(),

@@ -401,7 +401,7 @@ pub fn train_policy_from(
         .zip(&lens)
         .enumerate()
         .flat_map(|(i, (d, &n))| {
-            (0..n)
+            (0..n.min(d.window_starts()))
                 .filter(move |&t| d.window_on_label(t as u64, h as u64))
                 .map(move |t| (i, t))
         })
@@ -530,6 +530,7 @@ pub fn train_policy_from(
                                     noise: &f.noise,
                                     u: f.u,
                                     clean_rows: f.clean_rows,
+                                    weight: cfg.loss_weighting.weight(f.u as f64) as f32,
                                 })
                                 .collect();
                             loss += model.flow_loss_multi(

@@ -8,8 +8,8 @@ use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory, T
 use checkvla_policy::policy::ChunkRequest;
 use checkvla_policy::train::{banks_at, trajectory_features};
 use checkvla_policy::{
-    chunk_target, train_policy, ActionNormalizer, CheckVlaPolicy, PolicyCheckpoint, PolicyConfig,
-    PolicyError, PolicyRuntimeConfig, PolicyTrainConfig,
+    chunk_target, train_policy, ActionNormalizer, CheckVlaPolicy, LossWeighting, PolicyCheckpoint,
+    PolicyConfig, PolicyError, PolicyRuntimeConfig, PolicyTrainConfig, Prediction,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -99,6 +99,7 @@ fn synthetic_demo(seed: u64, t_len: usize) -> Trajectory {
         label: TrajectoryLabel::Nominal,
         failure_tick: None,
         off_label_ticks: Vec::new(),
+        success_tick: None,
     }
 }
 
@@ -201,18 +202,30 @@ fn empty_bank(policy: &CheckVlaPolicy) -> KeyframeBank {
 #[test]
 fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() {
     // per-tick channels, and rate channels modelled as running sums over the chunk
-    train_and_check_against_the_mean_action(&[]);
-    train_and_check_against_the_mean_action(&[0, 1, 2]);
+    train_and_check_against_the_mean_action(&[], Prediction::Velocity, LossWeighting::Uniform);
+    train_and_check_against_the_mean_action(
+        &[0, 1, 2],
+        Prediction::Velocity,
+        LossWeighting::Uniform,
+    );
+    // heads that predict the clean chunk, trained on the implied chunk's squared error
+    train_and_check_against_the_mean_action(&[], Prediction::Sample, LossWeighting::Sample);
 }
 
-fn train_and_check_against_the_mean_action(cumulative: &[usize]) {
+fn train_and_check_against_the_mean_action(
+    cumulative: &[usize],
+    prediction: Prediction,
+    loss_weighting: LossWeighting,
+) {
     let demos: Vec<Trajectory> = (0..24).map(|s| synthetic_demo(100 + s, 60)).collect();
     let held_out: Vec<Trajectory> = (0..6).map(|s| synthetic_demo(900 + s, 60)).collect();
     let cfg = PolicyTrainConfig {
         model: PolicyConfig {
             cumulative_channels: cumulative.to_vec(),
+            prediction,
             ..small_config(0)
         },
+        loss_weighting,
         steps: 1000,
         batch_size: 16,
         refresh_every_steps: 250,

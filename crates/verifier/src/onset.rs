@@ -148,6 +148,7 @@ mod tests {
             label,
             failure_tick,
             off_label_ticks: Vec::new(),
+            success_tick: None,
         }
     }
 

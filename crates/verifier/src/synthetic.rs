@@ -294,6 +294,7 @@ pub fn generate(cfg: &SyntheticConfig, kind: SyntheticKind, seed: u64) -> Trajec
         label,
         failure_tick,
         off_label_ticks: Vec::new(),
+        success_tick: None,
     }
 }
 
