@@ -2174,35 +2174,15 @@ fn pick_pose(
     match mode {
         GraspMode::TopDown => (facing_pose(env, st, o, 0.60, ms), face),
         GraspMode::Side => {
-            // boxes: approach along the box axis nearest the station normal
-            let approach = match shape {
-                Shape::Box { .. } => {
-                    let mut best = face;
-                    let mut err = f64::INFINITY;
-                    for k in 0..4 {
-                        let c = wrap(yaw + k as f64 * FRAC_PI_2);
-                        let e = wrap(c - face).abs();
-                        if e < err {
-                            err = e;
-                            best = c;
-                        }
-                    }
-                    best
-                }
-                // round objects: any heading grips; prefer facing the station, but turn up to
-                // 35 degrees to keep a neighbour off the hand's path
-                _ => clear_approach(env, o, face),
-            };
-            // shoulder on the approach line through the object, 0.58 m from it
+            // shoulder on the approach line through the object, SIDE_REACH_M from it
             let local = st.world_from_station.apply_inverse(o);
-            let delta = wrap(approach - face);
-            let mut r: f64 = SIDE_REACH_M;
-            // base standoff = local.x + r cos δ + 0.1 ≥ ms
-            let need = (ms - 0.10 - local[0]) / delta.cos().max(0.5);
-            r = r.max(need);
-            let sh = add(o, scale(heading(approach), -r));
-            let b = add(sh, scale(heading(face), -super::robot::SHOULDER_X_M));
-            (
+            let stance = |approach: f64| {
+                let delta = wrap(approach - face);
+                // base standoff = local.x + r cos δ + 0.1 ≥ ms
+                let need = (ms - 0.10 - local[0]) / delta.cos().max(0.5);
+                let r = SIDE_REACH_M.max(need);
+                let sh = add(o, scale(heading(approach), -r));
+                let b = add(sh, scale(heading(face), -super::robot::SHOULDER_X_M));
                 clamp_to_free(
                     env,
                     Pose2 {
@@ -2210,11 +2190,71 @@ fn pick_pose(
                         y_m: b[1],
                         yaw_rad: face,
                     },
-                ),
-                approach,
-            )
+                )
+            };
+            match shape {
+                // boxes: approach along the box axis nearest the station normal, or the next
+                // one (within 60 degrees) when the nearest would park the hand in front of
+                // the microwave beside the box
+                Shape::Box { .. } => {
+                    let mut axes: Vec<(f64, f64)> = (0..4)
+                        .map(|k| {
+                            let c = wrap(yaw + k as f64 * FRAC_PI_2);
+                            (wrap(c - face).abs(), c)
+                        })
+                        .collect();
+                    axes.sort_by(|a, b| a.0.total_cmp(&b.0));
+                    let nearest = (stance(axes[0].1), axes[0].1);
+                    if tuck_clear_of_microwave(env, st, nearest.0) {
+                        return nearest;
+                    }
+                    axes.iter()
+                        .skip(1)
+                        .filter(|(e, _)| *e <= BOX_AXIS_MAX_OFF_RAD)
+                        .map(|&(_, c)| (stance(c), c))
+                        .find(|(b, _)| tuck_clear_of_microwave(env, st, *b))
+                        .unwrap_or(nearest)
+                }
+                // round objects: any heading grips; prefer facing the station, but turn up to
+                // 35 degrees to keep a neighbour off the hand's path
+                _ => {
+                    let approach = clear_approach(env, o, face);
+                    (stance(approach), approach)
+                }
+            }
         }
     }
+}
+
+/// How far the second-nearest box axis may be off the station normal (the nearest is at most
+/// 45 degrees off).
+const BOX_AXIS_MAX_OFF_RAD: f64 = 1.05;
+
+/// How far ahead of the base centre the tucked hand reaches: the end effector rides 0.36-0.43 m
+/// ahead while driving and setting off, the fingertips a few centimetres beyond.
+const TUCK_REACH_M: f64 = 0.50;
+
+/// Whether the tucked hand of a base standing at `b` keeps out of the microwave's footprint
+/// (unless the microwave is the station `own` being worked at). The microwave's box and control
+/// panel rise above the counter line right at the height the hand rides (about 1 m), so a
+/// stance in front of it, for an object on the counter beside it, sweeps the hand across the
+/// panel and the button.
+fn tuck_clear_of_microwave(env: &KitchenEnv, own: &Station, b: Pose2) -> bool {
+    let h = heading(b.yaw_rad);
+    let p = [
+        b.x_m + TUCK_REACH_M * h[0],
+        b.y_m + TUCK_REACH_M * h[1],
+        1.0,
+    ];
+    env.world
+        .spec
+        .stations
+        .iter()
+        .filter(|s| s.kind == StationKind::Microwave && s.name != own.name)
+        .all(|s| {
+            let l = s.world_from_station.apply_inverse(p);
+            !(l[0] > -s.depth_m && l[0] < 0.05 && l[1].abs() < s.width_m / 2.0 + 0.05)
+        })
 }
 
 /// Half width of the corridor a side-grasping hand sweeps (palm 15 cm wide, and a margin).

@@ -206,6 +206,7 @@ mod tests {
             label: TrajectoryLabel::Nominal,
             failure_tick: None,
             off_label_ticks: vec![10, 11, 12],
+            success_tick: None,
         };
         assert!(t.window_on_label(0, 10));
         assert!(!t.window_on_label(0, 11));
@@ -216,6 +217,39 @@ mod tests {
         v.as_object_mut().unwrap().remove("off_label_ticks");
         let back: Trajectory = serde_json::from_value(v).unwrap();
         assert!(back.window_on_label(0, 100));
+    }
+
+    #[test]
+    fn windows_start_before_the_success_of_a_continued_demonstration() {
+        let obs = Observation {
+            tick: 0,
+            proprio: Proprio::default(),
+            entities: vec![],
+            instruction: String::new(),
+            subtask: String::new(),
+            head_depth: None,
+            wrist_depth: None,
+        };
+        let mut t = Trajectory {
+            task: "t".into(),
+            kitchen_seed: 0,
+            episode_seed: 0,
+            observations: vec![obs; 30],
+            actions: vec![vec![0.0; action::DIM]; 30],
+            chunk_starts: vec![0],
+            success: true,
+            label: TrajectoryLabel::Nominal,
+            failure_tick: None,
+            off_label_ticks: vec![],
+            success_tick: None,
+        };
+        assert_eq!(t.window_starts(), 30);
+        // not written when absent, so older files and readers are unaffected
+        assert!(!serde_json::to_string(&t).unwrap().contains("success_tick"));
+        t.success_tick = Some(12);
+        assert_eq!(t.window_starts(), 12);
+        let back: Trajectory = serde_json::from_str(&serde_json::to_string(&t).unwrap()).unwrap();
+        assert_eq!(back.success_tick, Some(12));
     }
 }
 
