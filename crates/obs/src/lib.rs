@@ -91,7 +91,7 @@ impl Proprio {
 }
 
 /// One observation at a control tick.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Observation {
     /// control tick (100 ms each) since the episode started
     pub tick: u64,
@@ -221,15 +221,7 @@ mod tests {
 
     #[test]
     fn windows_start_before_the_success_of_a_continued_demonstration() {
-        let obs = Observation {
-            tick: 0,
-            proprio: Proprio::default(),
-            entities: vec![],
-            instruction: String::new(),
-            subtask: String::new(),
-            head_depth: None,
-            wrist_depth: None,
-        };
+        let obs = Observation::default();
         let mut t = Trajectory {
             task: "t".into(),
             kitchen_seed: 0,

@@ -120,7 +120,7 @@ impl OnsetRule {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use checkvla_obs::{Observation, Proprio};
+    use checkvla_obs::Observation;
 
     fn traj(
         label: TrajectoryLabel,
@@ -128,15 +128,7 @@ mod tests {
         failure_tick: Option<u64>,
         len: usize,
     ) -> Trajectory {
-        let o = Observation {
-            tick: 0,
-            proprio: Proprio::default(),
-            entities: vec![],
-            instruction: String::new(),
-            subtask: String::new(),
-            head_depth: None,
-            wrist_depth: None,
-        };
+        let o = Observation::default();
         Trajectory {
             task: "t".into(),
             kitchen_seed: 0,
