@@ -2240,11 +2240,12 @@ const TUCK_REACH_M: f64 = 0.50;
 /// stance in front of it, for an object on the counter beside it, sweeps the hand across the
 /// panel and the button.
 fn tuck_clear_of_microwave(env: &KitchenEnv, own: &Station, b: Pose2) -> bool {
+    // the footprint test is horizontal: the panel spans the whole height the hand rides at
     let h = heading(b.yaw_rad);
     let p = [
         b.x_m + TUCK_REACH_M * h[0],
         b.y_m + TUCK_REACH_M * h[1],
-        1.0,
+        0.0,
     ];
     env.world
         .spec

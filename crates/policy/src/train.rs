@@ -398,10 +398,9 @@ pub fn train_policy_from(
     // (trajectory, tick) pairs whose chunk window holds only on-label actions
     let windows: Vec<(usize, usize)> = demos
         .iter()
-        .zip(&lens)
         .enumerate()
-        .flat_map(|(i, (d, &n))| {
-            (0..n.min(d.window_starts()))
+        .flat_map(|(i, d)| {
+            (0..d.window_starts())
                 .filter(move |&t| d.window_on_label(t as u64, h as u64))
                 .map(move |t| (i, t))
         })
