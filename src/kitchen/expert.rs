@@ -117,6 +117,9 @@ struct Mem {
     door_cornered: bool,
     waypoints: Vec<[f64; 3]>,
     hold_ee: [f64; 3],
+    /// doors going round: the hand (base frame) and the stage tick of the last progress check
+    /// (cleared on every change of stage)
+    round_probe: Option<([f64; 3], u64)>,
     lost_ticks: u32,
     /// side grasps: ee height (base frame) when the carry began
     carry_from_z: f64,
@@ -262,6 +265,7 @@ impl Expert {
         self.stage = s;
         self.stage_ticks = 0;
         self.fresh = true;
+        self.mem.round_probe = None;
     }
 
     fn retry(&mut self, s: Stage) {
@@ -1603,7 +1607,20 @@ impl Expert {
                     torso: torso_for_push(push_mode, target[2]),
                 };
                 self.arm(env, &g, 0.8, &mut a);
-                if Self::ee_at(env, g.ee, 0.03) || self.stage_ticks > 40 {
+                // a hand that has stopped short of its waypoint (out of reach) or that drives
+                // the door on ahead of it while the arm turns the base (wedged against the
+                // panel) moves on to the next waypoint instead of pressing on
+                let ee = env.ee_in_base();
+                let probe = *self.mem.round_probe.get_or_insert((ee, self.stage_ticks));
+                let mut stuck = false;
+                if self.stage_ticks >= probe.1 + ROUND_PROBE_TICKS {
+                    let turned =
+                        wrap(env.base_pose().yaw_rad - base.yaw_rad).abs() > ROUND_TURN_RAD;
+                    stuck = turned || dist3(ee, probe.0) < ROUND_STALL_M;
+                    self.mem.round_probe = Some((ee, self.stage_ticks));
+                }
+                if Self::ee_at(env, g.ee, 0.03) || self.stage_ticks > 40 || stuck {
+                    self.mem.round_probe = None;
                     if k + 1 >= pts_b.len() {
                         self.mem.door_step = 1;
                         self.goto(Stage::Push);
@@ -1661,7 +1678,23 @@ impl Expert {
                 } else if open && self.stage_ticks % PUSH_STALL_TICKS == 0 && self.stage_ticks > 0 {
                     // an opening push that has not moved the door in 2 s is wedged (the door
                     // swung shut under the hand on the way round): pull it open again
-                    if q - self.mem.q_start < 0.05 {
+                    if q - self.mem.q_start < 0.05 && qn >= PUSH_STEP_IN_FROM {
+                        // nearly open and out of reach: the base steps toward the push point
+                        // (a re-pull of a door this far open cannot help)
+                        let ee = env.ee_world();
+                        let (dx, dy) = (target[0] - ee[0], target[1] - ee[1]);
+                        let k = (PUSH_STEP_IN_M / dx.hypot(dy).max(1e-9)).min(1.0);
+                        let b = self.mem.base_goal.expect("planned");
+                        self.mem.base_goal = Some(clamp_to_free(
+                            env,
+                            Pose2 {
+                                x_m: b.x_m + k * dx,
+                                y_m: b.y_m + k * dy,
+                                ..b
+                            },
+                        ));
+                        self.mem.q_start = q;
+                    } else if q - self.mem.q_start < 0.05 {
                         self.mem.door_step = 0;
                         self.retry(Stage::PreGrasp);
                     } else {
@@ -1989,6 +2022,15 @@ const CORNER_PUSH_FORWARD_M: f64 = 0.62;
 const CORNER_PUSH_LATERAL_M: f64 = 0.33;
 /// Ticks an opening push may go without moving the door 0.05 rad.
 const PUSH_STALL_TICKS: u64 = 20;
+/// A stalled opening push of a door at least this far open (normalised) moves the base up to
+/// PUSH_STEP_IN_M toward the push point instead of pulling again.
+const PUSH_STEP_IN_FROM: f64 = 0.8;
+const PUSH_STEP_IN_M: f64 = 0.12;
+/// Doors going round: every this many ticks the hand must have moved ROUND_STALL_M, and the
+/// base may turn ROUND_TURN_RAD off its stance before the hand moves on to its next waypoint.
+const ROUND_PROBE_TICKS: u64 = 8;
+const ROUND_STALL_M: f64 = 0.01;
+const ROUND_TURN_RAD: f64 = 0.3;
 /// Cornered opening: how far from its stance the base stays after backing away with the handle.
 const CORNER_PULL_KEEP_M: f64 = 0.28;
 /// Cornered closing: how much farther out the base stands while the hand crosses the door's
@@ -2706,8 +2748,14 @@ mod tests {
         // close-cabinet 299: the door stands open by the south wall and the stance on its
         // hinge side is 43 cm out of reach; open-cabinet 497: the pull backs the base away;
         // pick-counter-to-microwave 152: the first turn catches a finger on the microwave and
-        // the drive stalls
+        // the drive stalls; going round the pulled door, open-cabinet 37: the palm drives the
+        // door on and the arm turns the base, 448: the hand stops out of reach (both: the hand
+        // moves on to its next waypoint); open-cabinet 252: with that rule alone the door
+        // stopped at 0.946 open, beyond the reach of the push (the base steps in)
         for (name, kitchen, seed) in [
+            ("open-cabinet", 37, 13942075065423867995),
+            ("open-cabinet", 448, 13942075065423868025),
+            ("open-cabinet", 252, 13942075065423868011),
             ("close-cabinet", 299, 3962023812499842551),
             ("open-cabinet", 497, 3962023812499842565),
             ("pick-counter-to-microwave", 152, 3962023812499842538),
