@@ -140,6 +140,7 @@ mod tests {
             subtask: String::new(),
             head_depth: None,
             wrist_depth: None,
+            range_scan: None,
         };
         Trajectory {
             task: "open-drawer".into(),

@@ -78,7 +78,18 @@ pub struct EnvConfig {
     pub depth_images: bool,
     /// feed the current subtask prompt (from the task's own sequencing) to the policy
     pub subtask_prompts: bool,
+    /// rays of the planar range scan in observations (`Observation::range_scan`; 0: none).
+    /// Left out of the resolved config when 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub range_scan_rays: usize,
 }
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
+/// Most rays a range scan may have.
+pub const RANGE_SCAN_MAX_RAYS: usize = 360;
 
 impl Default for EnvConfig {
     fn default() -> Self {
@@ -93,6 +104,7 @@ impl Default for EnvConfig {
             init_torso_range_m: None,
             depth_images: false,
             subtask_prompts: true,
+            range_scan_rays: 0,
         }
     }
 }
@@ -116,6 +128,12 @@ impl EnvConfig {
             if lo > hi {
                 bail!("env.init_torso_range_m = [{lo}, {hi}]: the lower end must not exceed the upper");
             }
+        }
+        if self.range_scan_rays > RANGE_SCAN_MAX_RAYS {
+            bail!(
+                "env.range_scan_rays = {}: at most {RANGE_SCAN_MAX_RAYS} rays (0 turns the scan off)",
+                self.range_scan_rays
+            );
         }
         Ok(())
     }
@@ -1152,6 +1170,7 @@ impl KitchenEnv {
         } else {
             (None, None)
         };
+        let range_scan = (self.cfg.range_scan_rays > 0).then(|| self.range_scan());
         Observation {
             tick: self.tick,
             proprio,
@@ -1160,7 +1179,33 @@ impl KitchenEnv {
             subtask,
             head_depth,
             wrist_depth,
+            range_scan,
         }
+    }
+
+    /// The planar range scan: `range_scan_rays` horizontal rays from the base centre at
+    /// `RANGE_SCAN_HEIGHT_M`, ray i at base-frame heading 2πi/n, against everything but the
+    /// robot's own links (geom group 2), capped at `RANGE_SCAN_MAX_M`.
+    fn range_scan(&self) -> Vec<f32> {
+        use checkvla_obs::{RANGE_SCAN_HEIGHT_M, RANGE_SCAN_MAX_M};
+        let n = self.cfg.range_scan_rays;
+        let pose = self.base_pose();
+        let origin = [pose.x_m, pose.y_m, RANGE_SCAN_HEIGHT_M as f64];
+        let no_robot = Some([1, 1, 0, 1, 1, 1]);
+        (0..n)
+            .map(|i| {
+                let a = pose.yaw_rad + std::f64::consts::TAU * i as f64 / n as f64;
+                let dir = [a.cos(), a.sin(), 0.0];
+                let hit = self.data.ray(
+                    origin,
+                    dir,
+                    Some(self.world.robot.base_body),
+                    no_robot,
+                    true,
+                );
+                hit.map_or(RANGE_SCAN_MAX_M, |(d, _)| (d as f32).min(RANGE_SCAN_MAX_M))
+            })
+            .collect()
     }
 }
 

@@ -623,3 +623,59 @@ fn a_full_counter_gives_way_to_the_next_nearest_one() {
         }
     }
 }
+
+#[test]
+fn the_range_scan_sees_fixtures_in_front_of_the_walls_and_never_the_robot() {
+    use crate::kitchen::env::{EnvConfig, KitchenEnv};
+    let task = crate::kitchen::tasks::task("navigate-to-sink").unwrap();
+    for seed in [3u64, 11] {
+        let world = Arc::new(crate::kitchen::world::KitchenWorld::build(seed).unwrap());
+        let plain = KitchenEnv::new(Arc::clone(&world), &task, 0, EnvConfig::default()).unwrap();
+        assert_eq!(plain.observe().range_scan, None, "off by default");
+        let n = 72;
+        let cfg = EnvConfig {
+            range_scan_rays: n,
+            ..EnvConfig::default()
+        };
+        let env = KitchenEnv::new(Arc::clone(&world), &task, 0, cfg).unwrap();
+        let scan = env.observe().range_scan.expect("scan requested");
+        assert_eq!(scan.len(), n);
+        let room = world.spec.room;
+        let pose = env.base_pose();
+        let mut nearer_than_the_wall = 0;
+        for (i, &r) in scan.iter().enumerate() {
+            let a = pose.yaw_rad + std::f64::consts::TAU * i as f64 / n as f64;
+            let (c, s) = (a.cos(), a.sin());
+            // distance along the ray to the room's rectangle [0, size_x] x [0, size_y]
+            let tx = if c > 1e-9 {
+                (room.size_x_m - pose.x_m) / c
+            } else if c < -1e-9 {
+                -pose.x_m / c
+            } else {
+                f64::INFINITY
+            };
+            let ty = if s > 1e-9 {
+                (room.size_y_m - pose.y_m) / s
+            } else if s < -1e-9 {
+                -pose.y_m / s
+            } else {
+                f64::INFINITY
+            };
+            let wall = tx.min(ty);
+            let r = r as f64;
+            assert!(
+                r > robot::BASE_RADIUS_M
+                    && r <= wall.min(checkvla_obs::RANGE_SCAN_MAX_M as f64) + 0.02,
+                "kitchen {seed} ray {i}: {r:.3} m, wall at {wall:.3} m"
+            );
+            if r < wall - 0.2 {
+                nearer_than_the_wall += 1;
+            }
+        }
+        // counters, cabinets and appliances stand in front of the walls
+        assert!(
+            nearer_than_the_wall >= n / 8,
+            "kitchen {seed}: {nearer_than_the_wall} of {n}"
+        );
+    }
+}

@@ -105,7 +105,19 @@ pub struct Observation {
     /// optional low-resolution z-depth images (row-major), m
     pub head_depth: Option<Vec<f32>>,
     pub wrist_depth: Option<Vec<f32>>,
+    /// optional planar range scan around the base (a 2-D lidar on the base, not privileged):
+    /// ray i points at base-frame heading 2πi/n from the base centre at [`RANGE_SCAN_HEIGHT_M`],
+    /// the distance to the first fixture, object or wall, m, capped at [`RANGE_SCAN_MAX_M`].
+    /// Left out of serialised observations when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range_scan: Option<Vec<f32>>,
 }
+
+/// Height of the planar range scan above the floor, m: below the counter tops (0.9 m), so a
+/// ray meets the counter fronts, cabinets, the dining counter and the walls.
+pub const RANGE_SCAN_HEIGHT_M: f32 = 0.35;
+/// Range of the planar scan, m (a ray that meets nothing reports this).
+pub const RANGE_SCAN_MAX_M: f32 = 4.0;
 
 /// The action space: M = 10 channels, each normalised to [−1, 1]. Channels 0..3 form the
 /// mobility group, 3..10 the manipulation group (the rewriter's λ_m uses the grouping).

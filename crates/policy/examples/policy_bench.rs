@@ -42,6 +42,7 @@ fn observation(tick: u64, n_entities: usize, rng: &mut ChaCha8Rng) -> Observatio
         subtask: "pick the apple".to_string(),
         head_depth: None,
         wrist_depth: None,
+        range_scan: None,
     }
 }
 

@@ -53,6 +53,16 @@ pub struct PolicyConfig {
     /// the velocity is derived. Left out of the serialised config when it is the default.
     #[serde(skip_serializing_if = "Prediction::is_velocity")]
     pub prediction: Prediction,
+    /// Rays of the observation's planar range scan (`Observation::range_scan`) that the prefix
+    /// reads with the proprio vector, as proximity 1 − min(r, R)/R; 0: no scan. The
+    /// environment must then record scans of this many rays (`[env] range_scan_rays`). Left
+    /// out of the serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub range_scan_rays: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// The quantity the denoising heads regress. Both give the sampler a velocity v(y, u); the
@@ -109,6 +119,7 @@ impl Default for PolicyConfig {
             time_dim: 32,
             cumulative_channels: Vec::new(),
             prediction: Prediction::Velocity,
+            range_scan_rays: 0,
         }
     }
 }
@@ -121,6 +132,10 @@ impl PolicyConfig {
     /// Channels of the manipulation expert.
     pub fn manip_channels(&self) -> usize {
         self.action_dim - self.mobility_channels
+    }
+    /// Length of the prefix's proprio input: the proprio vector and the range scan.
+    pub fn prefix_proprio_dim(&self) -> usize {
+        self.proprio_dim + self.range_scan_rays
     }
     /// Length of the pooled feature F_t: pooled_tokens × d_model.
     pub fn feature_len(&self) -> usize {
@@ -174,6 +189,9 @@ impl PolicyConfig {
         }
         if self.pooled_tokens == 0 || self.max_bank_entries == 0 {
             return bad("pooled_tokens/max_bank_entries", "must be at least 1");
+        }
+        if self.range_scan_rays > 360 {
+            return bad("range_scan_rays", "at most 360 rays (0: no scan)");
         }
         Ok(())
     }

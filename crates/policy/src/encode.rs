@@ -23,7 +23,8 @@ pub const ENTITY_SCALAR_DIM: usize = 19;
 pub struct ObsInputs {
     /// [embed(instruction); embed(subtask)], `(2 * text_dim)`.
     pub text: Vec<f32>,
-    /// `Proprio::to_vec`, `(proprio_dim)`.
+    /// `Proprio::to_vec` and, with `range_scan_rays`, the scan's proximities
+    /// 1 − min(r, R)/R, `(prefix_proprio_dim)`; the experts' state tokens read `..proprio_dim`.
     pub proprio: Vec<f32>,
     /// One row per kept entity, `(n_entities, entity_dim)` row-major (= column-major
     /// `(entity_dim, n_entities)`, one token column per entity).
@@ -51,6 +52,21 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
     }
     if proprio.iter().any(|x| !x.is_finite()) {
         return Err(PolicyError::NonFinite { what: "proprio" });
+    }
+    let mut proprio = proprio;
+    if cfg.range_scan_rays > 0 {
+        let scan = obs.range_scan.as_deref().unwrap_or(&[]);
+        if scan.len() != cfg.range_scan_rays {
+            return Err(PolicyError::RangeScan {
+                expected: cfg.range_scan_rays,
+                got: scan.len(),
+            });
+        }
+        if scan.iter().any(|r| !r.is_finite()) {
+            return Err(PolicyError::NonFinite { what: "range scan" });
+        }
+        let max = checkvla_obs::RANGE_SCAN_MAX_M;
+        proprio.extend(scan.iter().map(|&r| 1.0 - r.clamp(0.0, max) / max));
     }
     // Keep the `max_entities` nearest to the base (ties: earlier first), in observation order.
     let mut idx: Vec<usize> = (0..obs.entities.len()).collect();
@@ -126,6 +142,7 @@ mod tests {
             subtask: String::new(),
             head_depth: None,
             wrist_depth: None,
+            range_scan: None,
         };
         let cfg = PolicyConfig {
             proprio_dim: obs.proprio.to_vec().len(),
@@ -153,6 +170,7 @@ mod tests {
             subtask: "open the drawer".into(),
             head_depth: None,
             wrist_depth: None,
+            range_scan: None,
         };
         let cfg = PolicyConfig {
             proprio_dim: obs.proprio.to_vec().len(),
@@ -172,5 +190,41 @@ mod tests {
             rel(1, 0),
             rel(2, 0)
         );
+    }
+
+    #[test]
+    fn a_range_scan_becomes_proximities_after_the_proprio_vector_and_is_required() {
+        let mut obs = Observation {
+            range_scan: Some(vec![0.0, 1.0, 4.0, 9.0]),
+            ..Default::default()
+        };
+        let p = obs.proprio.to_vec();
+        let cfg = PolicyConfig {
+            proprio_dim: p.len(),
+            range_scan_rays: 4,
+            ..Default::default()
+        };
+        let x = encode_observation(&cfg, &obs).unwrap();
+        assert_eq!(x.proprio.len(), cfg.prefix_proprio_dim());
+        assert_eq!(&x.proprio[..p.len()], &p[..]);
+        // 1 - min(r, 4 m) / 4 m: touching 1, beyond the range 0
+        assert_eq!(&x.proprio[p.len()..], &[1.0, 0.75, 0.0, 0.0]);
+        // a policy without the scan ignores it
+        let plain = PolicyConfig {
+            range_scan_rays: 0,
+            ..cfg.clone()
+        };
+        assert_eq!(encode_observation(&plain, &obs).unwrap().proprio, p);
+        // missing or of the wrong length: refused, naming both lengths and the setting
+        for scan in [None, Some(vec![1.0; 3])] {
+            obs.range_scan = scan;
+            let e = encode_observation(&cfg, &obs).unwrap_err().to_string();
+            assert!(
+                e.contains("4-ray") && e.contains("range_scan_rays = 4"),
+                "{e}"
+            );
+        }
+        obs.range_scan = Some(vec![1.0, f32::NAN, 1.0, 1.0]);
+        assert!(encode_observation(&cfg, &obs).is_err());
     }
 }

@@ -68,6 +68,11 @@ pub enum PolicyError {
     },
     #[error("proprio vector has {got} entries, the model expects {expected}")]
     ProprioDim { expected: usize, got: usize },
+    #[error(
+        "the policy reads a {expected}-ray range scan, the observation has {got}: record \
+         observations with `[env] range_scan_rays = {expected}`"
+    )]
+    RangeScan { expected: usize, got: usize },
     #[error("non-finite {what} in the policy input")]
     NonFinite { what: &'static str },
     #[error("encoded observation does not match the model's input sizes")]

@@ -135,7 +135,13 @@ impl PolicyModel {
             cond_dim: None,
         };
         let text_in = Linear::new(store, "policy.prefix.text_in", 2 * cfg.text_dim, c, true);
-        let proprio_in = Linear::new(store, "policy.prefix.proprio_in", cfg.proprio_dim, c, true);
+        let proprio_in = Linear::new(
+            store,
+            "policy.prefix.proprio_in",
+            cfg.prefix_proprio_dim(),
+            c,
+            true,
+        );
         let entity_in = Linear::new(store, "policy.prefix.entity_in", entity_dim(cfg), c, true);
         let pre_blocks = (0..cfg.prefix_pre_layers)
             .map(|i| TransformerBlock::new(store, &format!("policy.prefix.pre{i}"), bc))
@@ -299,7 +305,7 @@ impl PolicyModel {
             n_mem: 0,
             max_mem: max_mem_tokens,
             text: Buf::new(2 * cfg.text_dim),
-            prop: Buf::new(cfg.proprio_dim),
+            prop: Buf::new(cfg.prefix_proprio_dim()),
             ent: Buf::new(entity_dim(cfg) * cfg.max_entities.max(1)),
             xs: (0..=cfg.prefix_pre_layers)
                 .map(|_| Buf::new(c * tp0))
@@ -349,7 +355,7 @@ impl PolicyModel {
         let c = cfg.d_model;
         let ed = entity_dim(cfg);
         if inputs.text.len() != 2 * cfg.text_dim
-            || inputs.proprio.len() != cfg.proprio_dim
+            || inputs.proprio.len() != cfg.prefix_proprio_dim()
             || inputs.n_entities > cfg.max_entities
             || inputs.entities.len() != inputs.n_entities * ed
         {
@@ -372,7 +378,7 @@ impl PolicyModel {
             self.proprio_in.forward(
                 p,
                 x0.rb_mut().subcols_mut(1, 1),
-                pa.prop.mat(cfg.proprio_dim, 1),
+                pa.prop.mat(cfg.prefix_proprio_dim(), 1),
             );
             if ne > 0 {
                 self.entity_in
@@ -936,7 +942,7 @@ impl PolicyModel {
             g,
             None,
             dx0.subcols(1, 1),
-            pa.prop.mat(cfg.proprio_dim, 1),
+            pa.prop.mat(cfg.prefix_proprio_dim(), 1),
         );
         let ne = tp0 - 2;
         if ne > 0 {
@@ -1208,6 +1214,7 @@ pub(crate) mod tests {
             time_dim: 4,
             cumulative_channels: Vec::new(),
             prediction: Prediction::Velocity,
+            range_scan_rays: 0,
         }
     }
 
@@ -1215,7 +1222,7 @@ pub(crate) mod tests {
         let mut r = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect() };
         ObsInputs {
             text: r(2 * cfg.text_dim),
-            proprio: r(cfg.proprio_dim),
+            proprio: r(cfg.prefix_proprio_dim()),
             entities: r(n_ent * entity_dim(cfg)),
             n_entities: n_ent,
         }
@@ -1232,10 +1239,25 @@ pub(crate) mod tests {
         u: f32,
         weight: f32,
     ) {
-        let cfg = PolicyConfig {
-            prediction,
-            ..tiny_config()
-        };
+        check_whole_model_of(
+            PolicyConfig {
+                prediction,
+                ..tiny_config()
+            },
+            bank_entries,
+            clean_rows,
+            u,
+            weight,
+        );
+    }
+
+    fn check_whole_model_of(
+        cfg: PolicyConfig,
+        bank_entries: usize,
+        clean_rows: usize,
+        u: f32,
+        weight: f32,
+    ) {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let mut store = ParamStore::<f64>::new();
         let model = PolicyModel::new(&mut store, &cfg).unwrap();
@@ -1317,6 +1339,17 @@ pub(crate) mod tests {
     fn whole_policy_backward_matches_finite_differences_with_a_bank() {
         check_whole_model(3, 0); // 3 entries > max_bank_entries = 2: positions are clamped
         check_whole_model(1, 1); // one clean hard-prefix row
+    }
+
+    #[test]
+    fn a_prefix_that_reads_a_range_scan_passes_the_gradient_check() {
+        // the scan widens the prefix's proprio token input; the experts' state tokens still
+        // read the proprio vector alone
+        let cfg = PolicyConfig {
+            range_scan_rays: 3,
+            ..tiny_config()
+        };
+        check_whole_model_of(cfg, 1, 0, 0.37, 1.0);
     }
 
     #[test]

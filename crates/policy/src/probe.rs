@@ -395,6 +395,7 @@ mod tests {
                     subtask: String::new(),
                     head_depth: None,
                     wrist_depth: None,
+                    range_scan: None,
                 })
                 .collect(),
             actions: vec![],

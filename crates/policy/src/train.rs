@@ -326,6 +326,13 @@ pub fn train_policy_from(
                     got,
                 });
             }
+            let scan = o.range_scan.as_ref().map_or(0, Vec::len);
+            if mc.range_scan_rays > 0 && scan != mc.range_scan_rays {
+                return Err(PolicyError::RangeScan {
+                    expected: mc.range_scan_rays,
+                    got: scan,
+                });
+            }
         }
     }
     let mut normalizer = match init {

@@ -84,6 +84,7 @@ fn synthetic_demo(seed: u64, t_len: usize) -> Trajectory {
             subtask: "approach the apple".into(),
             head_depth: None,
             wrist_depth: None,
+            range_scan: None,
         });
         p = [p[0] - 0.04 * a[0], p[1] - 0.04 * a[1], p[2] - 0.02 * a[2]];
         actions.push(a);

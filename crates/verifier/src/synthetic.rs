@@ -117,6 +117,7 @@ impl World {
             subtask: "pick the apple".into(),
             head_depth: None,
             wrist_depth: None,
+            range_scan: None,
         }
     }
 
