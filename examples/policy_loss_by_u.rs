@@ -3,6 +3,9 @@
 //! observation; u → 1 is nearly clean). Empty keyframe banks; windows with noise-burst ticks
 //! skipped as in training.
 //! `cargo run --release --example policy_loss_by_u -- ASSETS_DIR DEMOS_DIR TASK [TASK...]`
+//! reads each task's first 12 demonstrations, or 12 from index `LOSS_SKIP` (an environment
+//! variable): with `collect --demos 140 --kitchens 140` the demonstrations from 70 on are in
+//! kitchens a policy collected with the default 70 has not seen.
 use checkvla::experiments::assets::AssetPaths;
 use checkvla_policy::encode::encode_observation;
 use checkvla_policy::model::FlowTarget;
@@ -24,7 +27,11 @@ fn main() -> anyhow::Result<()> {
         let demos = checkvla::dataset::read_task(std::path::Path::new(&a[2]), task)?;
         let mut sum = [0.0f64; BINS];
         let mut n = [0usize; BINS];
-        for d in demos.iter().take(12) {
+        let skip: usize = std::env::var("LOSS_SKIP")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0);
+        for d in demos.iter().skip(skip).take(12) {
             let len = d.actions.len().min(d.observations.len());
             let normed: Vec<Vec<f32>> = d.actions[..len]
                 .iter()
