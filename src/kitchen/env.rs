@@ -88,9 +88,6 @@ fn is_zero(n: &usize) -> bool {
     *n == 0
 }
 
-/// Most rays a range scan may have.
-pub const RANGE_SCAN_MAX_RAYS: usize = 360;
-
 impl Default for EnvConfig {
     fn default() -> Self {
         EnvConfig {
@@ -129,6 +126,7 @@ impl EnvConfig {
                 bail!("env.init_torso_range_m = [{lo}, {hi}]: the lower end must not exceed the upper");
             }
         }
+        use checkvla_obs::RANGE_SCAN_MAX_RAYS;
         if self.range_scan_rays > RANGE_SCAN_MAX_RAYS {
             bail!(
                 "env.range_scan_rays = {}: at most {RANGE_SCAN_MAX_RAYS} rays (0 turns the scan off)",

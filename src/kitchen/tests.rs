@@ -627,6 +627,15 @@ fn a_full_counter_gives_way_to_the_next_nearest_one() {
 #[test]
 fn the_range_scan_sees_fixtures_in_front_of_the_walls_and_never_the_robot() {
     use crate::kitchen::env::{EnvConfig, KitchenEnv};
+    let too_many = EnvConfig {
+        range_scan_rays: 361,
+        ..EnvConfig::default()
+    };
+    let e = too_many.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("range_scan_rays = 361") && e.contains("at most 360"),
+        "{e}"
+    );
     let task = crate::kitchen::tasks::task("navigate-to-sink").unwrap();
     for seed in [3u64, 11] {
         let world = Arc::new(crate::kitchen::world::KitchenWorld::build(seed).unwrap());

@@ -118,6 +118,8 @@ pub struct Observation {
 pub const RANGE_SCAN_HEIGHT_M: f32 = 0.35;
 /// Range of the planar scan, m (a ray that meets nothing reports this).
 pub const RANGE_SCAN_MAX_M: f32 = 4.0;
+/// Most rays a planar scan may have.
+pub const RANGE_SCAN_MAX_RAYS: usize = 360;
 
 /// The action space: M = 10 channels, each normalised to [−1, 1]. Channels 0..3 form the
 /// mobility group, 3..10 the manipulation group (the rewriter's λ_m uses the grouping).

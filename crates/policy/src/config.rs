@@ -190,7 +190,7 @@ impl PolicyConfig {
         if self.pooled_tokens == 0 || self.max_bank_entries == 0 {
             return bad("pooled_tokens/max_bank_entries", "must be at least 1");
         }
-        if self.range_scan_rays > 360 {
+        if self.range_scan_rays > checkvla_obs::RANGE_SCAN_MAX_RAYS {
             return bad("range_scan_rays", "at most 360 rays (0: no scan)");
         }
         Ok(())

@@ -43,7 +43,7 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
     text_v.extend_from_slice(&text::embed_cached(&obs.instruction, cfg.text_dim));
     text_v.extend_from_slice(&text::embed_cached(&obs.subtask, cfg.text_dim));
     let (instr_v, sub_v) = text_v.split_at(cfg.text_dim);
-    let proprio = obs.proprio.to_vec();
+    let mut proprio = obs.proprio.to_vec();
     if proprio.len() != cfg.proprio_dim {
         return Err(PolicyError::ProprioDim {
             expected: cfg.proprio_dim,
@@ -53,7 +53,6 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
     if proprio.iter().any(|x| !x.is_finite()) {
         return Err(PolicyError::NonFinite { what: "proprio" });
     }
-    let mut proprio = proprio;
     if cfg.range_scan_rays > 0 {
         let scan = obs.range_scan.as_deref().unwrap_or(&[]);
         if scan.len() != cfg.range_scan_rays {
