@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::batch::Progress;
 use super::run::{host_kitchens, WorldCache};
-use crate::kitchen::env::{EnvConfig, KitchenEnv, Status};
+use crate::kitchen::env::{is_zero_usize, EnvConfig, KitchenEnv, Status};
 use crate::kitchen::expert::{Expert, ExpertConfig};
 use crate::kitchen::layout::Split;
 use crate::kitchen::perturb::{Family, Onset, Perturbation, Severity};
@@ -55,10 +55,6 @@ pub struct CollectConfig {
     /// `success_tick` marks where they begin.
     #[serde(skip_serializing_if = "is_zero_usize")]
     pub continue_ticks: usize,
-}
-
-fn is_zero_usize(x: &usize) -> bool {
-    *x == 0
 }
 
 fn is_zero(x: &f64) -> bool {

@@ -80,13 +80,17 @@ pub struct EnvConfig {
     pub subtask_prompts: bool,
     /// rays of the planar range scan in observations (`Observation::range_scan`; 0: none).
     /// Left out of the resolved config when 0.
-    #[serde(skip_serializing_if = "is_zero")]
+    #[serde(skip_serializing_if = "is_zero_usize")]
     pub range_scan_rays: usize,
 }
 
-fn is_zero(n: &usize) -> bool {
+/// `skip_serializing_if` for optional counts that are off at 0.
+pub(crate) fn is_zero_usize(n: &usize) -> bool {
     *n == 0
 }
+
+/// Geom groups that rays see: all but group 2, the robot's own links.
+const NO_ROBOT_GEOMGROUP: Option<[u8; 6]> = Some([1, 1, 0, 1, 1, 1]);
 
 impl Default for EnvConfig {
     fn default() -> Self {
@@ -290,10 +294,9 @@ impl KitchenEnv {
         // The visibility rays do not stop at the robot's own links (geom group 2): an arm in
         // front of the head camera would otherwise hide the counter or sink it works on (the
         // robot is masked out of the view, as a segmentation of the robot's own pixels does).
-        let no_robot = Some([1, 1, 0, 1, 1, 1]);
         let mut head_cam = cam(world.robot.head_cam);
         head_cam.exclude_body = Some(world.robot.base_body);
-        head_cam.geomgroup = no_robot;
+        head_cam.geomgroup = NO_ROBOT_GEOMGROUP;
         let mut head_cam_rear = head_cam.clone();
         head_cam_rear.site = world.robot.head_cam_rear;
         let mut wrist_cam = cam(world.robot.wrist_cam);
@@ -304,7 +307,7 @@ impl KitchenEnv {
             max_range_m: 2.0,
         };
         wrist_cam.exclude_body = Some(world.robot.hand_body);
-        wrist_cam.geomgroup = no_robot;
+        wrist_cam.geomgroup = NO_ROBOT_GEOMGROUP;
         let mut env = KitchenEnv {
             task_state: TaskState::new(&bound),
             task: bound,
@@ -1189,7 +1192,6 @@ impl KitchenEnv {
         let n = self.cfg.range_scan_rays;
         let pose = self.base_pose();
         let origin = [pose.x_m, pose.y_m, RANGE_SCAN_HEIGHT_M as f64];
-        let no_robot = Some([1, 1, 0, 1, 1, 1]);
         (0..n)
             .map(|i| {
                 let a = pose.yaw_rad + std::f64::consts::TAU * i as f64 / n as f64;
@@ -1198,7 +1200,7 @@ impl KitchenEnv {
                     origin,
                     dir,
                     Some(self.world.robot.base_body),
-                    no_robot,
+                    NO_ROBOT_GEOMGROUP,
                     true,
                 );
                 hit.map_or(RANGE_SCAN_MAX_M, |(d, _)| (d as f32).min(RANGE_SCAN_MAX_M))

@@ -656,21 +656,16 @@ fn the_range_scan_sees_fixtures_in_front_of_the_walls_and_never_the_robot() {
             let a = pose.yaw_rad + std::f64::consts::TAU * i as f64 / n as f64;
             let (c, s) = (a.cos(), a.sin());
             // distance along the ray to the room's rectangle [0, size_x] x [0, size_y]
-            let tx = if c > 1e-9 {
-                (room.size_x_m - pose.x_m) / c
-            } else if c < -1e-9 {
-                -pose.x_m / c
-            } else {
-                f64::INFINITY
+            let exit = |p: f64, d: f64, size: f64| {
+                if d > 1e-9 {
+                    (size - p) / d
+                } else if d < -1e-9 {
+                    -p / d
+                } else {
+                    f64::INFINITY
+                }
             };
-            let ty = if s > 1e-9 {
-                (room.size_y_m - pose.y_m) / s
-            } else if s < -1e-9 {
-                -pose.y_m / s
-            } else {
-                f64::INFINITY
-            };
-            let wall = tx.min(ty);
+            let wall = exit(pose.x_m, c, room.size_x_m).min(exit(pose.y_m, s, room.size_y_m));
             let r = r as f64;
             assert!(
                 r > robot::BASE_RADIUS_M
