@@ -140,8 +140,19 @@ pub fn train_policy_stage(
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut bar = stage_progress("train policy", cfg.steps);
-    let (mut ckpt, losses) =
-        checkvla_policy::train_policy_from(&demos, cfg, init, |p| bar(p.step), &mut rng)?;
+    let started = std::time::Instant::now();
+    let mut round_prep_s = 0.0;
+    let (mut ckpt, losses) = checkvla_policy::train_policy_from(
+        &demos,
+        cfg,
+        init,
+        |p| {
+            round_prep_s = p.refresh_s;
+            bar(p.step)
+        },
+        &mut rng,
+    )?;
+    let wall_s = started.elapsed().as_secs_f64();
     if let Some(i) = init {
         ckpt.info.insert("init_policy".into(), i.to_bytes().1);
     }
@@ -156,6 +167,20 @@ pub fn train_policy_stage(
         &out.root.join("checkpoints/policy_loss.png"),
         "policy flow-matching loss",
         &losses,
+    )?;
+    // where the training time went (wall clock; not part of the checkpoint or its hash)
+    std::fs::write(
+        out.root.join("checkpoints/policy_timing.json"),
+        serde_json::to_string_pretty(&serde_json::json!({
+            "steps": cfg.steps,
+            "batch_size": cfg.batch_size,
+            "threads": cfg.threads,
+            "refresh_every_steps": cfg.refresh_every_steps,
+            "demonstrations": demos.len(),
+            "wall_s": wall_s,
+            "round_preparation_s": round_prep_s,
+            "ms_per_step": 1e3 * wall_s / cfg.steps.max(1) as f64,
+        }))?,
     )?;
     Ok((ckpt, hash, losses))
 }

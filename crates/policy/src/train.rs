@@ -41,6 +41,10 @@ pub struct TrainProgress {
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
     pub lr: f64,
+    /// Wall seconds spent so far preparing rounds: re-computing the demonstrations' features,
+    /// drawing the round's samples, rebuilding their keyframe banks (timing only: it never
+    /// enters the results).
+    pub refresh_s: f64,
 }
 
 /// The chunk target A_t = actions[t..t+H], `(H, M)` row-major; positions past the end of the
@@ -445,8 +449,10 @@ pub fn train_policy_from(
     let mut ema: Option<Vec<f32>> = (cfg.ema_decay > 0.0).then(|| ckpt.store.values().to_vec());
 
     let mut step = 0;
+    let mut refresh_s = 0.0;
     while step < cfg.steps {
         let round_steps = cfg.refresh_every_steps.min(cfg.steps - step);
+        let refresh_started = std::time::Instant::now();
         // 1. features of every demo tick under the current weights, centred by their mean
         let mut features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens, &masks)?;
         let mu = feature_mean(&features, mc.feature_len(), FEATURE_MEAN_STRIDE);
@@ -508,6 +514,7 @@ pub fn train_policy_from(
         });
         let banks: Vec<Vec<BankTokens>> = banks.into_iter().collect::<Result<_, _>>()?;
         drop(features);
+        refresh_s += refresh_started.elapsed().as_secs_f64();
         // 4. optimiser steps
         for batch in samples.chunks(cfg.batch_size) {
             let store = &ckpt.store;
@@ -605,6 +612,7 @@ pub fn train_policy_from(
                 loss,
                 grad_norm: stats.grad_norm,
                 lr,
+                refresh_s,
             });
         }
     }
