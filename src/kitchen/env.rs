@@ -686,6 +686,18 @@ impl KitchenEnv {
         }
     }
 
+    /// Whether the hand (palm, fingers or wrist) touches anything that is not the robot.
+    pub fn hand_in_contact(&self) -> bool {
+        let m = &self.world.model;
+        let r = &self.world.robot;
+        let fingers = [m.geom_body(r.finger_pads[0]), m.geom_body(r.finger_pads[1])];
+        let hand = |b: BodyId| b == r.hand_body || b == r.wrist_body || fingers.contains(&b);
+        self.data.contacts().iter().any(|c| {
+            let (b1, b2) = (m.geom_body(c.geom1), m.geom_body(c.geom2));
+            (hand(b1) && !r.bodies.contains(&b2)) || (hand(b2) && !r.bodies.contains(&b1))
+        })
+    }
+
     /// Normal force between each finger pad and `body`'s geoms (all non-robot bodies when
     /// None), N, at the last physics step.
     pub fn pad_forces(&self, body: Option<BodyId>) -> [f64; 2] {

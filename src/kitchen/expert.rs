@@ -125,6 +125,9 @@ struct Mem {
     carry_from_z: f64,
     /// clear: tick (of the stage) at which the fingers let go and the back-off began
     released_at: Option<u64>,
+    /// clear: the hand is beside the base with its palm or wrist on something; it backs
+    /// off toward the base's centre line
+    clear_inward: bool,
     /// thin objects (straws): the grasp point frozen when the fingers start to close (world)
     close_ee: Option<[f64; 3]>,
 }
@@ -154,6 +157,9 @@ pub struct Expert {
     route: Route,
     /// the stage changed during this tick (its tick counter starts at 0 next tick)
     fresh: bool,
+    /// a cabinet door that swung or was swept back toward closed after it was opened, being
+    /// opened again before the object bound for that cabinet is picked
+    reopen: Option<String>,
 }
 
 /// A standard normal draw (Box-Muller), from `rng` only.
@@ -247,6 +253,7 @@ impl Expert {
             mem: Mem::default(),
             route: Route::default(),
             fresh: false,
+            reopen: None,
         }
     }
 
@@ -304,6 +311,7 @@ impl Expert {
         let cur = env.task_state.current();
         if cur != self.subgoal {
             self.subgoal = cur;
+            self.reopen = None;
             self.stage = Stage::Clear;
             self.stage_ticks = 0;
             self.retries = 0;
@@ -332,8 +340,80 @@ impl Expert {
         }
     }
 
+    /// Restart the current subgoal's routine from its first stage, with a fresh plan.
+    fn restart(&mut self) {
+        self.stage = Stage::Clear;
+        self.stage_ticks = 0;
+        self.mem = Mem::default();
+        self.route = Route::default();
+        self.fresh = true;
+    }
+
+    /// Before picking an object bound for a cabinet: the door of that cabinet if it has come
+    /// back below [`REOPEN_BELOW`] of its range since it was opened (brushed by the hand or
+    /// swept by the arm), so it is opened again first.
+    fn door_to_reopen(&self, env: &KitchenEnv, i: usize) -> Option<String> {
+        let sg = &env.task.subgoals[i];
+        let Step::PickPlace { to, .. } = sg.step else {
+            return None;
+        };
+        if to != super::tasks::Place::Cabinet
+            || !matches!(self.stage, Stage::Clear | Stage::Plan | Stage::Drive)
+            || env.task.object.as_deref().is_none_or(|o| env.grasped(o))
+        {
+            return None;
+        }
+        // only a door an earlier subgoal of this task opened
+        let opened: Vec<&str> = env.task.subgoals[..i]
+            .iter()
+            .filter(|s| matches!(s.step, Step::Articulate { open: true, .. }))
+            .filter_map(|s| s.articulation.as_deref())
+            .collect();
+        let region = sg.region.as_deref()?;
+        let st = env
+            .world
+            .spec
+            .stations
+            .iter()
+            .find(|st| st.regions.iter().any(|r| r.name == region))?;
+        st.articulations
+            .iter()
+            .find(|a| {
+                a.kind == ArticulationKind::Door
+                    && opened.contains(&a.name.as_str())
+                    && env.articulation(&a.name) < REOPEN_BELOW
+            })
+            .map(|a| a.name.clone())
+    }
+
     /// One tick of subgoal `i`'s controller.
     fn act_subgoal(&mut self, env: &KitchenEnv, i: usize) -> [f32; action::DIM] {
+        if self.reopen.is_none() {
+            if let Some(name) = self.door_to_reopen(env, i) {
+                if self.cfg.trace {
+                    eprintln!(
+                        "[expert] tick {}: {name} came back shut; opening it again",
+                        env.tick
+                    );
+                }
+                self.reopen = Some(name);
+                self.restart();
+            }
+        }
+        if let Some(name) = self.reopen.clone() {
+            if env.articulation(&name) >= 0.95 {
+                self.reopen = None;
+                self.restart();
+            } else {
+                let a = self.door_to(env, true, &name);
+                if self.fresh {
+                    self.fresh = false;
+                } else {
+                    self.stage_ticks += 1;
+                }
+                return a;
+            }
+        }
         let step = env.task.subgoals[i].step;
         let a = match step {
             Step::Navigate { .. } => self.navigate(env, i),
@@ -546,8 +626,12 @@ impl Expert {
         if self.stage_ticks == 0 {
             self.mem.hold_ee = ee;
             self.mem.released_at = None;
+            // a hand drawn in beside the base but still pressing on something with its palm
+            // or wrist (the inside of a door it pushed open) is not clear of it: it backs off
+            // toward the base's centre line, away from what it pressed on sideways
+            self.mem.clear_inward = ee[0] < 0.45 && !touching && env.hand_in_contact();
         }
-        let far = ee[0] < 0.45 && !touching;
+        let far = ee[0] < 0.45 && !touching && !self.mem.clear_inward;
         if far && self.stage_ticks == 0 {
             return true;
         }
@@ -558,6 +642,10 @@ impl Expert {
         }
         let h = self.mem.hold_ee;
         let goal = match self.mem.released_at {
+            Some(_) if self.mem.clear_inward => {
+                let n = h[0].hypot(h[1]).max(1e-9);
+                [h[0] - 0.10 * h[0] / n, h[1] - 0.10 * h[1] / n, h[2] + 0.03]
+            }
             Some(_) => [h[0] - 0.10, h[1], h[2] + 0.03],
             None => h,
         };
@@ -1294,10 +1382,15 @@ impl Expert {
     }
 
     fn door(&mut self, env: &KitchenEnv, i: usize, name: &str) -> [f32; action::DIM] {
-        let mut a = [0.0f32; action::DIM];
         let Step::Articulate { open, .. } = env.task.subgoals[i].step else {
-            return a;
+            return [0.0f32; action::DIM];
         };
+        self.door_to(env, open, name)
+    }
+
+    /// The door routine toward open (`open`) or closed.
+    fn door_to(&mut self, env: &KitchenEnv, open: bool, name: &str) -> [f32; action::DIM] {
+        let mut a = [0.0f32; action::DIM];
         let w = Arc::clone(&env.world);
         let (Some(ids), Some(sa)) = (w.articulation(name), w.spec.articulation(name)) else {
             return a;
@@ -2076,6 +2169,10 @@ fn upper_door_open(env: &KitchenEnv) -> bool {
     })
 }
 
+/// A door opened earlier in a task that has come back below this fraction of its range is
+/// opened again before an object is carried into its cabinet.
+const REOPEN_BELOW: f64 = 0.85;
+
 /// Keep a base pose inside the free floor area (shrunk by the base radius and a margin).
 fn clamp_to_free(env: &KitchenEnv, p: Pose2) -> Pose2 {
     let fa = env.world.spec.room.free_area_in_world;
@@ -2751,8 +2848,15 @@ mod tests {
         // the drive stalls; going round the pulled door, open-cabinet 37: the palm drives the
         // door on and the arm turns the base, 448: the hand stops out of reach (both: the hand
         // moves on to its next waypoint); open-cabinet 252: with that rule alone the door
-        // stopped at 0.946 open, beyond the reach of the push (the base steps in)
+        // stopped at 0.946 open, beyond the reach of the push (the base steps in);
+        // store-in-cabinet 232 and 234: the opened door is brushed or swept back toward closed
+        // before the box is carried in (it is opened again), and in 232 on another seed the
+        // palm, drawn in beside the base, still pressed on the door's inside and the next drive
+        // dragged it back (the clear backs off inward)
         for (name, kitchen, seed) in [
+            ("store-in-cabinet", 232, 7774064181650846807),
+            ("store-in-cabinet", 234, 7774064181650846808),
+            ("store-in-cabinet", 232, 17511437125486707715),
             ("open-cabinet", 37, 13942075065423867995),
             ("open-cabinet", 448, 13942075065423868025),
             ("open-cabinet", 252, 13942075065423868011),
