@@ -128,12 +128,17 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Run the scripted expert (privileged state) on test-split kitchens.
+    /// Run the scripted expert (privileged state) on one split's kitchens (test by default).
     Expert {
         #[arg(long)]
         task: String,
         #[arg(long, default_value_t = 20)]
         episodes: usize,
+        /// kitchen split: test (default), train, val or calib. Episode i runs in the split's
+        /// i-th kitchen that hosts the task, whatever the seed; val kitchens are used by no
+        /// other command, so `--split val` is a held-out check of the expert itself
+        #[arg(long, default_value = "test")]
+        split: String,
         #[arg(long, default_value = "0")]
         seed: String,
         /// DART noise std on executed actions
@@ -504,17 +509,16 @@ fn run(cli: Cli) -> Result<()> {
         Command::Expert {
             task,
             episodes,
+            split,
             seed,
             noise,
             json,
         } => {
             use checkvla::kitchen::expert::{run_expert_episodes, ExpertConfig};
             let def = checkvla::kitchen::tasks::task(&task)?;
-            let kitchens = checkvla::experiments::run::host_kitchens(
-                &def,
-                checkvla::kitchen::Split::Test,
-                episodes,
-            );
+            let split =
+                checkvla::kitchen::layout::Split::parse(&split).map_err(anyhow::Error::msg)?;
+            let kitchens = checkvla::experiments::run::host_kitchens(&def, split, episodes);
             let seeds: Vec<u64> = (0..episodes)
                 .map(|i| kitchens[i % kitchens.len()])
                 .collect();
