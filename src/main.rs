@@ -135,8 +135,8 @@ enum Command {
         #[arg(long, default_value_t = 20)]
         episodes: usize,
         /// kitchen split: test (default), train, val or calib. Episode i runs in the split's
-        /// i-th kitchen that hosts the task, whatever the seed; val kitchens are used by no
-        /// other command, so `--split val` is a held-out check of the expert itself
+        /// i-th kitchen that hosts the task, whatever the seed; no other command uses val
+        /// kitchens unless told to, so `--split val` is a held-out check of the expert itself
         #[arg(long, default_value = "test")]
         split: String,
         #[arg(long, default_value = "0")]
