@@ -312,11 +312,8 @@ impl Expert {
         if cur != self.subgoal {
             self.subgoal = cur;
             self.reopen = None;
-            self.stage = Stage::Clear;
-            self.stage_ticks = 0;
             self.retries = 0;
-            self.mem = Mem::default();
-            self.route = Route::default();
+            self.restart();
             if self.cfg.trace {
                 eprintln!("[expert] tick {} subgoal {:?}", env.tick, cur);
             }
@@ -340,13 +337,12 @@ impl Expert {
         }
     }
 
-    /// Restart the current subgoal's routine from its first stage, with a fresh plan.
+    /// Start the current routine over from its first stage, with a fresh plan.
     fn restart(&mut self) {
         self.stage = Stage::Clear;
         self.stage_ticks = 0;
         self.mem = Mem::default();
         self.route = Route::default();
-        self.fresh = true;
     }
 
     /// Before picking an object bound for a cabinet: the door of that cabinet if it has come
@@ -364,24 +360,19 @@ impl Expert {
             return None;
         }
         // only a door an earlier subgoal of this task opened
-        let opened: Vec<&str> = env.task.subgoals[..i]
-            .iter()
-            .filter(|s| matches!(s.step, Step::Articulate { open: true, .. }))
-            .filter_map(|s| s.articulation.as_deref())
-            .collect();
-        let region = sg.region.as_deref()?;
-        let st = env
-            .world
-            .spec
-            .stations
-            .iter()
-            .find(|st| st.regions.iter().any(|r| r.name == region))?;
+        let opened_earlier = |name: &str| {
+            env.task.subgoals[..i].iter().any(|s| {
+                matches!(s.step, Step::Articulate { open: true, .. })
+                    && s.articulation.as_deref() == Some(name)
+            })
+        };
+        let st = env.world.spec.station_of_region(sg.region.as_deref()?)?;
         st.articulations
             .iter()
             .find(|a| {
                 a.kind == ArticulationKind::Door
-                    && opened.contains(&a.name.as_str())
                     && env.articulation(&a.name) < REOPEN_BELOW
+                    && opened_earlier(&a.name)
             })
             .map(|a| a.name.clone())
     }
@@ -398,27 +389,22 @@ impl Expert {
                 }
                 self.reopen = Some(name);
                 self.restart();
+                self.fresh = true;
             }
         }
-        if let Some(name) = self.reopen.clone() {
-            if env.articulation(&name) >= 0.95 {
+        if let Some(name) = &self.reopen {
+            if env.articulation(name) >= 0.95 {
                 self.reopen = None;
                 self.restart();
-            } else {
-                let a = self.door_to(env, true, &name);
-                if self.fresh {
-                    self.fresh = false;
-                } else {
-                    self.stage_ticks += 1;
-                }
-                return a;
+                self.fresh = true;
             }
         }
         let step = env.task.subgoals[i].step;
-        let a = match step {
-            Step::Navigate { .. } => self.navigate(env, i),
-            Step::PickPlace { .. } => self.pick_place(env, i),
-            Step::Articulate { .. } | Step::Press { .. } | Step::TurnOn { .. } => {
+        let a = match (self.reopen.clone(), step) {
+            (Some(door), _) => self.door_to(env, true, &door),
+            (None, Step::Navigate { .. }) => self.navigate(env, i),
+            (None, Step::PickPlace { .. }) => self.pick_place(env, i),
+            (None, Step::Articulate { .. } | Step::Press { .. } | Step::TurnOn { .. }) => {
                 let name = env.task.subgoals[i]
                     .articulation
                     .clone()
@@ -2451,9 +2437,7 @@ fn place_pose(env: &KitchenEnv, region: &str, spot: [f64; 3], mode: GraspMode) -
     let st = env
         .world
         .spec
-        .stations
-        .iter()
-        .find(|s| s.regions.iter().any(|r| r.name == region))
+        .station_of_region(region)
         .unwrap_or_else(|| station_at(env, spot));
     let face = st.nav_pose_in_world.yaw_rad;
     let ms = min_standoff(env, st);

@@ -452,6 +452,12 @@ impl KitchenSpec {
     pub fn region(&self, name: &str) -> Option<&Region> {
         self.regions().find(|r| r.name == name)
     }
+    /// The station that holds region `name`.
+    pub fn station_of_region(&self, name: &str) -> Option<&Station> {
+        self.stations
+            .iter()
+            .find(|s| s.regions.iter().any(|r| r.name == name))
+    }
     pub fn object(&self, name: &str) -> Option<&ObjectSpec> {
         self.objects.iter().find(|o| o.name == name)
     }
