@@ -140,6 +140,9 @@ struct Route {
     /// the first point is a back-off point where the base turns to the goal heading before
     /// going on
     turn_first: bool,
+    /// the last waypoint before the goal starts a straight approach past an open door: the
+    /// base slows down and reaches it instead of cutting the corner
+    exact_entry: bool,
     /// stall watch: best progress measure so far and ticks since it last improved
     best: f64,
     since_best: u32,
@@ -494,11 +497,15 @@ impl Expert {
     /// wall, cross the room, approach straight); true on arrival.
     fn drive(&mut self, env: &KitchenEnv, goal: Pose2, a: &mut [f32; action::DIM]) -> bool {
         if self.route.goal != Some(goal) {
-            let (points, turn_first) = plan_route(env, goal);
+            let (points, turn_first, exact_entry) = plan_route(env, goal);
+            if self.cfg.trace {
+                eprintln!("    route to {goal:?}: {points:?}");
+            }
             self.route = Route {
                 goal: Some(goal),
                 points,
                 turn_first,
+                exact_entry,
                 best: f64::INFINITY,
                 since_best: 0,
             };
@@ -508,7 +515,12 @@ impl Expert {
             let w = self.route.points[0];
             let d = (w.x_m - p.x_m).hypot(w.y_m - p.y_m);
             let turned = wrap(goal.yaw_rad - p.yaw_rad).abs() < 0.1;
-            if (!self.route.turn_first && d < 0.12) || (self.route.turn_first && d < 0.05 && turned)
+            let pass = if self.route.exact_entry && self.route.points.len() == 2 {
+                0.04
+            } else {
+                0.12
+            };
+            if (!self.route.turn_first && d < pass) || (self.route.turn_first && d < 0.05 && turned)
             {
                 self.route.points.remove(0);
                 self.route.turn_first = false;
@@ -528,6 +540,9 @@ impl Expert {
                 ..w
             };
             self.base_to(env, wp, 1.0, a);
+            if self.route.exact_entry && self.route.points.len() == 2 {
+                return false;
+            }
             let p = env.base_pose();
             let e = [w.x_m - p.x_m, w.y_m - p.y_m];
             let d = e[0].hypot(e[1]).max(1e-9);
@@ -2174,15 +2189,18 @@ fn clamp_to_free(env: &KitchenEnv, p: Pose2) -> Pose2 {
 /// off from the current wall, cross at ≥ 0.95 m from the walls, approach the goal straight.
 /// A short move with a large turn first backs off toward the middle of the room and turns
 /// there (the arm, and whatever it holds, sweeps a 0.5 m circle that catches fixtures in a
-/// corner); the flag says so.
-fn plan_route(env: &KitchenEnv, goal: Pose2) -> (Vec<Pose2>, bool) {
+/// corner); the first flag says so. Near an open microwave door the first and last legs may
+/// get detours ([`detour_open_doors`]); the second flag says the last waypoint must be reached.
+fn plan_route(env: &KitchenEnv, goal: Pose2) -> (Vec<Pose2>, bool, bool) {
     let p = env.base_pose();
     let d = (goal.x_m - p.x_m).hypot(goal.y_m - p.y_m);
     if d < 0.5 {
         if wrap(goal.yaw_rad - p.yaw_rad).abs() > TURN_IN_OPEN_RAD {
-            return (vec![back_off_point(env, goal.yaw_rad), goal], true);
+            return (vec![back_off_point(env, goal.yaw_rad), goal], true, false);
         }
-        return (vec![goal], false);
+        let mut pts = vec![goal];
+        let exact = detour_open_doors(env, &mut pts, p);
+        return (pts, false, exact);
     }
     let fa = env.world.spec.room.free_area_in_world;
     let inner = |x: f64, y: f64| -> Pose2 {
@@ -2206,7 +2224,172 @@ fn plan_route(env: &KitchenEnv, goal: Pose2) -> (Vec<Pose2>, bool) {
         pts.push(b);
     }
     pts.push(goal);
-    (pts, false)
+    let exact = detour_open_doors(env, &mut pts, p);
+    (pts, false, exact)
+}
+
+/// Keep the tucked hand clear of open low doors (the microwave's, whose open door stands out
+/// into the room at the height the hand rides) on the first and last legs of a route: a base
+/// that would sweep the hand across a door panel while setting off sideways from a stance
+/// beside it first backs straight out, and one that would come in diagonally to such a stance
+/// ends with a straight approach. Each extra waypoint is the nearest (along the heading) from
+/// which both of its legs keep the hand as clear as the stance itself is, or a hand's width;
+/// the route is unchanged where no such point exists. True when the hand passes within
+/// [`DOOR_NEAR_M`] of a door on the last leg: the base must reach the waypoint that starts it
+/// rather than cut the corner.
+fn detour_open_doors(env: &KitchenEnv, pts: &mut Vec<Pose2>, start: Pose2) -> bool {
+    let doors = open_low_door_panels(env);
+    let Some(&goal) = pts.last() else {
+        return false;
+    };
+    if doors.is_empty() {
+        return false;
+    }
+    const BACKS: [f64; 5] = [0.25, 0.35, 0.45, 0.6, 0.75];
+    let along = |p: Pose2, back: f64, yaw: f64| {
+        let h = heading(p.yaw_rad);
+        clamp_to_free(
+            env,
+            Pose2 {
+                x_m: p.x_m - back * h[0],
+                y_m: p.y_m - back * h[1],
+                yaw_rad: yaw,
+            },
+        )
+    };
+    // setting off
+    let need = HAND_HALF_WIDTH_M.min(tuck_clearance(&doors, start, start) - 0.01);
+    if tuck_clearance(&doors, start, pts[0]) < need {
+        let exit = BACKS
+            .iter()
+            .map(|&b| along(start, b, goal.yaw_rad))
+            .find(|&e| {
+                tuck_clearance(&doors, start, e) >= need
+                    && tuck_clearance(&doors, e, pts[0]) >= need
+            });
+        if let Some(e) = exit {
+            pts.insert(0, e);
+        }
+    }
+    // coming in
+    let from = if pts.len() >= 2 {
+        pts[pts.len() - 2]
+    } else {
+        start
+    };
+    let need = HAND_HALF_WIDTH_M.min(tuck_clearance(&doors, goal, goal) - 0.01);
+    if tuck_clearance(&doors, from, goal) < need {
+        let entry = BACKS
+            .iter()
+            .map(|&b| along(goal, b, goal.yaw_rad))
+            .find(|&c| {
+                tuck_clearance(&doors, from, c) >= need && tuck_clearance(&doors, c, goal) >= need
+            });
+        if let Some(c) = entry {
+            let at = pts.len() - 1;
+            pts.insert(at, c);
+        }
+    }
+    pts.len() >= 2 && tuck_clearance(&doors, pts[pts.len() - 2], goal) < DOOR_NEAR_M
+}
+
+/// Clearance between the tucked hand and an open door below which the approach is driven
+/// exactly.
+const DOOR_NEAR_M: f64 = 0.15;
+
+/// An obstacle for the hand in the horizontal plane: a segment grown by a radius.
+#[derive(Clone, Copy, Debug)]
+struct Capsule2 {
+    a: [f64; 2],
+    b: [f64; 2],
+    r: f64,
+}
+
+/// The panels (and handles) of open low doors, the microwave's, whose height spans the height
+/// the hand rides at.
+fn open_low_door_panels(env: &KitchenEnv) -> Vec<Capsule2> {
+    let mut out = Vec::new();
+    for st in &env.world.spec.stations {
+        for sa in &st.articulations {
+            if sa.kind != ArticulationKind::Door || door_top_z(st, sa) >= LOW_DOOR_TOP_M {
+                continue;
+            }
+            let n = env.articulation(&sa.name);
+            if n.is_nan() || n <= 0.05 {
+                continue;
+            }
+            let q = sa.range[0] + n * (sa.range[1] - sa.range[0]);
+            let s = -sa.hinge_side;
+            let t = sa.size_m[0];
+            let p0 = Expert::door_point(st, sa, q, [0.5 * t, 0.0, 0.0]);
+            let p1 = Expert::door_point(st, sa, q, [0.5 * t, s * sa.size_m[1], 0.0]);
+            let hd = Expert::door_point(st, sa, q, sa.handle_in_body);
+            out.push(Capsule2 {
+                a: [p0[0], p0[1]],
+                b: [p1[0], p1[1]],
+                r: 0.5 * t + 0.02,
+            });
+            out.push(Capsule2 {
+                a: [hd[0], hd[1]],
+                b: [hd[0], hd[1]],
+                r: 0.03,
+            });
+        }
+    }
+    out
+}
+
+/// Half width of the open hand seen from above (palm 15 cm wide).
+const HAND_HALF_WIDTH_M: f64 = 0.075;
+
+/// Least clearance between the tucked hand (wrist to fingertips, 0.30-0.50 m ahead of the base
+/// centre, as a segment) and `obstacles` while the base moves in a straight line from `from`
+/// to `to`, turning on the way.
+fn tuck_clearance(obstacles: &[Capsule2], from: Pose2, to: Pose2) -> f64 {
+    let d = (to.x_m - from.x_m).hypot(to.y_m - from.y_m);
+    let turn = wrap(to.yaw_rad - from.yaw_rad);
+    let n = ((d / 0.02).max(turn.abs() / 0.05)).ceil().max(1.0) as usize;
+    (0..=n)
+        .map(|k| {
+            let f = k as f64 / n as f64;
+            let x = from.x_m + f * (to.x_m - from.x_m);
+            let y = from.y_m + f * (to.y_m - from.y_m);
+            let h = heading(from.yaw_rad + f * turn);
+            let wrist = [x + 0.30 * h[0], y + 0.30 * h[1]];
+            let tip = [x + TUCK_REACH_M * h[0], y + TUCK_REACH_M * h[1]];
+            obstacles
+                .iter()
+                .map(|o| seg_seg_dist(wrist, tip, o.a, o.b) - o.r)
+                .fold(f64::INFINITY, f64::min)
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Distance between the segments a0-a1 and b0-b1 in the plane.
+fn seg_seg_dist(a0: [f64; 2], a1: [f64; 2], b0: [f64; 2], b1: [f64; 2]) -> f64 {
+    let cross = |o: [f64; 2], p: [f64; 2], q: [f64; 2]| {
+        (p[0] - o[0]) * (q[1] - o[1]) - (p[1] - o[1]) * (q[0] - o[0])
+    };
+    let (d1, d2) = (cross(b0, b1, a0), cross(b0, b1, a1));
+    let (d3, d4) = (cross(a0, a1, b0), cross(a0, a1, b1));
+    if d1 * d2 < 0.0 && d3 * d4 < 0.0 {
+        return 0.0;
+    }
+    point_seg_dist(a0, b0, b1)
+        .min(point_seg_dist(a1, b0, b1))
+        .min(point_seg_dist(b0, a0, a1))
+        .min(point_seg_dist(b1, a0, a1))
+}
+
+fn point_seg_dist(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    let ab = [b[0] - a[0], b[1] - a[1]];
+    let l2 = ab[0] * ab[0] + ab[1] * ab[1];
+    let t = if l2 > 1e-12 {
+        (((p[0] - a[0]) * ab[0] + (p[1] - a[1]) * ab[1]) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (p[0] - a[0] - t * ab[0]).hypot(p[1] - a[1] - t * ab[1])
 }
 
 /// A point 0.35 m from the base toward the middle of the free floor, with heading `yaw`.
@@ -2308,13 +2491,16 @@ fn pick_pose(
                 let r = SIDE_REACH_M.max(need);
                 let sh = add(o, scale(heading(approach), -r));
                 let b = add(sh, scale(heading(face), -super::robot::SHOULDER_X_M));
-                clamp_to_free(
+                sidestep_open_doors(
                     env,
-                    Pose2 {
-                        x_m: b[0],
-                        y_m: b[1],
-                        yaw_rad: face,
-                    },
+                    clamp_to_free(
+                        env,
+                        Pose2 {
+                            x_m: b[0],
+                            y_m: b[1],
+                            yaw_rad: face,
+                        },
+                    ),
                 )
             };
             match shape {
@@ -2349,6 +2535,33 @@ fn pick_pose(
             }
         }
     }
+}
+
+/// A stance whose tucked hand would stand within a hand's width of an open microwave door
+/// (its handle sticks out toward a stance beside it) moved sideways, by the least of 1-8 cm
+/// that clears it; unchanged if none does. The arm takes up a few centimetres off its
+/// approach line.
+fn sidestep_open_doors(env: &KitchenEnv, b: Pose2) -> Pose2 {
+    let doors = open_low_door_panels(env);
+    let want = HAND_HALF_WIDTH_M + 0.01;
+    if doors.is_empty() || tuck_clearance(&doors, b, b) >= want {
+        return b;
+    }
+    let side = heading(b.yaw_rad + FRAC_PI_2);
+    (1..=8)
+        .flat_map(|k| [k as f64 * 0.01, -(k as f64) * 0.01])
+        .map(|d| {
+            clamp_to_free(
+                env,
+                Pose2 {
+                    x_m: b.x_m + d * side[0],
+                    y_m: b.y_m + d * side[1],
+                    yaw_rad: b.yaw_rad,
+                },
+            )
+        })
+        .find(|&c| tuck_clearance(&doors, c, c) >= want)
+        .unwrap_or(b)
 }
 
 /// How far the second-nearest box axis may be off the station normal (the nearest is at most
@@ -2825,6 +3038,34 @@ mod tests {
     }
 
     #[test]
+    fn segment_distances_and_the_tucked_hand_sweep() {
+        // crossing, parallel, touching at an end, and a point
+        assert_eq!(
+            seg_seg_dist([0.0, -1.0], [0.0, 1.0], [-1.0, 0.0], [1.0, 0.0]),
+            0.0
+        );
+        assert!((seg_seg_dist([0.0, 0.0], [1.0, 0.0], [0.0, 0.3], [1.0, 0.3]) - 0.3).abs() < 1e-12);
+        assert!((seg_seg_dist([0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]) - 1.0).abs() < 1e-12);
+        assert!((seg_seg_dist([0.0, 0.0], [1.0, 0.0], [0.5, 0.2], [0.5, 0.2]) - 0.2).abs() < 1e-12);
+        // a post 0.4 m ahead and 0.2 m left of the path: the hand (0.30-0.50 m ahead) passes it
+        // at 0.2 m going straight, and meets it when the base turns toward it on the spot
+        let post = [Capsule2 {
+            a: [1.4, 0.2],
+            b: [1.4, 0.2],
+            r: 0.03,
+        }];
+        let at = |x: f64, yaw: f64| Pose2 {
+            x_m: x,
+            y_m: 0.0,
+            yaw_rad: yaw,
+        };
+        let straight = tuck_clearance(&post, at(0.0, 0.0), at(2.0, 0.0));
+        assert!((straight - 0.17).abs() < 1e-9, "{straight}");
+        let turning = tuck_clearance(&post, at(1.0, 0.0), at(1.0, 0.6));
+        assert!(turning < 0.0, "{turning}");
+    }
+
+    #[test]
     fn the_expert_recovers_in_cornered_and_cramped_kitchens() {
         // close-cabinet 299: the door stands open by the south wall and the stance on its
         // hinge side is 43 cm out of reach; open-cabinet 497: the pull backs the base away;
@@ -2836,8 +3077,14 @@ mod tests {
         // store-in-cabinet 232 and 234: the opened door is brushed or swept back toward closed
         // before the box is carried in (it is opened again), and in 232 on another seed the
         // palm, drawn in beside the base, still pressed on the door's inside and the next drive
-        // dragged it back (the clear backs off inward)
+        // dragged it back (the clear backs off inward); pick-counter-to-microwave 116 and 7
+        // (validation kitchens): the microwave door stands open beside the object, and a
+        // diagonal approach (116 also leaving the stance with the cup) swept the tucked hand
+        // into its panel or handle, and in 7 the handle stood in front of the stance itself
+        // (straight approach and exit, a 6 cm sidestep)
         for (name, kitchen, seed) in [
+            ("pick-counter-to-microwave", 116, 4147413543978495114),
+            ("pick-counter-to-microwave", 7, 8502099108915340456),
             ("store-in-cabinet", 232, 7774064181650846807),
             ("store-in-cabinet", 234, 7774064181650846808),
             ("store-in-cabinet", 232, 17511437125486707715),
