@@ -515,11 +515,7 @@ impl Expert {
             let w = self.route.points[0];
             let d = (w.x_m - p.x_m).hypot(w.y_m - p.y_m);
             let turned = wrap(goal.yaw_rad - p.yaw_rad).abs() < 0.1;
-            let pass = if self.route.exact_entry && self.route.points.len() == 2 {
-                0.04
-            } else {
-                0.12
-            };
+            let pass = if self.on_exact_entry() { 0.04 } else { 0.12 };
             if (!self.route.turn_first && d < pass) || (self.route.turn_first && d < 0.05 && turned)
             {
                 self.route.points.remove(0);
@@ -540,7 +536,7 @@ impl Expert {
                 ..w
             };
             self.base_to(env, wp, 1.0, a);
-            if self.route.exact_entry && self.route.points.len() == 2 {
+            if self.on_exact_entry() {
                 return false;
             }
             let p = env.base_pose();
@@ -556,6 +552,11 @@ impl Expert {
         } else {
             self.base_to(env, goal, 1.0, a) || settled
         }
+    }
+
+    /// The next waypoint starts an exact straight approach ([`Route::exact_entry`]).
+    fn on_exact_entry(&self) -> bool {
+        self.route.exact_entry && self.route.points.len() == 2
     }
 
     /// Stall recovery for [`Expert::drive`]: when neither the distance to the next point nor
@@ -2246,27 +2247,24 @@ fn detour_open_doors(env: &KitchenEnv, pts: &mut Vec<Pose2>, start: Pose2) -> bo
         return false;
     }
     const BACKS: [f64; 5] = [0.25, 0.35, 0.45, 0.6, 0.75];
-    let along = |p: Pose2, back: f64, yaw: f64| {
+    // `back` metres behind `p` along its heading, facing the goal heading (as every waypoint)
+    let behind = |p: Pose2, back: f64| {
         let h = heading(p.yaw_rad);
         clamp_to_free(
             env,
             Pose2 {
                 x_m: p.x_m - back * h[0],
                 y_m: p.y_m - back * h[1],
-                yaw_rad: yaw,
+                yaw_rad: goal.yaw_rad,
             },
         )
     };
     // setting off
     let need = HAND_HALF_WIDTH_M.min(tuck_clearance(&doors, start, start) - 0.01);
     if tuck_clearance(&doors, start, pts[0]) < need {
-        let exit = BACKS
-            .iter()
-            .map(|&b| along(start, b, goal.yaw_rad))
-            .find(|&e| {
-                tuck_clearance(&doors, start, e) >= need
-                    && tuck_clearance(&doors, e, pts[0]) >= need
-            });
+        let exit = BACKS.iter().map(|&b| behind(start, b)).find(|&e| {
+            tuck_clearance(&doors, start, e) >= need && tuck_clearance(&doors, e, pts[0]) >= need
+        });
         if let Some(e) = exit {
             pts.insert(0, e);
         }
@@ -2279,12 +2277,9 @@ fn detour_open_doors(env: &KitchenEnv, pts: &mut Vec<Pose2>, start: Pose2) -> bo
     };
     let need = HAND_HALF_WIDTH_M.min(tuck_clearance(&doors, goal, goal) - 0.01);
     if tuck_clearance(&doors, from, goal) < need {
-        let entry = BACKS
-            .iter()
-            .map(|&b| along(goal, b, goal.yaw_rad))
-            .find(|&c| {
-                tuck_clearance(&doors, from, c) >= need && tuck_clearance(&doors, c, goal) >= need
-            });
+        let entry = BACKS.iter().map(|&b| behind(goal, b)).find(|&c| {
+            tuck_clearance(&doors, from, c) >= need && tuck_clearance(&doors, c, goal) >= need
+        });
         if let Some(c) = entry {
             let at = pts.len() - 1;
             pts.insert(at, c);
@@ -2339,6 +2334,10 @@ fn open_low_door_panels(env: &KitchenEnv) -> Vec<Capsule2> {
     out
 }
 
+/// How far ahead of the base centre the tucked wrist rides (the hand spans from here to
+/// [`TUCK_REACH_M`]).
+const TUCK_WRIST_M: f64 = 0.30;
+
 /// Half width of the open hand seen from above (palm 15 cm wide).
 const HAND_HALF_WIDTH_M: f64 = 0.075;
 
@@ -2355,7 +2354,7 @@ fn tuck_clearance(obstacles: &[Capsule2], from: Pose2, to: Pose2) -> f64 {
             let x = from.x_m + f * (to.x_m - from.x_m);
             let y = from.y_m + f * (to.y_m - from.y_m);
             let h = heading(from.yaw_rad + f * turn);
-            let wrist = [x + 0.30 * h[0], y + 0.30 * h[1]];
+            let wrist = [x + TUCK_WRIST_M * h[0], y + TUCK_WRIST_M * h[1]];
             let tip = [x + TUCK_REACH_M * h[0], y + TUCK_REACH_M * h[1]];
             obstacles
                 .iter()
