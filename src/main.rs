@@ -144,6 +144,9 @@ enum Command {
         /// DART noise std on executed actions
         #[arg(long, default_value_t = 0.0)]
         noise: f64,
+        /// move pick and place stances by up to this much (m), a fresh draw at every plan
+        #[arg(long, default_value_t = 0.0)]
+        stance_jitter: f64,
         /// print JSON lines (per episode, then a summary)
         #[arg(long)]
         json: bool,
@@ -175,6 +178,10 @@ enum Command {
         /// (49 = H − 1: every chunk window that starts before the success has real targets)
         #[arg(long, default_value_t = 0)]
         continue_ticks: usize,
+        /// move the expert's pick and place stances by up to this much (m), a fresh draw at
+        /// every plan, so the arm must reach objects the base did not line up exactly
+        #[arg(long, default_value_t = 0.0)]
+        stance_jitter: f64,
         /// distinct training kitchens per task
         #[arg(long, default_value_t = 70)]
         kitchens: usize,
@@ -512,6 +519,7 @@ fn run(cli: Cli) -> Result<()> {
             split,
             seed,
             noise,
+            stance_jitter,
             json,
         } => {
             use checkvla::kitchen::expert::{run_expert_episodes, ExpertConfig};
@@ -527,7 +535,10 @@ fn run(cli: Cli) -> Result<()> {
                 &seeds,
                 parse_seed(&seed)?,
                 noise,
-                &ExpertConfig::default(),
+                &ExpertConfig {
+                    stance_jitter_m: checkvla::kitchen::expert::check_stance_jitter(stance_jitter)?,
+                    ..ExpertConfig::default()
+                },
             )?;
             for r in &rows {
                 if json {
@@ -640,6 +651,7 @@ fn run(cli: Cli) -> Result<()> {
             burst_rate,
             recovery_rate,
             continue_ticks,
+            stance_jitter,
             kitchens,
             config,
             sets,
@@ -653,6 +665,7 @@ fn run(cli: Cli) -> Result<()> {
                 kitchens_per_task: kitchens,
                 recovery_rate,
                 continue_ticks,
+                stance_jitter_m: stance_jitter,
                 ..Default::default()
             };
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;

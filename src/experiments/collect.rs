@@ -55,6 +55,12 @@ pub struct CollectConfig {
     /// `success_tick` marks where they begin.
     #[serde(skip_serializing_if = "is_zero_usize")]
     pub continue_ticks: usize,
+    /// The expert's pick and place stances move by up to this much (m) from the planned one
+    /// (`ExpertConfig::stance_jitter_m`, seeded by the episode seed), so the demonstrations
+    /// show the arm reaching objects the base did not line up exactly. 0 leaves the
+    /// demonstrations and the serialised config unchanged.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub stance_jitter_m: f64,
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -73,6 +79,7 @@ impl Default for CollectConfig {
             chunk_len: 50,
             recovery_rate: 0.0,
             continue_ticks: 0,
+            stance_jitter_m: 0.0,
         }
     }
 }
@@ -98,7 +105,11 @@ pub fn demonstrate(
 ) -> Result<(Option<Trajectory>, u64)> {
     let kitchen_seed = world.spec.seed;
     let mut env = KitchenEnv::new(world, task, episode_seed, env_cfg.clone())?;
-    let mut expert = Expert::new(ExpertConfig::default());
+    let mut expert = Expert::new(ExpertConfig {
+        stance_jitter_m: cfg.stance_jitter_m,
+        stance_seed: episode_seed,
+        ..ExpertConfig::default()
+    });
     let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x6465_6d6f_6e73_7472);
     let mut observations = Vec::new();
     let mut actions = Vec::new();
@@ -203,6 +214,7 @@ pub fn collect(
             anyhow::bail!("the {name} is a probability: {p} lies outside [0, 1]");
         }
     }
+    crate::kitchen::expert::check_stance_jitter(cfg.stance_jitter_m)?;
     let cache = WorldCache::default();
     let quota = Quota {
         label: "collect",

@@ -28,6 +28,14 @@ pub struct ExpertConfig {
     pub max_retries: u32,
     /// print stage transitions to stderr
     pub trace: bool,
+    /// Pick and place stances moved by up to this much (m) from the planned one, a fresh draw
+    /// at every plan (see [`Expert::jittered_stance`]); 0 (the default) leaves them exact.
+    /// Demonstrations with it show the arm reaching an object that is not where a perfect
+    /// base approach would put it, so the policy must read the reach from the object's
+    /// position instead of a constant.
+    pub stance_jitter_m: f64,
+    /// Seed of the stance jitter draws (the episode seed, so an episode stays reproducible).
+    pub stance_seed: u64,
 }
 
 impl Default for ExpertConfig {
@@ -36,8 +44,23 @@ impl Default for ExpertConfig {
             base_speed: 1.0,
             max_retries: 6,
             trace: false,
+            stance_jitter_m: 0.0,
+            stance_seed: 0,
         }
     }
+}
+
+/// Largest stance jitter the expert accepts (m): beyond it the arm cannot make up the offset.
+pub const MAX_STANCE_JITTER_M: f64 = 0.15;
+
+/// `j` if it is a usable stance jitter, else an error that names the range.
+pub fn check_stance_jitter(j: f64) -> Result<f64> {
+    if !(0.0..=MAX_STANCE_JITTER_M).contains(&j) {
+        anyhow::bail!(
+            "the stance jitter is {j} m: use a value in [0, {MAX_STANCE_JITTER_M}] (0 = exact stances)"
+        );
+    }
+    Ok(j)
 }
 
 /// How the hand holds an object: pointing down (open-top regions) or horizontal (enclosed
@@ -258,6 +281,42 @@ impl Expert {
             fresh: false,
             reopen: None,
         }
+    }
+
+    /// `b` moved by a draw of the stance jitter (unchanged when `stance_jitter_m` is 0):
+    /// top-down grasps and releases up to the full jitter sideways and 0.6 of it along the
+    /// heading; side grasps and releases, which enter enclosures along the approach line,
+    /// 0.4 of it either way. The draw depends on the seed, the subgoal, the retry count and
+    /// `salt` (pick or place), so a retry stands somewhere else.
+    fn jittered_stance(&self, env: &KitchenEnv, b: Pose2, mode: GraspMode, salt: u64) -> Pose2 {
+        let j = self.cfg.stance_jitter_m;
+        if j <= 0.0 {
+            return b;
+        }
+        let key = self
+            .cfg
+            .stance_seed
+            .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+            .wrapping_add(self.subgoal.map_or(0, |s| s as u64 + 1) << 16)
+            .wrapping_add((self.retries as u64) << 4)
+            .wrapping_add(salt);
+        let mut rng = ChaCha8Rng::seed_from_u64(key ^ 0x7374_616e_6365_6a74);
+        let (along, side) = match mode {
+            GraspMode::TopDown => (0.6 * j, j),
+            GraspMode::Side => (0.4 * j, 0.4 * j),
+        };
+        let da = rng.gen_range(-along..=along);
+        let ds = rng.gen_range(-side..=side);
+        let h = heading(b.yaw_rad);
+        let s = heading(b.yaw_rad + FRAC_PI_2);
+        clamp_to_free(
+            env,
+            Pose2 {
+                x_m: b.x_m + da * h[0] + ds * s[0],
+                y_m: b.y_m + da * h[1] + ds * s[1],
+                yaw_rad: b.yaw_rad,
+            },
+        )
     }
 
     /// The stage of the current skill (for logs and tests).
@@ -765,6 +824,7 @@ impl Expert {
             Stage::Plan => {
                 let (base, approach) =
                     pick_pose(env, o, &ospec.shape, ospec.yaw_rad_now(env, oid.body), mode);
+                let base = self.jittered_stance(env, base, mode, 1);
                 self.mem.base_goal = Some(base);
                 self.mem.approach_yaw = approach;
                 self.mem.obj_at_plan = o;
@@ -957,6 +1017,7 @@ impl Expert {
                 self.mem.region_floor_z = floor_z;
                 self.mem.preplace_clear = clear;
                 let (base, approach) = place_pose(env, &region, spot, mode);
+                let base = self.jittered_stance(env, base, mode, 2);
                 self.mem.base_goal = Some(base);
                 self.mem.approach_yaw = approach;
                 self.goto(Stage::DrivePlace);
@@ -2907,7 +2968,7 @@ pub struct ExpertSummary {
 }
 
 /// One expert episode of `task` in `world`, optionally with DART noise; returns the outcome
-/// and the (clean) action sequence.
+/// and the (clean) action sequence. The stance jitter (if any) is seeded by `episode_seed`.
 pub fn run_expert_episode(
     world: Arc<KitchenWorld>,
     task: &TaskDef,
@@ -2918,7 +2979,10 @@ pub fn run_expert_episode(
     let t0 = std::time::Instant::now();
     let kitchen_seed = world.spec.seed;
     let mut env = KitchenEnv::new(world, task, episode_seed, EnvConfig::default())?;
-    let mut ex = Expert::new(cfg.clone());
+    let mut ex = Expert::new(ExpertConfig {
+        stance_seed: episode_seed,
+        ..cfg.clone()
+    });
     let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x6578_7065_7274_2121);
     let mut actions = Vec::new();
     while env.status == Status::Running {
@@ -3034,6 +3098,60 @@ mod tests {
                 run_expert_episode(Arc::clone(&w), &t, 1, 0.0, &ExpertConfig::default()).unwrap();
             assert!(o.success, "{name} in kitchen 3: {o:?}");
         }
+    }
+
+    #[test]
+    fn a_stance_jitter_moves_the_grasp_across_the_hands_reach_and_the_expert_still_grasps() {
+        // where the object stands in the base frame (x, y) as the hand starts to close: exact stances put it at nearly the same spot every time, jittered ones spread
+        // it over centimetres, and the expert still solves the task
+        let w = world(3);
+        let t = tasks::task("pick-counter-to-sink").unwrap();
+        let grasp_at = |jitter: f64, seed: u64| {
+            let mut env = KitchenEnv::new(Arc::clone(&w), &t, seed, EnvConfig::default()).unwrap();
+            let mut ex = Expert::new(ExpertConfig {
+                stance_jitter_m: jitter,
+                stance_seed: seed,
+                ..ExpertConfig::default()
+            });
+            let mut at = None;
+            while env.status == Status::Running {
+                let a = ex.act(&env);
+                if at.is_none() && ex.stage == Stage::Close {
+                    let obj = env.task.object.clone().unwrap();
+                    let p = env.to_base(env.object_pos(&obj));
+                    at = Some(Pose2 {
+                        x_m: p[0],
+                        y_m: p[1],
+                        yaw_rad: 0.0,
+                    });
+                }
+                env.step(&a).unwrap();
+            }
+            (env.status, at.expect("the expert closed the hand"))
+        };
+        let (mut exact, mut jittered) = (Vec::new(), Vec::new());
+        for seed in 0..4 {
+            let (s0, b0) = grasp_at(0.0, seed);
+            let (s1, b1) = grasp_at(0.10, seed);
+            assert_eq!(s0, Status::Success);
+            assert_eq!(s1, Status::Success, "seed {seed}: the jittered stance");
+            exact.push(b0);
+            jittered.push(b1);
+        }
+        let spread = |v: &[Pose2]| {
+            let mx = v.iter().map(|p| p.x_m).sum::<f64>() / v.len() as f64;
+            let my = v.iter().map(|p| p.y_m).sum::<f64>() / v.len() as f64;
+            v.iter()
+                .map(|p| (p.x_m - mx).hypot(p.y_m - my))
+                .fold(0.0, f64::max)
+        };
+        assert!(spread(&exact) < 0.02, "exact stances: {exact:?}");
+        assert!(spread(&jittered) > 0.02, "jittered stances: {jittered:?}");
+        assert!(
+            spread(&jittered) < 0.10 * 2f64.sqrt() + 0.03,
+            "{jittered:?}"
+        );
+        assert!(check_stance_jitter(0.2).is_err() && check_stance_jitter(-0.01).is_err());
     }
 
     #[test]
