@@ -3102,8 +3102,9 @@ mod tests {
 
     #[test]
     fn a_stance_jitter_moves_the_grasp_across_the_hands_reach_and_the_expert_still_grasps() {
-        // where the object stands in the base frame (x, y) as the hand starts to close: exact stances put it at nearly the same spot every time, jittered ones spread
-        // it over centimetres, and the expert still solves the task
+        // where the object stands in the base frame (x, y) as the hand starts to close: exact
+        // stances put it at nearly the same spot every time, jittered ones spread it over
+        // centimetres, and the expert still solves the task
         let w = world(3);
         let t = tasks::task("pick-counter-to-sink").unwrap();
         let grasp_at = |jitter: f64, seed: u64| {
@@ -3119,11 +3120,7 @@ mod tests {
                 if at.is_none() && ex.stage == Stage::Close {
                     let obj = env.task.object.clone().unwrap();
                     let p = env.to_base(env.object_pos(&obj));
-                    at = Some(Pose2 {
-                        x_m: p[0],
-                        y_m: p[1],
-                        yaw_rad: 0.0,
-                    });
+                    at = Some([p[0], p[1]]);
                 }
                 env.step(&a).unwrap();
             }
@@ -3138,11 +3135,11 @@ mod tests {
             exact.push(b0);
             jittered.push(b1);
         }
-        let spread = |v: &[Pose2]| {
-            let mx = v.iter().map(|p| p.x_m).sum::<f64>() / v.len() as f64;
-            let my = v.iter().map(|p| p.y_m).sum::<f64>() / v.len() as f64;
+        let spread = |v: &[[f64; 2]]| {
+            let mx = v.iter().map(|p| p[0]).sum::<f64>() / v.len() as f64;
+            let my = v.iter().map(|p| p[1]).sum::<f64>() / v.len() as f64;
             v.iter()
-                .map(|p| (p.x_m - mx).hypot(p.y_m - my))
+                .map(|p| (p[0] - mx).hypot(p[1] - my))
                 .fold(0.0, f64::max)
         };
         assert!(spread(&exact) < 0.02, "exact stances: {exact:?}");
