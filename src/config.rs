@@ -160,5 +160,6 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("invalid"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -167,5 +167,6 @@ mod tests {
         assert_eq!(back, vec![traj(1), traj(2), traj(3)]);
         assert_eq!(read_all(&dir).unwrap().len(), 3);
         assert!(read_task(&dir, "missing").unwrap().is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -616,6 +616,7 @@ fn a_kitchen_comparison_resumes_from_its_results_file_and_writes_its_report() {
     })
     .unwrap_err();
     assert!(format!("{e:#}").contains("different"), "{e:#}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -678,6 +679,7 @@ fn a_kitchen_branch_study_pairs_each_rule_with_the_continue_reference() {
     for p in paths.iter().filter(|p| p.extension().unwrap() == "png") {
         assert_png(p);
     }
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn assert_png(path: &std::path::Path) {
@@ -695,9 +697,10 @@ fn assert_png(path: &std::path::Path) {
 
 #[test]
 fn plots_are_written_and_decodable() {
-    let dir = std::env::var("CHECKVLA_PLOT_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| tmp_dir("plots"));
+    // CHECKVLA_PLOT_DIR keeps the plots for a look; otherwise they go to a folder removed at
+    // the end
+    let keep = std::env::var("CHECKVLA_PLOT_DIR").ok().map(PathBuf::from);
+    let dir = keep.clone().unwrap_or_else(|| tmp_dir("plots"));
     std::fs::create_dir_all(&dir).unwrap();
     let curves: Vec<(String, Vec<[f64; 2]>)> = ["policy", "world model"]
         .iter()
@@ -795,4 +798,7 @@ fn plots_are_written_and_decodable() {
         std::fs::read(&loss).unwrap(),
         std::fs::read(&again).unwrap()
     );
+    if keep.is_none() {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -91,6 +91,7 @@ fn an_episode_log_is_written_and_replays_its_timeline() {
     );
     let ep = checkvla::log::read_episode(&path).unwrap();
     assert!(ep.ticks >= r.ticks);
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

@@ -9,10 +9,33 @@ use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-fn tmp_path(name: &str) -> PathBuf {
+/// A file in this process's scratch folder, removed when the test that made it ends (the
+/// folder itself stays: tests run concurrently in it).
+struct TmpFile(PathBuf);
+
+impl std::ops::Deref for TmpFile {
+    type Target = PathBuf;
+    fn deref(&self) -> &PathBuf {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for TmpFile {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TmpFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+fn tmp_path(name: &str) -> TmpFile {
     let dir = std::env::temp_dir().join(format!("checkvla-mcap-log-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    TmpFile(dir.join(name))
 }
 
 fn meta() -> EpisodeMeta {

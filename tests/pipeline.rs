@@ -69,4 +69,5 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     let world = WorldCache::default().get(spec.kitchen_seed).unwrap();
     let r = run_spec(&world, spec, &settings, &models, None).unwrap();
     assert!(r.ticks > 0 && r.policy_calls >= 1);
+    let _ = std::fs::remove_dir_all(&dir);
 }

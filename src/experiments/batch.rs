@@ -219,5 +219,6 @@ mod tests {
             "only the missing jobs run"
         );
         assert_eq!(all, one);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
