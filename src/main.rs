@@ -536,7 +536,7 @@ fn run(cli: Cli) -> Result<()> {
                 parse_seed(&seed)?,
                 noise,
                 &ExpertConfig {
-                    stance_jitter_m: checkvla::kitchen::expert::check_stance_jitter(stance_jitter)?,
+                    stance_jitter_m: stance_jitter,
                     ..ExpertConfig::default()
                 },
             )?;

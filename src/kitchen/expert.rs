@@ -53,14 +53,14 @@ impl Default for ExpertConfig {
 /// Largest stance jitter the expert accepts (m): beyond it the arm cannot make up the offset.
 pub const MAX_STANCE_JITTER_M: f64 = 0.15;
 
-/// `j` if it is a usable stance jitter, else an error that names the range.
-pub fn check_stance_jitter(j: f64) -> Result<f64> {
+/// An error that names the range unless `j` is a usable stance jitter.
+pub fn check_stance_jitter(j: f64) -> Result<()> {
     if !(0.0..=MAX_STANCE_JITTER_M).contains(&j) {
         anyhow::bail!(
             "the stance jitter is {j} m: use a value in [0, {MAX_STANCE_JITTER_M}] (0 = exact stances)"
         );
     }
-    Ok(j)
+    Ok(())
 }
 
 /// How the hand holds an object: pointing down (open-top regions) or horizontal (enclosed
@@ -3016,6 +3016,7 @@ pub fn run_expert_episodes(
     cfg: &ExpertConfig,
 ) -> Result<(Vec<EpisodeOutcome>, ExpertSummary)> {
     let task = super::tasks::task(task_name)?;
+    check_stance_jitter(cfg.stance_jitter_m)?;
     let mut out = Vec::new();
     let mut total_ticks = 0u64;
     let mut total_s = 0.0;
