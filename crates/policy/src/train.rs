@@ -26,7 +26,10 @@ use crate::PolicyError;
 
 /// Samples whose gradients one worker accumulates into one slab, in sample order. Fixed (not
 /// the thread count), so the summation order, hence the result, is the same on any pool.
-const GRAD_GROUP: usize = 4;
+/// Every slab is zeroed and summed once per step (2.2 MB each at the full preset's model), so
+/// fewer, fuller slabs cost less memory traffic: 8 gives the default batch of 32 four slabs,
+/// enough to keep two cores busy.
+const GRAD_GROUP: usize = 8;
 
 /// Parameters per task of the parallel slab reduction and EMA update.
 const REDUCE_CHUNK: usize = 1 << 15;
@@ -111,9 +114,16 @@ fn masked_features(
     Ok(out)
 }
 
-/// Every this many ticks of every demonstration enter the estimate of μ_F (tick 0 included):
-/// an unbiased subsample of all ticks at a fraction of the cost of featurising every tick.
+/// Every this many ticks of every demonstration enter the estimate of the checkpoint's μ_F
+/// (tick 0 included): an unbiased subsample of all ticks at a fraction of the cost of
+/// featurising every tick.
 pub const FEATURE_MEAN_STRIDE: usize = 8;
+
+/// The stride of the per-round estimate of μ_F, which only centres the round's bank tokens.
+/// Coarser than [`FEATURE_MEAN_STRIDE`]: on the full preset's 3,000 demonstrations it still
+/// averages about 8,000 ticks, and the μ_F ticks no longer dominate the round's featurising
+/// (at stride 8 they were 64k of the 92k ticks featurised, the pause candidates 28k).
+pub const ROUND_FEATURE_MEAN_STRIDE: usize = 64;
 
 /// Mean feature μ_F over the ticks `0, stride, 2·stride, …` of every sequence `(T_i, F)`,
 /// accumulated in f64 in order (`stride` 1: every tick).
@@ -134,17 +144,19 @@ pub fn feature_mean(features: &[Vec<f32>], feature_len: usize, stride: usize) ->
 /// The ticks of `traj` (first `ticks`) whose features anything reads during training: the
 /// pause candidates of the keyframe filter (its only feature reads, for the event-driven and
 /// recent-K banks; the candidates depend on joint positions alone, so they are fixed across
-/// training), every tick for the uniformly spaced bank, and the μ_F subsample.
+/// training), every tick for the uniformly spaced bank, and the μ_F subsample (every
+/// `mean_stride`-th tick).
 pub fn feature_mask(
     memory: &MemoryConfig,
     traj: &Trajectory,
     ticks: usize,
+    mean_stride: usize,
 ) -> Result<Vec<bool>, PolicyError> {
     let n = ticks.min(traj.observations.len());
     if memory.capacity_policy == CapacityPolicy::UniformSpaced {
         return Ok(vec![true; n]);
     }
-    let mut mask: Vec<bool> = (0..n).map(|t| t % FEATURE_MEAN_STRIDE == 0).collect();
+    let mut mask = stride_mask(n, mean_stride);
     let mut det = PauseDetector::new(memory.pause_window_ticks, memory.confirm_delay_ticks);
     for (t, o) in traj.observations.iter().take(n).enumerate() {
         if let Some(c) = det.push(t as u64, LoopObservation::joint_positions(o))? {
@@ -154,6 +166,11 @@ pub fn feature_mask(
         }
     }
     Ok(mask)
+}
+
+/// Ticks `0, stride, 2·stride, …` of `n`.
+fn stride_mask(n: usize, stride: usize) -> Vec<bool> {
+    (0..n).map(|t| t % stride.max(1) == 0).collect()
 }
 
 /// Raw features of all demos under the current weights at their masked ticks, parallel over
@@ -252,10 +269,11 @@ fn lr_at(cfg: &PolicyTrainConfig, step: usize) -> f64 {
 /// Per round of `refresh_every_steps` steps: features F_t are recomputed with the current
 /// weights at every demo tick the banks can read (the filter's pause candidates, see
 /// [`feature_mask`]) and centred by their mean μ_F (estimated on every
-/// [`FEATURE_MEAN_STRIDE`]-th tick), the round's samples are drawn, and
+/// [`ROUND_FEATURE_MEAN_STRIDE`]-th tick), the round's samples are drawn, and
 /// their banks are rebuilt from those features by the online filter, so the policy trains on
 /// real banks of its own (slightly stale: up to one round old) features. The bank tokens are
-/// inputs, not differentiated through. The final μ_F is stored in the checkpoint.
+/// inputs, not differentiated through. The final μ_F (every [`FEATURE_MEAN_STRIDE`]-th tick)
+/// is stored in the checkpoint.
 pub fn train_policy(
     demos: &[Trajectory],
     cfg: &PolicyTrainConfig,
@@ -437,7 +455,7 @@ pub fn train_policy_from(
     let masks: Vec<Vec<bool>> = demos
         .iter()
         .zip(&lens)
-        .map(|(d, &n)| feature_mask(&cfg.memory, d, n))
+        .map(|(d, &n)| feature_mask(&cfg.memory, d, n, ROUND_FEATURE_MEAN_STRIDE))
         .collect::<Result<_, _>>()?;
 
     if !(0.0..1.0).contains(&cfg.ema_decay) {
@@ -455,7 +473,7 @@ pub fn train_policy_from(
         let refresh_started = std::time::Instant::now();
         // 1. features of every demo tick under the current weights, centred by their mean
         let mut features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens, &masks)?;
-        let mu = feature_mean(&features, mc.feature_len(), FEATURE_MEAN_STRIDE);
+        let mu = feature_mean(&features, mc.feature_len(), ROUND_FEATURE_MEAN_STRIDE);
         for (f, mask) in features.iter_mut().zip(&masks) {
             for (row, _) in f
                 .chunks_exact_mut(mu.len())
@@ -622,7 +640,11 @@ pub fn train_policy_from(
             .insert("ema_decay".into(), cfg.ema_decay.to_string());
     }
     // μ_F of the final weights: exported features are centred by it (see `PolicyCheckpoint`)
-    let features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens, &masks)?;
+    let mean_masks: Vec<Vec<bool>> = lens
+        .iter()
+        .map(|&n| stride_mask(n, FEATURE_MEAN_STRIDE))
+        .collect();
+    let features = all_features(&pool, &model, &ckpt.store, &acts, demos, &lens, &mean_masks)?;
     ckpt.feature_mean = feature_mean(&features, mc.feature_len(), FEATURE_MEAN_STRIDE);
     ckpt.info.insert("steps".into(), cfg.steps.to_string());
     ckpt.info

@@ -557,7 +557,7 @@ fn banks_from_candidate_tick_features_equal_banks_from_every_tick() {
     let d = synthetic_demo(21, 120);
     let n = d.observations.len();
     let full = trajectory_features(&model, &ckpt.store, &mut acts, &d, n, &[]).unwrap();
-    let mask = feature_mask(&mem, &d, n).unwrap();
+    let mask = feature_mask(&mem, &d, n, 8).unwrap();
     let kept = mask.iter().filter(|&&m| m).count();
     assert!(
         kept < n / 2,
