@@ -32,6 +32,9 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
     assert_eq!(a.kinds[0].episodes, 2);
     assert_eq!(a.kinds[1].kind, "composite-unseen");
     assert_eq!(a.kinds[0].successes, a.tasks[0].1.successes);
+    for k in &a.kinds {
+        assert_eq!(k.successes_by_call.iter().sum::<usize>(), k.successes);
+    }
     let lines = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 4);
     assert!(dir.join("evaluation.png").exists());

@@ -46,6 +46,23 @@ pub struct KindSummary {
     pub successes: usize,
     /// Clopper-Pearson 95 % interval of the pooled rate successes / episodes
     pub pooled_interval_95: (f64, f64),
+    /// Successes by the policy call during whose chunk they came: entry i counts the
+    /// successful episodes that had made i + 1 calls (open loop: succeeded in chunk i + 1).
+    /// Shows whether the policy recovers once a chunk has missed. Sums to `successes`.
+    pub successes_by_call: Vec<usize>,
+}
+
+/// Entry i: successful episodes among `rows` that made i + 1 policy calls.
+pub fn successes_by_call<'a>(rows: impl IntoIterator<Item = &'a EpisodeResult>) -> Vec<usize> {
+    let mut out: Vec<usize> = Vec::new();
+    for r in rows.into_iter().filter(|r| r.success) {
+        let i = (r.policy_calls as usize).saturating_sub(1);
+        if out.len() <= i {
+            out.resize(i + 1, 0);
+        }
+        out[i] += 1;
+    }
+    out
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -85,6 +102,20 @@ impl EvalReport {
                 100.0 * k.pooled_interval_95.0,
                 100.0 * k.pooled_interval_95.1
             ));
+            if k.successes > 0 {
+                let by: Vec<String> = k
+                    .successes_by_call
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &n)| n > 0)
+                    .map(|(i, n)| format!("call {}: {n}", i + 1))
+                    .collect();
+                out.push(format!(
+                    "{} successes by the policy call they came in: {}",
+                    k.kind,
+                    by.join(", ")
+                ));
+            }
         }
         out
     }
@@ -189,8 +220,10 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
         by_task.entry(j / JOBS_PER_TASK).or_default().push(r);
     }
     let mut tasks = Vec::new();
+    let mut by_call: Vec<Vec<usize>> = Vec::new();
     for (t, ti) in args.tasks.iter().zip(&ids) {
         let rows = by_task.remove(ti).unwrap_or_default();
+        by_call.push(successes_by_call(&rows));
         tasks.push((
             t.kind.as_str().to_string(),
             summarize(t.name, args.mode, &rows),
@@ -212,6 +245,16 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
         if of.is_empty() {
             continue;
         }
+        let mut successes_by_call: Vec<usize> = Vec::new();
+        for (_, b) in tasks.iter().zip(&by_call).filter(|((k, _), _)| k == kind) {
+            if successes_by_call.len() < b.len() {
+                successes_by_call.resize(b.len(), 0);
+            }
+            successes_by_call
+                .iter_mut()
+                .zip(b)
+                .for_each(|(s, n)| *s += n);
+        }
         let episodes: usize = of.iter().map(|s| s.episodes).sum();
         let successes: usize = of.iter().map(|s| s.successes).sum();
         let ci = clopper_pearson(successes as u64, episodes as u64, 0.95)
@@ -224,6 +267,7 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
             episodes,
             successes,
             pooled_interval_95: ci,
+            successes_by_call,
         });
     }
     let report = EvalReport {
@@ -237,4 +281,35 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
         report.write(dir)?;
     }
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(success: bool, calls: u64) -> EpisodeResult {
+        serde_json::from_value(serde_json::json!({
+            "task": "close-drawer", "kitchen_seed": 6, "episode_seed": 0, "mode": "open_loop",
+            "perturbation": null, "success": success,
+            "end_reason": if success { "success" } else { "env_timeout" },
+            "ticks": 50 * calls, "policy_calls": calls, "interventions": 0,
+            "deployed_rewrites": 0, "first_alarm_tick": null, "onset_tick": null,
+            "realarm": false, "switch_jumps": [], "subgoal_regressions": 0, "grasp_losses": 0,
+            "sim_unstable": false
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn successes_are_counted_by_the_call_they_came_in_and_failures_not_at_all() {
+        let rows = [
+            row(true, 1),
+            row(false, 4),
+            row(true, 3),
+            row(true, 1),
+            row(false, 2),
+        ];
+        assert_eq!(successes_by_call(&rows), vec![2, 0, 1]);
+        assert!(successes_by_call(&[row(false, 4)]).is_empty());
+    }
 }

@@ -26,10 +26,10 @@ use crate::PolicyError;
 
 /// Samples whose gradients one worker accumulates into one slab, in sample order. Fixed (not
 /// the thread count), so the summation order, hence the result, is the same on any pool.
-/// Every slab is zeroed and summed once per step (2.2 MB each at the full preset's model), so
-/// fewer, fuller slabs cost less memory traffic: 8 gives the default batch of 32 four slabs,
-/// enough to keep two cores busy.
-const GRAD_GROUP: usize = 8;
+/// Every slab is zeroed and summed once per step (2.2 MB each at the full preset's model);
+/// 8 samples per slab halved that traffic but was not measurably faster on 2 cores (fewer,
+/// larger work items balance worse), so the finer grouping stays.
+const GRAD_GROUP: usize = 4;
 
 /// Parameters per task of the parallel slab reduction and EMA update.
 const REDUCE_CHUNK: usize = 1 << 15;
