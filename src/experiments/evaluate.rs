@@ -52,7 +52,8 @@ pub struct KindSummary {
     pub successes_by_call: Vec<usize>,
 }
 
-/// Entry i: successful episodes among `rows` that made i + 1 policy calls.
+/// Entry i: successful episodes among `rows` that made i + 1 policy calls (one that succeeded
+/// before its first call counts in entry 0).
 pub fn successes_by_call<'a>(rows: impl IntoIterator<Item = &'a EpisodeResult>) -> Vec<usize> {
     let mut out: Vec<usize> = Vec::new();
     for r in rows.into_iter().filter(|r| r.success) {
