@@ -221,14 +221,14 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
         by_task.entry(j / JOBS_PER_TASK).or_default().push(r);
     }
     let mut tasks = Vec::new();
-    let mut by_call: Vec<Vec<usize>> = Vec::new();
+    let mut task_rows: Vec<Vec<EpisodeResult>> = Vec::new();
     for (t, ti) in args.tasks.iter().zip(&ids) {
         let rows = by_task.remove(ti).unwrap_or_default();
-        by_call.push(successes_by_call(&rows));
         tasks.push((
             t.kind.as_str().to_string(),
             summarize(t.name, args.mode, &rows),
         ));
+        task_rows.push(rows);
     }
     let mut kinds: Vec<KindSummary> = Vec::new();
     for kind in [
@@ -246,16 +246,13 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
         if of.is_empty() {
             continue;
         }
-        let mut successes_by_call: Vec<usize> = Vec::new();
-        for (_, b) in tasks.iter().zip(&by_call).filter(|((k, _), _)| k == kind) {
-            if successes_by_call.len() < b.len() {
-                successes_by_call.resize(b.len(), 0);
-            }
-            successes_by_call
-                .iter_mut()
-                .zip(b)
-                .for_each(|(s, n)| *s += n);
-        }
+        let successes_by_call = successes_by_call(
+            tasks
+                .iter()
+                .zip(&task_rows)
+                .filter(|((k, _), _)| k == kind)
+                .flat_map(|(_, rows)| rows),
+        );
         let episodes: usize = of.iter().map(|s| s.episodes).sum();
         let successes: usize = of.iter().map(|s| s.successes).sum();
         let ci = clopper_pearson(successes as u64, episodes as u64, 0.95)
