@@ -328,7 +328,8 @@ enum TrainStage {
         #[arg(long, default_value = "data/demos")]
         data: Vec<PathBuf>,
         /// fine-tune the policy of this assets folder instead of starting from scratch (with
-        /// the preset's [handover] steps and learning rate)
+        /// the preset's [handover] steps and learning rate); without it, a preset with an
+        /// [anneal] phase trains [policy] into WORK/policy-round0 and then [anneal] into --out
         #[arg(long)]
         init: Option<PathBuf>,
     },
@@ -720,12 +721,31 @@ fn run(cli: Cli) -> Result<()> {
                         None => None,
                     };
                     let mut cfg = p.policy.clone();
-                    if init.is_some() {
+                    let (_, hash, losses) = if init.is_some() {
                         cfg.steps = p.handover.steps;
                         cfg.optimizer.lr = p.handover.lr;
-                    }
-                    let (_, hash, losses) =
-                        pipeline::train_policy_stage(&dirs, &out, &cfg, init.as_ref(), seed)?;
+                        pipeline::train_policy_stage(&dirs, &out, &cfg, init.as_ref(), seed)?
+                    } else if p.anneal.steps > 0 {
+                        // two phases, as the pipeline trains them: [policy] into
+                        // WORK/policy-round0, then [anneal] from it into --out
+                        let first = AssetPaths::new(&work.join("policy-round0"));
+                        let (c, h, _) =
+                            pipeline::train_policy_stage(&dirs, &first, &cfg, None, seed)?;
+                        println!("first phase: policy {h} in {}", first.policy().display());
+                        cfg.steps = p.anneal.steps;
+                        cfg.optimizer.lr = p.anneal.lr;
+                        let r = pipeline::train_policy_stage(
+                            &dirs,
+                            &out,
+                            &cfg,
+                            Some(&c),
+                            seed ^ pipeline::ANNEAL_SEED_TAG,
+                        )?;
+                        pipeline::join_phase_logs(&first, &out)?;
+                        r
+                    } else {
+                        pipeline::train_policy_stage(&dirs, &out, &cfg, None, seed)?
+                    };
                     println!(
                         "policy {} written to {}: loss {:.4} -> {:.4}",
                         hash,

@@ -17,6 +17,7 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     preset.tasks = vec!["press-microwave-button".into()];
     preset.collect.demos_per_task = 3;
     preset.policy.steps = 60;
+    preset.anneal.steps = 20;
     preset.handover.steps = 20;
     preset.rollouts.unperturbed = 4;
     preset.rollouts.perturbed = 2;
@@ -34,6 +35,20 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     // every kept episode from the state the policy left it in, and the shipped policy is the
     // first one fine-tuned
     assert!(dir.join("work/policy-round0/round.json").exists());
+    // the second training phase starts from round 0's policy, the handover round from it, and
+    // its loss curve shows both phases
+    let (round0, round0_hash) =
+        assets::load_policy(&AssetPaths::new(&dir.join("work/policy-round0"))).unwrap();
+    assert!(!round0.info.contains_key("init_policy"));
+    let anneal = AssetPaths::new(&dir.join("work/policy-anneal"));
+    let (annealed, anneal_hash) = assets::load_policy(&anneal).unwrap();
+    assert_ne!(anneal_hash, round0_hash);
+    assert_eq!(annealed.info["init_policy"], round0.to_bytes().1);
+    let losses: Vec<f64> = serde_json::from_str(
+        &std::fs::read_to_string(anneal.root.join("checkpoints/policy_loss.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(losses.len(), preset.policy.steps + preset.anneal.steps);
     assert_eq!(m.handover_demonstrations.len(), 1);
     assert!(m.handover_demonstrations[0].contains_key("press-microwave-button"));
     let handover = checkvla::dataset::read_all(&dir.join("work/handover-r1")).unwrap();
@@ -50,7 +65,7 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     assert!(dir.join("assets/checkpoints/policy_loss.png").exists());
     // the checkpoints load, and a calibration (if one was made) matches them
     let (ckpt, hash) = assets::load_policy(&out).unwrap();
-    assert!(ckpt.info.contains_key("init_policy"));
+    assert_eq!(ckpt.info["init_policy"], annealed.to_bytes().1);
     let monitor = assets::load_monitor(&out).unwrap();
     if m.calibration.is_some() {
         assets::load_calibration(&out, &assets::provenance(&hash, &monitor, &settings.hash()))

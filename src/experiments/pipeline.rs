@@ -75,6 +75,25 @@ impl Default for CalibrateConfig {
     }
 }
 
+/// Mixed into the seed of the second training phase, so it draws other batches than the first.
+pub const ANNEAL_SEED_TAG: u64 = 0x616e_6e65_616c;
+
+/// A second, low-learning-rate phase of policy training on the expert demonstrations: the
+/// policy of `[policy]` is trained on from its weights for `steps` more steps, with a fresh
+/// warm-up and cosine schedule peaking at `lr` (a warm restart). Off with `steps = 0`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AnnealConfig {
+    pub steps: usize,
+    pub lr: f64,
+}
+
+impl Default for AnnealConfig {
+    fn default() -> Self {
+        AnnealConfig { steps: 0, lr: 3e-4 }
+    }
+}
+
 /// A training preset (`configs/presets/*.toml`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -83,6 +102,8 @@ pub struct Preset {
     pub tasks: Vec<String>,
     pub collect: CollectConfig,
     pub policy: PolicyTrainConfig,
+    /// the second phase of policy training (after `[policy]`, before any handover round)
+    pub anneal: AnnealConfig,
     /// DAgger-style rounds: handover demonstrations from the current policy's own states, then
     /// fine-tuning on all demonstrations so far (off with `episodes_per_task = 0`).
     pub handover: HandoverConfig,
@@ -185,6 +206,44 @@ pub fn train_policy_stage(
     Ok((ckpt, hash, losses))
 }
 
+/// After a second training phase into `second` from the policy in `first`: `second`'s loss
+/// curve and plot show both phases back to back, and its timing file lists both phases.
+pub fn join_phase_logs(first: &AssetPaths, second: &AssetPaths) -> Result<()> {
+    let read = |dir: &AssetPaths, name: &str| -> Result<serde_json::Value> {
+        let path = dir.root.join("checkpoints").join(name);
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        Ok(serde_json::from_str(&text)?)
+    };
+    let mut losses: Vec<f64> = serde_json::from_value(read(first, "policy_loss.json")?)?;
+    let phase1 = losses.len();
+    losses.extend(serde_json::from_value::<Vec<f64>>(read(
+        second,
+        "policy_loss.json",
+    )?)?);
+    let ck = second.root.join("checkpoints");
+    std::fs::write(ck.join("policy_loss.json"), serde_json::to_string(&losses)?)?;
+    write_loss_plot(
+        &ck.join("policy_loss.png"),
+        &format!("policy flow-matching loss (second phase from step {phase1})"),
+        &losses,
+    )?;
+    let (t1, t2) = (
+        read(first, "policy_timing.json")?,
+        read(second, "policy_timing.json")?,
+    );
+    let total =
+        t1["wall_s"].as_f64().unwrap_or(f64::NAN) + t2["wall_s"].as_f64().unwrap_or(f64::NAN);
+    std::fs::write(
+        ck.join("policy_timing.json"),
+        serde_json::to_string_pretty(&serde_json::json!({
+            "wall_s": total,
+            "phases": [t1, t2],
+        }))?,
+    )?;
+    Ok(())
+}
+
 /// What identifies the policy of one round (0: trained on the expert demonstrations; r ≥ 1:
 /// round r−1's policy fine-tuned on them plus the handover demonstrations of rounds 1..=r),
 /// so a restarted pipeline reuses a policy kept in `work/policy-round{r}` instead of training
@@ -200,6 +259,9 @@ pub struct RoundKey {
     pub handover: Vec<BTreeMap<String, usize>>,
     /// hash of the policy this round starts from (None in round 0)
     pub init: Option<String>,
+    /// the key of round 0's second phase (`[anneal]`), which starts from round 0's policy
+    #[serde(default)]
+    pub anneal: bool,
 }
 
 /// The policy of `key`'s round: reused from `dir` when the key stored there matches, else
@@ -476,9 +538,11 @@ pub fn pipeline(
         demonstrations: creport.kept.clone(),
         handover: Vec::new(),
         init: None,
+        anneal: false,
     };
+    let annealing = preset.anneal.steps > 0;
     let round_dir = |r: usize| {
-        if r == rounds {
+        if r == rounds && !(r == 0 && annealing) {
             out.clone()
         } else {
             AssetPaths::new(&work.join(format!("policy-round{r}")))
@@ -489,6 +553,33 @@ pub fn pipeline(
             .context("training the policy")?;
         Ok((c, h))
     })?;
+    if annealing {
+        let mut cfg = preset.policy.clone();
+        cfg.steps = preset.anneal.steps;
+        cfg.optimizer.lr = preset.anneal.lr;
+        key.policy = cfg.clone();
+        key.init = Some(policy_hash.clone());
+        key.anneal = true;
+        let dir = if rounds == 0 {
+            out.clone()
+        } else {
+            AssetPaths::new(&work.join("policy-anneal"))
+        };
+        let init = ckpt;
+        (ckpt, policy_hash) = round_policy(&dir, &key, |dir| {
+            let (c, h, _) = train_policy_stage(
+                &[&demos_dir],
+                dir,
+                &cfg,
+                Some(&init),
+                seed ^ ANNEAL_SEED_TAG,
+            )
+            .context("training the policy (second phase, [anneal])")?;
+            join_phase_logs(&round_dir(0), dir)?;
+            Ok((c, h))
+        })?;
+        key.anneal = false;
+    }
     let mut data: Vec<PathBuf> = vec![demos_dir.clone()];
     let mut ft = preset.policy.clone();
     ft.steps = preset.handover.steps;
