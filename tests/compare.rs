@@ -130,6 +130,8 @@ fn toy_result(unit: &PairedSpec, mode: ExecutionMode, r: &EpisodeRecord) -> Epis
         subgoal_regressions: 0,
         grasp_losses: 0,
         sim_unstable: false,
+        subgoals_reached: 0,
+        subgoals: 0,
     }
 }
 

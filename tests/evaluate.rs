@@ -37,6 +37,25 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
     }
     let lines = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 4);
+    // every row says how far it got: all subgoals when it succeeded, and the composite has more
+    // subgoals than the atomic task
+    let rows: Vec<checkvla::experiments::episode::EpisodeResult> = lines
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            serde_json::from_value(v["result"].clone()).unwrap()
+        })
+        .collect();
+    for r in &rows {
+        assert!(r.subgoals > 0 && r.subgoals_reached <= r.subgoals, "{r:?}");
+        assert!(!r.success || r.subgoals_reached == r.subgoals, "{r:?}");
+    }
+    let n = |t: &str| rows.iter().find(|r| r.task == t).unwrap().subgoals;
+    assert!(n("drawer-then-close") > n("close-drawer"));
+    for k in &a.kinds {
+        let p = k.subgoal_progress.unwrap();
+        assert!((0.0..=1.0).contains(&p));
+    }
     assert!(dir.join("evaluation.png").exists());
     // resumed: nothing is rerun (the file does not grow) and the report is the same
     let b = evaluate(&args, &settings).unwrap();

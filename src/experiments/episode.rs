@@ -57,9 +57,22 @@ pub struct EpisodeResult {
     pub subgoal_regressions: usize,
     pub grasp_losses: usize,
     pub sim_unstable: bool,
+    /// how far the episode got: the most subgoals it ever had done at once, in task order
+    /// (composites: stages reached even when the task failed; rows written before this field
+    /// existed read 0)
+    #[serde(default)]
+    pub subgoals_reached: usize,
+    /// the task's subgoal count in this kitchen (0 in rows written before this field existed)
+    #[serde(default)]
+    pub subgoals: usize,
 }
 
 impl EpisodeResult {
+    /// `subgoals_reached / subgoals` (None for rows without the counts).
+    pub fn subgoal_progress(&self) -> Option<f64> {
+        (self.subgoals > 0).then(|| self.subgoals_reached as f64 / self.subgoals as f64)
+    }
+
     pub fn from_record(
         spec: &EpisodeSpec,
         record: &EpisodeRecord,
@@ -105,8 +118,25 @@ impl EpisodeResult {
                 .filter(|(_, e)| matches!(e, KitchenEvent::GraspLost { .. }))
                 .count(),
             sim_unstable: record.end_reason == Some(EndReason::SimUnstable),
+            subgoals_reached: subgoals_reached(&env.events),
+            subgoals: env.env.as_ref().map_or(0, |e| e.task.subgoals.len()),
         }
     }
+}
+
+/// The most subgoals done at once over an episode's events: subgoals complete in order and a
+/// regression un-does one, so this is the peak of (done − regressed) counted as they come.
+pub fn subgoals_reached(events: &[(u64, KitchenEvent)]) -> usize {
+    let (mut now, mut peak) = (0usize, 0usize);
+    for (_, e) in events {
+        match e {
+            KitchenEvent::SubgoalDone { .. } => now += 1,
+            KitchenEvent::SubgoalRegressed { .. } => now = now.saturating_sub(1),
+            _ => {}
+        }
+        peak = peak.max(now);
+    }
+    peak
 }
 
 /// Run one episode of `spec` with `policy` and `monitor`; optionally write an MCAP log.
@@ -479,4 +509,31 @@ fn subgoal_name(env: &KitchenLoopEnv, index: usize) -> String {
             || format!("subgoal {index}"),
             |s| format!("{index}: {}", s.prompt),
         )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn subgoals_reached_is_the_peak_of_done_minus_regressed() {
+        let done = |i| KitchenEvent::SubgoalDone { index: i };
+        let lost = |i| KitchenEvent::SubgoalRegressed { index: i };
+        let grasp = KitchenEvent::GraspLost {
+            object: "cup".into(),
+        };
+        assert_eq!(subgoals_reached(&[]), 0);
+        // stage 0 done, stage 1 done, stage 0 regresses and is done again: two at most
+        let ev = [
+            (3, done(0)),
+            (9, done(1)),
+            (12, lost(0)),
+            (13, grasp),
+            (20, done(0)),
+        ];
+        assert_eq!(subgoals_reached(&ev), 2);
+        // a regression that leaves the count lower never lowers the peak
+        let ev = [(1, done(0)), (2, done(1)), (3, lost(1)), (4, lost(0))];
+        assert_eq!(subgoals_reached(&ev), 2);
+    }
 }

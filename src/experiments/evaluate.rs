@@ -14,7 +14,10 @@ use serde::{Deserialize, Serialize};
 use super::assets::AssetPaths;
 use super::batch::run_jobs;
 use super::episode::EpisodeResult;
-use super::run::{episode_specs, mode_name, run_spec, summarize, Models, RunSummary, WorldCache};
+use super::run::{
+    episode_specs, mean_subgoal_progress, mode_name, run_spec, summarize, Models, RunSummary,
+    WorldCache,
+};
 use crate::kitchen::layout::Split;
 use crate::kitchen::tasks::{registry, TaskDef, TaskKind};
 use crate::report::plot::{write_category_plot, CategoryGroup, CategoryPlot, Estimate};
@@ -50,6 +53,15 @@ pub struct KindSummary {
     /// successful episodes that had made i + 1 calls (open loop: succeeded in chunk i + 1).
     /// Shows whether the policy recovers once a chunk has missed. Sums to `successes`.
     pub successes_by_call: Vec<usize>,
+    /// mean over the kind's episodes of the fraction of subgoals reached (composites: how far
+    /// they get when they fail)
+    #[serde(default)]
+    pub subgoal_progress: Option<f64>,
+}
+
+fn progress_note(p: Option<f64>) -> String {
+    p.map(|p| format!(", {:.0}% of subgoals reached", 100.0 * p))
+        .unwrap_or_default()
 }
 
 /// Entry i: successful episodes among `rows` that made i + 1 policy calls (one that succeeded
@@ -80,7 +92,7 @@ impl EvalReport {
         let mut out = Vec::new();
         for (kind, s) in &self.tasks {
             out.push(format!(
-                "{:<28} {:<17} {:>3}/{:<3} = {:>5.1}% (95% CI {:>5.1}-{:>5.1}%), {:.1} calls/episode",
+                "{:<28} {:<17} {:>3}/{:<3} = {:>5.1}% (95% CI {:>5.1}-{:>5.1}%), {:.1} calls/episode{}",
                 s.task,
                 kind,
                 s.successes,
@@ -88,12 +100,13 @@ impl EvalReport {
                 100.0 * s.success_rate,
                 100.0 * s.success_interval_95.0,
                 100.0 * s.success_interval_95.1,
-                s.policy_calls_per_episode
+                s.policy_calls_per_episode,
+                progress_note(s.subgoal_progress)
             ));
         }
         for k in &self.kinds {
             out.push(format!(
-                "{} [{}]: mean over {} tasks {:.1}%; pooled {}/{} (95% CI {:.1}-{:.1}%)",
+                "{} [{}]: mean over {} tasks {:.1}%; pooled {}/{} (95% CI {:.1}-{:.1}%){}",
                 k.kind,
                 self.mode,
                 k.tasks,
@@ -101,7 +114,8 @@ impl EvalReport {
                 k.successes,
                 k.episodes,
                 100.0 * k.pooled_interval_95.0,
-                100.0 * k.pooled_interval_95.1
+                100.0 * k.pooled_interval_95.1,
+                progress_note(k.subgoal_progress)
             ));
             if k.successes > 0 {
                 let by: Vec<String> = k
@@ -246,13 +260,15 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
         if of.is_empty() {
             continue;
         }
-        let successes_by_call = successes_by_call(
+        let kind_rows = || {
             tasks
                 .iter()
                 .zip(&task_rows)
                 .filter(|((k, _), _)| k == kind)
-                .flat_map(|(_, rows)| rows),
-        );
+                .flat_map(|(_, rows)| rows)
+        };
+        let successes_by_call = successes_by_call(kind_rows());
+        let subgoal_progress = mean_subgoal_progress(kind_rows());
         let episodes: usize = of.iter().map(|s| s.episodes).sum();
         let successes: usize = of.iter().map(|s| s.successes).sum();
         let ci = clopper_pearson(successes as u64, episodes as u64, 0.95)
@@ -266,6 +282,7 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
             successes,
             pooled_interval_95: ci,
             successes_by_call,
+            subgoal_progress,
         });
     }
     let report = EvalReport {

@@ -283,6 +283,19 @@ pub struct RunSummary {
     pub policy_calls_per_episode: f64,
     pub interventions_per_episode: f64,
     pub sim_unstable: usize,
+    /// mean over episodes of the fraction of the task's subgoals reached
+    /// (`EpisodeResult::subgoal_progress`; None when no row carries the counts)
+    #[serde(default)]
+    pub subgoal_progress: Option<f64>,
+}
+
+/// Mean of `subgoal_progress` over the rows that carry it.
+pub fn mean_subgoal_progress<'a>(rows: impl IntoIterator<Item = &'a EpisodeResult>) -> Option<f64> {
+    let p: Vec<f64> = rows
+        .into_iter()
+        .filter_map(|r| r.subgoal_progress())
+        .collect();
+    (!p.is_empty()).then(|| p.iter().sum::<f64>() / p.len() as f64)
 }
 
 pub fn summarize(task: &str, mode: ExecutionMode, rows: &[EpisodeResult]) -> RunSummary {
@@ -303,6 +316,7 @@ pub fn summarize(task: &str, mode: ExecutionMode, rows: &[EpisodeResult]) -> Run
         policy_calls_per_episode: mean(&|r| r.policy_calls as f64),
         interventions_per_episode: mean(&|r| r.interventions as f64),
         sim_unstable: rows.iter().filter(|r| r.sim_unstable).count(),
+        subgoal_progress: mean_subgoal_progress(rows),
     }
 }
 
