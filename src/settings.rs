@@ -29,12 +29,16 @@ pub struct PolicySampling {
     /// draw, as in the paper; see `PolicyRuntimeConfig::consensus_samples`). 8 by default:
     /// measured in README "Policy sampling".
     pub consensus_samples: usize,
+    /// scale of each draw's initial noise (`PolicyRuntimeConfig::noise_scale`; 1: the flow
+    /// model's own distribution)
+    pub noise_scale: f32,
 }
 
 impl Default for PolicySampling {
     fn default() -> Self {
         PolicySampling {
             consensus_samples: 8,
+            noise_scale: 1.0,
         }
     }
 }
@@ -45,6 +49,7 @@ impl PolicySampling {
         checkvla_policy::PolicyRuntimeConfig {
             detector_samples: 0,
             consensus_samples: self.consensus_samples.max(1),
+            noise_scale: self.noise_scale,
             ..Default::default()
         }
     }

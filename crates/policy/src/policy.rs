@@ -41,6 +41,9 @@ pub struct PolicyRuntimeConfig {
     /// nearest (summed squared distance, normalised units) to all the others'. 1: a single
     /// draw, as in the paper.
     pub consensus_samples: usize,
+    /// Scale of the main draws' initial noise (1: the flow model's own distribution; below 1
+    /// pulls the draws toward the flow's mean path). The detectors' extra draws always use 1.
+    pub noise_scale: f32,
 }
 
 impl Default for PolicyRuntimeConfig {
@@ -51,6 +54,7 @@ impl Default for PolicyRuntimeConfig {
             entropy_var_floor: 1e-6,
             max_bank_tokens: 256,
             consensus_samples: 1,
+            noise_scale: 1.0,
         }
     }
 }
@@ -358,7 +362,16 @@ impl CheckVlaPolicy {
         };
         let mut draw = || -> Vec<f32> { (0..h * m).map(|_| StandardNormal.sample(rng)).collect() };
         let k = self.runtime.consensus_samples.max(1);
-        let main_noise: Vec<Vec<f32>> = (0..k).map(|_| draw()).collect();
+        let tau = self.runtime.noise_scale;
+        let main_noise: Vec<Vec<f32>> = (0..k)
+            .map(|_| {
+                let mut z = draw();
+                if tau != 1.0 {
+                    z.iter_mut().for_each(|x| *x *= tau);
+                }
+                z
+            })
+            .collect();
         let extra_noise: Vec<Vec<f32>> = (0..extra).map(|_| draw()).collect();
         let ModelActs { prefix, expert, .. } = &mut self.acts;
         let (model, prefix, proprio) = (&self.model, &*prefix, &inputs.proprio[..]);

@@ -714,3 +714,42 @@ fn consensus_executes_the_medoid_of_its_draws_and_keeps_the_hard_prefix() {
         assert_eq!(a.to_bits(), r.to_bits());
     }
 }
+
+#[test]
+fn noise_scale_zero_gives_one_deterministic_chunk_and_one_is_the_default() {
+    let ckpt = random_policy_ckpt(&[]);
+    let obs = synthetic_demo(6, 1).observations.remove(0);
+    let rt = |noise_scale: f32| PolicyRuntimeConfig {
+        detector_samples: 0,
+        consensus_samples: 2,
+        noise_scale,
+        ..Default::default()
+    };
+    let mut zero = CheckVlaPolicy::new(ckpt.clone(), rt(0.0)).unwrap();
+    let bank = empty_bank(&zero);
+    let req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
+    let mut chunk = |p: &mut CheckVlaPolicy, seed: u64| {
+        p.commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(seed))
+            .unwrap()
+            .as_slice()
+            .to_vec()
+    };
+    // zero noise: every draw integrates the flow from the origin, whatever the stream
+    assert_eq!(chunk(&mut zero, 1), chunk(&mut zero, 2));
+    let mut unit = CheckVlaPolicy::new(ckpt.clone(), rt(1.0)).unwrap();
+    let mut default = CheckVlaPolicy::new(
+        ckpt.clone(),
+        PolicyRuntimeConfig {
+            noise_scale: PolicyRuntimeConfig::default().noise_scale,
+            ..rt(1.0)
+        },
+    )
+    .unwrap();
+    assert_eq!(chunk(&mut unit, 4), chunk(&mut default, 4));
+    assert_ne!(chunk(&mut unit, 1), chunk(&mut unit, 2));
+    // a half-scale draw differs from both
+    let mut half = CheckVlaPolicy::new(ckpt, rt(0.5)).unwrap();
+    let h = chunk(&mut half, 4);
+    assert_ne!(h, chunk(&mut unit, 4));
+    assert_ne!(h, chunk(&mut zero, 4));
+}
