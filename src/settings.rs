@@ -44,6 +44,17 @@ impl Default for PolicySampling {
 }
 
 impl PolicySampling {
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if !(self.noise_scale.is_finite() && self.noise_scale >= 0.0) {
+            anyhow::bail!(
+                "policy.noise_scale = {} is not a noise scale: use a finite value >= 0 (1: the \
+                 flow model's own distribution)",
+                self.noise_scale
+            );
+        }
+        Ok(())
+    }
+
     /// The policy's run-time configuration under these settings, detector samples off.
     pub fn runtime(&self) -> checkvla_policy::PolicyRuntimeConfig {
         checkvla_policy::PolicyRuntimeConfig {
@@ -60,6 +71,7 @@ impl Settings {
     pub fn load(file: Option<&std::path::Path>, sets: &[String]) -> anyhow::Result<Settings> {
         let s: Settings = crate::config::resolve(file, sets)?;
         s.env.validate()?;
+        s.policy.validate()?;
         Ok(s)
     }
 
@@ -100,5 +112,16 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("d_latt"), "{e}");
+    }
+
+    #[test]
+    fn a_negative_or_nan_noise_scale_is_refused_by_name() {
+        for bad in ["-0.5", "nan"] {
+            let e = Settings::load(None, &[format!("policy.noise_scale={bad}")])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("policy.noise_scale"), "{e}");
+        }
+        assert!(Settings::load(None, &["policy.noise_scale=0.5".into()]).is_ok());
     }
 }
