@@ -380,6 +380,13 @@ enum BenchCommand {
 }
 
 fn main() {
+    // `checkvla config | head` and the like: a closed stdout ends the process quietly, as it
+    // does other command-line tools, instead of a panic in `println!`
+    #[cfg(unix)]
+    // SAFETY: restores the default disposition of SIGPIPE before any other thread exists
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     if let Err(e) = run(cli) {
         eprintln!("error: {}", error_chain(&e));
