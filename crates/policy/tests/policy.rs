@@ -728,7 +728,7 @@ fn noise_scale_zero_gives_one_deterministic_chunk_and_one_is_the_default() {
     let mut zero = CheckVlaPolicy::new(ckpt.clone(), rt(0.0)).unwrap();
     let bank = empty_bank(&zero);
     let req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
-    let mut chunk = |p: &mut CheckVlaPolicy, seed: u64| {
+    let chunk = |p: &mut CheckVlaPolicy, seed: u64| {
         p.commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(seed))
             .unwrap()
             .as_slice()
