@@ -727,31 +727,27 @@ fn run(cli: Cli) -> Result<()> {
                         ),
                         None => None,
                     };
-                    let mut cfg = p.policy.clone();
                     let (_, hash, losses) = if init.is_some() {
-                        cfg.steps = p.handover.steps;
-                        cfg.optimizer.lr = p.handover.lr;
+                        let cfg = p.handover_policy();
                         pipeline::train_policy_stage(&dirs, &out, &cfg, init.as_ref(), seed)?
                     } else if p.anneal.steps > 0 {
                         // two phases, as the pipeline trains them: [policy] into
                         // WORK/policy-round0, then [anneal] from it into --out
                         let first = AssetPaths::new(&work.join("policy-round0"));
                         let (c, h, _) =
-                            pipeline::train_policy_stage(&dirs, &first, &cfg, None, seed)?;
+                            pipeline::train_policy_stage(&dirs, &first, &p.policy, None, seed)?;
                         println!("first phase: policy {h} in {}", first.policy().display());
-                        cfg.steps = p.anneal.steps;
-                        cfg.optimizer.lr = p.anneal.lr;
                         let r = pipeline::train_policy_stage(
                             &dirs,
                             &out,
-                            &cfg,
+                            &p.anneal_policy(),
                             Some(&c),
                             seed ^ pipeline::ANNEAL_SEED_TAG,
                         )?;
                         pipeline::join_phase_logs(&first, &out)?;
                         r
                     } else {
-                        pipeline::train_policy_stage(&dirs, &out, &cfg, None, seed)?
+                        pipeline::train_policy_stage(&dirs, &out, &p.policy, None, seed)?
                     };
                     println!(
                         "policy {} written to {}: loss {:.4} -> {:.4}",

@@ -113,6 +113,24 @@ pub struct Preset {
 }
 
 impl Preset {
+    /// `[policy]` with the steps and peak learning rate of a continuation phase.
+    fn continued(&self, steps: usize, lr: f64) -> PolicyTrainConfig {
+        let mut cfg = self.policy.clone();
+        cfg.steps = steps;
+        cfg.optimizer.lr = lr;
+        cfg
+    }
+
+    /// The training configuration of the second phase (`[anneal]`).
+    pub fn anneal_policy(&self) -> PolicyTrainConfig {
+        self.continued(self.anneal.steps, self.anneal.lr)
+    }
+
+    /// The training configuration of a fine-tuning round (`[handover]` steps and lr).
+    pub fn handover_policy(&self) -> PolicyTrainConfig {
+        self.continued(self.handover.steps, self.handover.lr)
+    }
+
     pub fn task_defs(&self) -> Result<Vec<crate::kitchen::tasks::TaskDef>> {
         if self.tasks.is_empty() {
             Ok(training_tasks())
@@ -554,9 +572,7 @@ pub fn pipeline(
         Ok((c, h))
     })?;
     if annealing {
-        let mut cfg = preset.policy.clone();
-        cfg.steps = preset.anneal.steps;
-        cfg.optimizer.lr = preset.anneal.lr;
+        let cfg = preset.anneal_policy();
         key.policy = cfg.clone();
         key.init = Some(policy_hash.clone());
         key.anneal = true;
@@ -581,9 +597,7 @@ pub fn pipeline(
         key.anneal = false;
     }
     let mut data: Vec<PathBuf> = vec![demos_dir.clone()];
-    let mut ft = preset.policy.clone();
-    ft.steps = preset.handover.steps;
-    ft.optimizer.lr = preset.handover.lr;
+    let ft = preset.handover_policy();
     for r in 1..=rounds {
         let dir = work.join(format!("handover-r{r}"));
         let rep = collect_handover(
