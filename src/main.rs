@@ -454,14 +454,20 @@ fn run(cli: Cli) -> Result<()> {
                     println!("{}", serde_json::to_string(r)?);
                 } else {
                     println!(
-                        "episode seed {:>5} kitchen {:>4}: {:<7} {:>4} ticks, {:>2} policy calls, {} interventions{}",
+                        "episode seed {:>5} kitchen {:>4}: {:<7} {:>4} ticks, {:>2} policy calls, {} interventions{}{}",
                         r.episode_seed,
                         r.kitchen_seed,
                         if r.success { "success" } else { "failure" },
                         r.ticks,
                         r.policy_calls,
                         r.interventions,
-                        r.onset_tick.map(|t| format!(", perturbation at tick {t}")).unwrap_or_default()
+                        r.onset_tick.map(|t| format!(", perturbation at tick {t}")).unwrap_or_default(),
+                        r.grasps
+                            .map(|g| format!(
+                                ", object grasped {g}x{}",
+                                if r.lifted == Some(true) { " and lifted" } else { "" }
+                            ))
+                            .unwrap_or_default()
                     );
                 }
             }

@@ -132,6 +132,8 @@ fn toy_result(unit: &PairedSpec, mode: ExecutionMode, r: &EpisodeRecord) -> Epis
         sim_unstable: false,
         subgoals_reached: 0,
         subgoals: 0,
+        grasps: None,
+        lifted: None,
     }
 }
 

@@ -15,6 +15,7 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
     let args = EvalArgs {
         tasks: vec![
             task("close-drawer").unwrap(),
+            task("pick-counter-to-drawer").unwrap(),
             task("drawer-then-close").unwrap(),
         ],
         mode: ExecutionMode::OpenLoop,
@@ -26,17 +27,20 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
     };
     let settings = Settings::default();
     let a = evaluate(&args, &settings).unwrap();
-    assert_eq!(a.tasks.len(), 2);
+    assert_eq!(a.tasks.len(), 3);
     assert_eq!(a.kinds.len(), 2, "atomic and composite-unseen");
     assert_eq!(a.kinds[0].kind, "atomic");
-    assert_eq!(a.kinds[0].episodes, 2);
+    assert_eq!(a.kinds[0].episodes, 4);
     assert_eq!(a.kinds[1].kind, "composite-unseen");
-    assert_eq!(a.kinds[0].successes, a.tasks[0].1.successes);
+    assert_eq!(
+        a.kinds[0].successes,
+        a.tasks[0].1.successes + a.tasks[1].1.successes
+    );
     for k in &a.kinds {
         assert_eq!(k.successes_by_call.iter().sum::<usize>(), k.successes);
     }
     let lines = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
-    assert_eq!(lines.lines().count(), 4);
+    assert_eq!(lines.lines().count(), 6);
     // every row says how far it got: all subgoals when it succeeded, and the composite has more
     // subgoals than the atomic task
     let rows: Vec<checkvla::experiments::episode::EpisodeResult> = lines
@@ -50,6 +54,23 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
         assert!(r.subgoals > 0 && r.subgoals_reached <= r.subgoals, "{r:?}");
         assert!(!r.success || r.subgoals_reached == r.subgoals, "{r:?}");
     }
+    // the pick-and-place rows say whether the object was ever held and lifted (a success
+    // needs both; drawer-then-close starts with one); rows of tasks without an object carry
+    // neither
+    for r in &rows {
+        if r.task != "close-drawer" {
+            let (g, l) = (r.grasps.unwrap(), r.lifted.unwrap());
+            assert!(!l || g > 0, "{r:?}");
+            assert!(!r.success || (g > 0 && l), "{r:?}");
+        } else {
+            assert!(r.grasps.is_none() && r.lifted.is_none(), "{r:?}");
+        }
+    }
+    let pick = &a.tasks[1].1;
+    let (g, l) = (pick.grasp_rate.unwrap(), pick.lift_rate.unwrap());
+    assert!((0.0..=1.0).contains(&g) && l <= g, "{pick:?}");
+    assert!(a.tasks[0].1.grasp_rate.is_none());
+    assert_eq!(a.kinds[0].grasp_rate, Some(g), "the atomic kind's object episodes");
     let n = |t: &str| rows.iter().find(|r| r.task == t).unwrap().subgoals;
     assert!(n("drawer-then-close") > n("close-drawer"));
     for k in &a.kinds {

@@ -65,6 +65,14 @@ pub struct EpisodeResult {
     /// the task's subgoal count in this kitchen (0 in rows written before this field existed)
     #[serde(default)]
     pub subgoals: usize,
+    /// grasps of the task object: each time it came to be held (None for tasks without an
+    /// object, and in rows written before this field existed)
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grasps: Option<usize>,
+    /// whether the held task object was ever lifted [`crate::kitchen::env::LIFT_M`] above
+    /// where its grasp began (None as for `grasps`)
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lifted: Option<bool>,
 }
 
 impl EpisodeResult {
@@ -79,6 +87,10 @@ impl EpisodeResult {
         env: &KitchenLoopEnv,
         settings: &Settings,
     ) -> Self {
+        let has_object = env
+            .env
+            .as_ref()
+            .is_some_and(|e| e.task.object.is_some());
         let onset_tick = env
             .events
             .iter()
@@ -120,6 +132,17 @@ impl EpisodeResult {
             sim_unstable: record.end_reason == Some(EndReason::SimUnstable),
             subgoals_reached: subgoals_reached(&env.events),
             subgoals: env.env.as_ref().map_or(0, |e| e.task.subgoals.len()),
+            grasps: has_object.then(|| {
+                env.events
+                    .iter()
+                    .filter(|(_, e)| matches!(e, KitchenEvent::Grasped { .. }))
+                    .count()
+            }),
+            lifted: has_object.then(|| {
+                env.events
+                    .iter()
+                    .any(|(_, e)| matches!(e, KitchenEvent::Lifted { .. }))
+            }),
         }
     }
 }

@@ -15,7 +15,7 @@ use super::assets::AssetPaths;
 use super::batch::run_jobs;
 use super::episode::EpisodeResult;
 use super::run::{
-    episode_specs, mean_subgoal_progress, mode_name, run_spec, summarize, Models, RunSummary,
+    episode_specs, grasp_and_lift_rates, mean_subgoal_progress, mode_name, run_spec, summarize, Models, RunSummary,
     WorldCache,
 };
 use crate::kitchen::layout::Split;
@@ -57,11 +57,26 @@ pub struct KindSummary {
     /// they get when they fail)
     #[serde(default)]
     pub subgoal_progress: Option<f64>,
+    /// over the kind's episodes of tasks with an object: the fraction that ever held it and
+    /// the fraction that lifted it (where pick-and-place fails: before or after the grasp)
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grasp_rate: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lift_rate: Option<f64>,
 }
 
-fn progress_note(p: Option<f64>) -> String {
-    p.map(|p| format!(", {:.0}% of subgoals reached", 100.0 * p))
-        .unwrap_or_default()
+fn progress_note(p: Option<f64>, grasp: Option<f64>, lift: Option<f64>) -> String {
+    let mut s = p
+        .map(|p| format!(", {:.0}% of subgoals reached", 100.0 * p))
+        .unwrap_or_default();
+    if let (Some(g), Some(l)) = (grasp, lift) {
+        s += &format!(
+            ", object grasped in {:.0}% and lifted in {:.0}%",
+            100.0 * g,
+            100.0 * l
+        );
+    }
+    s
 }
 
 /// Entry i: successful episodes among `rows` that made i + 1 policy calls (one that succeeded
@@ -101,7 +116,7 @@ impl EvalReport {
                 100.0 * s.success_interval_95.0,
                 100.0 * s.success_interval_95.1,
                 s.policy_calls_per_episode,
-                progress_note(s.subgoal_progress)
+                progress_note(s.subgoal_progress, s.grasp_rate, s.lift_rate)
             ));
         }
         for k in &self.kinds {
@@ -115,7 +130,7 @@ impl EvalReport {
                 k.episodes,
                 100.0 * k.pooled_interval_95.0,
                 100.0 * k.pooled_interval_95.1,
-                progress_note(k.subgoal_progress)
+                progress_note(k.subgoal_progress, k.grasp_rate, k.lift_rate)
             ));
             if k.successes > 0 {
                 let by: Vec<String> = k
@@ -269,6 +284,7 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
         };
         let successes_by_call = successes_by_call(kind_rows());
         let subgoal_progress = mean_subgoal_progress(kind_rows());
+        let (grasp_rate, lift_rate) = grasp_and_lift_rates(kind_rows());
         let episodes: usize = of.iter().map(|s| s.episodes).sum();
         let successes: usize = of.iter().map(|s| s.successes).sum();
         let ci = clopper_pearson(successes as u64, episodes as u64, 0.95)
@@ -283,6 +299,8 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
             pooled_interval_95: ci,
             successes_by_call,
             subgoal_progress,
+            grasp_rate,
+            lift_rate,
         });
     }
     let report = EvalReport {

@@ -167,7 +167,9 @@ impl Env for KitchenLoopEnv {
                 } => events.push(EnvEvent::PerturbationOnset {
                     label: format!("{family}:{severity}"),
                 }),
-                KitchenEvent::GraspLost { .. } => {}
+                KitchenEvent::GraspLost { .. }
+                | KitchenEvent::Grasped { .. }
+                | KitchenEvent::Lifted { .. } => {}
             }
             // an onset happens at the start of the tick it is applied in; predicates are
             // judged on the state after the tick

@@ -287,6 +287,34 @@ pub struct RunSummary {
     /// (`EpisodeResult::subgoal_progress`; None when no row carries the counts)
     #[serde(default)]
     pub subgoal_progress: Option<f64>,
+    /// tasks with an object: the fraction of episodes that ever held it, and that lifted it
+    /// (None for tasks without one and for rows written before these were recorded)
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grasp_rate: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lift_rate: Option<f64>,
+}
+
+/// Over the rows that record grasps (tasks with an object): the fraction of episodes that
+/// held the object at least once, and the fraction that lifted it. None without such rows.
+pub fn grasp_and_lift_rates<'a>(
+    rows: impl IntoIterator<Item = &'a EpisodeResult>,
+) -> (Option<f64>, Option<f64>) {
+    let (mut n, mut grasped, mut lifted) = (0usize, 0usize, 0usize);
+    for r in rows {
+        if let Some(g) = r.grasps {
+            n += 1;
+            grasped += usize::from(g > 0);
+            lifted += usize::from(r.lifted == Some(true));
+        }
+    }
+    if n == 0 {
+        return (None, None);
+    }
+    (
+        Some(grasped as f64 / n as f64),
+        Some(lifted as f64 / n as f64),
+    )
 }
 
 /// Mean of `subgoal_progress` over the rows that carry it.
@@ -306,6 +334,7 @@ pub fn summarize(task: &str, mode: ExecutionMode, rows: &[EpisodeResult]) -> Run
         .unwrap_or((0.0, 1.0));
     let mean =
         |f: &dyn Fn(&EpisodeResult) -> f64| rows.iter().map(f).sum::<f64>() / n.max(1) as f64;
+    let (grasp_rate, lift_rate) = grasp_and_lift_rates(rows);
     RunSummary {
         task: task.to_string(),
         mode: mode_name(mode).to_string(),
@@ -317,6 +346,8 @@ pub fn summarize(task: &str, mode: ExecutionMode, rows: &[EpisodeResult]) -> Run
         interventions_per_episode: mean(&|r| r.interventions as f64),
         sim_unstable: rows.iter().filter(|r| r.sim_unstable).count(),
         subgoal_progress: mean_subgoal_progress(rows),
+        grasp_rate,
+        lift_rate,
     }
 }
 

@@ -47,7 +47,19 @@ pub enum KitchenEvent {
     GraspLost {
         object: String,
     },
+    /// the task object came to be held between the finger pads (each new grasp)
+    Grasped {
+        object: String,
+    },
+    /// the held task object rose [`LIFT_M`] above where it was when this grasp began (once
+    /// per grasp)
+    Lifted {
+        object: String,
+    },
 }
+
+/// Height gain over the grasp point that counts a held object as lifted, m.
+pub const LIFT_M: f64 = 0.05;
 
 /// Controller gains and limits (documented defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -153,6 +165,14 @@ pub struct ArmTargets {
     pub q_cmd: [f64; 5],
 }
 
+/// The current grasp of the task object: its height when the grasp began and whether it has
+/// been lifted since (meaningful while the object is held).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GraspLift {
+    pub start_z: f64,
+    pub lifted: bool,
+}
+
 /// Exact episode snapshot: physics state plus everything the env keeps between ticks.
 #[derive(Clone, Debug)]
 pub struct EnvSnapshot {
@@ -163,6 +183,7 @@ pub struct EnvSnapshot {
     pub status: Status,
     pub perturb: Option<PerturbState>,
     pub prev_grasped: bool,
+    pub grasp_lift: GraspLift,
     /// the pad-contact cache (contacts of the last step, which a restore cannot recompute)
     pub pad_touch: Vec<(BodyId, [f64; 2])>,
 }
@@ -190,6 +211,7 @@ pub struct KitchenEnv {
     jacp: Vec<f64>,
     jacr: Vec<f64>,
     prev_grasped: bool,
+    grasp_lift: GraspLift,
     /// normal force of each finger pad on every non-robot body it touches, N (computed once
     /// per tick from the contacts of the last physics step; see [`KitchenEnv::pad_forces`])
     pad_touch: Vec<(BodyId, [f64; 2])>,
@@ -337,6 +359,7 @@ impl KitchenEnv {
             jacp: vec![0.0; 3 * nv],
             jacr: vec![0.0; 3 * nv],
             prev_grasped: false,
+            grasp_lift: GraspLift::default(),
             pad_touch: Vec::new(),
             warmstart_scratch: Vec::new(),
             world,
@@ -931,6 +954,24 @@ impl KitchenEnv {
                     object: obj.clone(),
                 });
             }
+            if g {
+                let z = self.object_pos(obj)[2];
+                if !self.prev_grasped {
+                    events.push(KitchenEvent::Grasped {
+                        object: obj.clone(),
+                    });
+                    self.grasp_lift = GraspLift {
+                        start_z: z,
+                        lifted: false,
+                    };
+                }
+                if !self.grasp_lift.lifted && z >= self.grasp_lift.start_z + LIFT_M {
+                    self.grasp_lift.lifted = true;
+                    events.push(KitchenEvent::Lifted {
+                        object: obj.clone(),
+                    });
+                }
+            }
             self.prev_grasped = g;
         }
         if self.task_state.success(&task, &*self) {
@@ -976,6 +1017,7 @@ impl KitchenEnv {
             status: self.status,
             perturb: self.perturb.clone(),
             prev_grasped: self.prev_grasped,
+            grasp_lift: self.grasp_lift,
             pad_touch: self.pad_touch.clone(),
         }
     }
@@ -988,6 +1030,7 @@ impl KitchenEnv {
         self.status = s.status;
         self.perturb = s.perturb.clone();
         self.prev_grasped = s.prev_grasped;
+        self.grasp_lift = s.grasp_lift;
         self.pad_touch = s.pad_touch.clone();
         Ok(())
     }

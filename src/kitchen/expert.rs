@@ -3102,6 +3102,45 @@ mod tests {
     }
 
     #[test]
+    fn a_pick_and_place_episode_records_the_grasp_and_the_lift_before_the_place() {
+        use crate::kitchen::env::{KitchenEvent, LIFT_M};
+        let w = world(3);
+        let t = tasks::task("pick-counter-to-sink").unwrap();
+        let mut env = KitchenEnv::new(Arc::clone(&w), &t, 0, EnvConfig::default()).unwrap();
+        let mut ex = Expert::new(ExpertConfig::default());
+        let obj = env.task.object.clone().unwrap();
+        let start_z = env.object_pos(&obj)[2];
+        let mut events = Vec::new();
+        let mut z_at_lift = None;
+        while env.status == Status::Running {
+            let a = ex.act(&env);
+            for e in env.step(&a).unwrap() {
+                if matches!(e, KitchenEvent::Lifted { .. }) {
+                    z_at_lift = Some(env.object_pos(&obj)[2]);
+                }
+                events.push((env.tick, e));
+            }
+        }
+        assert_eq!(env.status, Status::Success);
+        let first = |f: &dyn Fn(&KitchenEvent) -> bool| {
+            events.iter().find(|(_, e)| f(e)).map(|(t, _)| *t)
+        };
+        let grasped = first(&|e| matches!(e, KitchenEvent::Grasped { object } if *object == obj));
+        let lifted = first(&|e| matches!(e, KitchenEvent::Lifted { object } if *object == obj));
+        let placed = first(&|e| matches!(e, KitchenEvent::SubgoalDone { .. }));
+        let (g, l, p) = (grasped.unwrap(), lifted.unwrap(), placed.unwrap());
+        assert!(g < l && l < p, "grasp {g}, lift {l}, place {p}: {events:?}");
+        // lifted means at least LIFT_M above where the grasp began (the object rests on the
+        // counter until then)
+        assert!(z_at_lift.unwrap() >= start_z + LIFT_M - 0.01, "{z_at_lift:?} vs {start_z}");
+        // one lift per grasp at most
+        let count = |f: &dyn Fn(&KitchenEvent) -> bool| events.iter().filter(|(_, e)| f(e)).count();
+        let n_grasps = count(&|e| matches!(e, KitchenEvent::Grasped { .. }));
+        let n_lifts = count(&|e| matches!(e, KitchenEvent::Lifted { .. }));
+        assert!(n_lifts >= 1 && n_lifts <= n_grasps, "{n_lifts} lifts, {n_grasps} grasps");
+    }
+
+    #[test]
     fn a_stance_jitter_moves_the_grasp_across_the_hands_reach_and_the_expert_still_grasps() {
         // where the object stands in the base frame (x, y) as the hand starts to close: exact
         // stances put it at nearly the same spot every time, jittered ones spread it over
