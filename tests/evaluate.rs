@@ -54,14 +54,13 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
         assert!(r.subgoals > 0 && r.subgoals_reached <= r.subgoals, "{r:?}");
         assert!(!r.success || r.subgoals_reached == r.subgoals, "{r:?}");
     }
-    // the pick-and-place rows say whether the object was ever held and lifted (a success
-    // needs both; drawer-then-close starts with one); rows of tasks without an object carry
-    // neither
+    // the rows of tasks with an object (drawer-then-close starts with one) say whether it was
+    // ever held and lifted, and a lift needs a grasp (a success need not: an object pushed
+    // over the edge into an open drawer counts); rows of tasks without an object carry neither
     for r in &rows {
         if r.task != "close-drawer" {
             let (g, l) = (r.grasps.unwrap(), r.lifted.unwrap());
             assert!(!l || g > 0, "{r:?}");
-            assert!(!r.success || (g > 0 && l), "{r:?}");
         } else {
             assert!(r.grasps.is_none() && r.lifted.is_none(), "{r:?}");
         }
