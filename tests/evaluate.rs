@@ -69,7 +69,11 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
     let (g, l) = (pick.grasp_rate.unwrap(), pick.lift_rate.unwrap());
     assert!((0.0..=1.0).contains(&g) && l <= g, "{pick:?}");
     assert!(a.tasks[0].1.grasp_rate.is_none());
-    assert_eq!(a.kinds[0].grasp_rate, Some(g), "the atomic kind's object episodes");
+    assert_eq!(
+        a.kinds[0].grasp_rate,
+        Some(g),
+        "the atomic kind's object episodes"
+    );
     let n = |t: &str| rows.iter().find(|r| r.task == t).unwrap().subgoals;
     assert!(n("drawer-then-close") > n("close-drawer"));
     for k in &a.kinds {

@@ -87,10 +87,7 @@ impl EpisodeResult {
         env: &KitchenLoopEnv,
         settings: &Settings,
     ) -> Self {
-        let has_object = env
-            .env
-            .as_ref()
-            .is_some_and(|e| e.task.object.is_some());
+        let has_object = env.env.as_ref().is_some_and(|e| e.task.object.is_some());
         let onset_tick = env
             .events
             .iter()

@@ -15,8 +15,8 @@ use super::assets::AssetPaths;
 use super::batch::run_jobs;
 use super::episode::EpisodeResult;
 use super::run::{
-    episode_specs, grasp_and_lift_rates, mean_subgoal_progress, mode_name, run_spec, summarize, Models, RunSummary,
-    WorldCache,
+    episode_specs, grasp_and_lift_rates, mean_subgoal_progress, mode_name, run_spec, summarize,
+    Models, RunSummary, WorldCache,
 };
 use crate::kitchen::layout::Split;
 use crate::kitchen::tasks::{registry, TaskDef, TaskKind};

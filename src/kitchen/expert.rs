@@ -3122,9 +3122,8 @@ mod tests {
             }
         }
         assert_eq!(env.status, Status::Success);
-        let first = |f: &dyn Fn(&KitchenEvent) -> bool| {
-            events.iter().find(|(_, e)| f(e)).map(|(t, _)| *t)
-        };
+        let first =
+            |f: &dyn Fn(&KitchenEvent) -> bool| events.iter().find(|(_, e)| f(e)).map(|(t, _)| *t);
         let grasped = first(&|e| matches!(e, KitchenEvent::Grasped { object } if *object == obj));
         let lifted = first(&|e| matches!(e, KitchenEvent::Lifted { object } if *object == obj));
         let placed = first(&|e| matches!(e, KitchenEvent::SubgoalDone { .. }));
@@ -3132,12 +3131,18 @@ mod tests {
         assert!(g < l && l < p, "grasp {g}, lift {l}, place {p}: {events:?}");
         // lifted means at least LIFT_M above where the grasp began (the object rests on the
         // counter until then)
-        assert!(z_at_lift.unwrap() >= start_z + LIFT_M - 0.01, "{z_at_lift:?} vs {start_z}");
+        assert!(
+            z_at_lift.unwrap() >= start_z + LIFT_M - 0.01,
+            "{z_at_lift:?} vs {start_z}"
+        );
         // one lift per grasp at most
         let count = |f: &dyn Fn(&KitchenEvent) -> bool| events.iter().filter(|(_, e)| f(e)).count();
         let n_grasps = count(&|e| matches!(e, KitchenEvent::Grasped { .. }));
         let n_lifts = count(&|e| matches!(e, KitchenEvent::Lifted { .. }));
-        assert!(n_lifts >= 1 && n_lifts <= n_grasps, "{n_lifts} lifts, {n_grasps} grasps");
+        assert!(
+            n_lifts >= 1 && n_lifts <= n_grasps,
+            "{n_lifts} lifts, {n_grasps} grasps"
+        );
     }
 
     #[test]

@@ -59,6 +59,7 @@ fn representation_matches(config: &PolicyConfig, n: &ActionNormalizer) -> bool {
                 config.horizon
             }
         && n.cumulative_scale.iter().all(|s| s.is_finite() && *s > 0.0)
+        && n.chunk_frame == config.mobility_frame.chunk_frame()
 }
 
 impl PolicyCheckpoint {
@@ -77,7 +78,7 @@ impl PolicyCheckpoint {
         if !representation_matches(config, &normalizer) {
             return Err(PolicyError::InvalidConfig {
                 field: "normalizer",
-                why: "its cumulative channels (and one scale per chunk position) must match the model's cumulative_channels",
+                why: "its cumulative channels (and one scale per chunk position) and chunk frame must match the model's cumulative_channels and mobility_frame",
             });
         }
         let mut store = ParamStore::new();
@@ -152,11 +153,13 @@ impl PolicyCheckpoint {
         }
         if !representation_matches(&sc.config, &sc.normalizer) {
             return Err(side(format!(
-                "the normaliser's cumulative channels {:?} ({} scales) do not match the model's cumulative_channels {:?} (H = {})",
+                "the normaliser's cumulative channels {:?} ({} scales) and chunk frame {:?} do not match the model's cumulative_channels {:?} (H = {}) and mobility_frame {:?}",
                 sc.normalizer.cumulative,
                 sc.normalizer.cumulative_scale.len(),
+                sc.normalizer.chunk_frame,
                 sc.config.cumulative_channels,
-                sc.config.horizon
+                sc.config.horizon,
+                sc.config.mobility_frame
             )));
         }
         if !sc.feature_mean.is_empty() && sc.feature_mean.len() != sc.config.feature_len() {

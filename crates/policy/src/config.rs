@@ -59,6 +59,36 @@ pub struct PolicyConfig {
     /// out of the serialised config when 0.
     #[serde(skip_serializing_if = "is_zero")]
     pub range_scan_rays: usize,
+    /// The frame the flow model sees the base's velocity commands in (`ActionNormalizer`'s
+    /// chunk frame); the environment always receives base-frame commands. Left out of the
+    /// serialised config when it is the default.
+    #[serde(skip_serializing_if = "MobilityFrame::is_base")]
+    pub mobility_frame: MobilityFrame,
+}
+
+/// Frame of the base velocity commands in the flow model's action space.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MobilityFrame {
+    /// the base's own frame at every tick (what the environment executes)
+    #[default]
+    Base,
+    /// the frame the base had at the chunk's first position, turned by the chunk's own
+    /// yaw-rate commands (a straight drive while turning is a constant command)
+    Chunk,
+}
+
+impl MobilityFrame {
+    pub fn is_base(&self) -> bool {
+        *self == MobilityFrame::Base
+    }
+    /// The normaliser's rotation for this frame.
+    pub fn chunk_frame(self) -> Option<crate::normalize::ChunkFrame> {
+        match self {
+            MobilityFrame::Base => None,
+            MobilityFrame::Chunk => Some(crate::normalize::ChunkFrame::base_velocity()),
+        }
+    }
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -120,6 +150,7 @@ impl Default for PolicyConfig {
             cumulative_channels: Vec::new(),
             prediction: Prediction::Velocity,
             range_scan_rays: 0,
+            mobility_frame: MobilityFrame::Base,
         }
     }
 }
@@ -189,6 +220,14 @@ impl PolicyConfig {
         }
         if self.pooled_tokens == 0 || self.max_bank_entries == 0 {
             return bad("pooled_tokens/max_bank_entries", "must be at least 1");
+        }
+        if self.mobility_frame == MobilityFrame::Chunk
+            && (self.mobility_channels < 3 || self.action_dim != checkvla_obs::action::DIM)
+        {
+            return bad(
+                "mobility_frame",
+                "\"chunk\" needs the environment's action layout (forward, lateral and yaw-rate channels 0-2)",
+            );
         }
         if self.range_scan_rays > checkvla_obs::RANGE_SCAN_MAX_RAYS {
             return bad("range_scan_rays", "at most 360 rays (0: no scan)");

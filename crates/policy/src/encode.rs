@@ -131,8 +131,10 @@ mod tests {
 
     #[test]
     fn entity_rows_carry_the_offset_from_the_end_effector() {
-        let mut proprio = Proprio::default();
-        proprio.ee_in_base = [0.4, 0.1, 0.9];
+        let proprio = Proprio {
+            ee_in_base: [0.4, 0.1, 0.9],
+            ..Default::default()
+        };
         let obs = Observation {
             tick: 0,
             proprio,

@@ -44,7 +44,9 @@ pub mod train;
 mod util;
 
 pub use checkpoint::PolicyCheckpoint;
-pub use config::{LossWeighting, PolicyConfig, PolicyTrainConfig, Prediction, TimeSampling};
+pub use config::{
+    LossWeighting, MobilityFrame, PolicyConfig, PolicyTrainConfig, Prediction, TimeSampling,
+};
 pub use encode::{encode_observation, ObsInputs};
 pub use model::{BankTokens, FlowTarget, ModelActs, PolicyModel};
 pub use normalize::ActionNormalizer;

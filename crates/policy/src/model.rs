@@ -1215,6 +1215,7 @@ pub(crate) mod tests {
             cumulative_channels: Vec::new(),
             prediction: Prediction::Velocity,
             range_scan_rays: 0,
+            mobility_frame: Default::default(),
         }
     }
 

@@ -7,8 +7,43 @@
 //! the robot by position h, so the target's late positions are a direct function of where the
 //! object is, and an error in one tick's rate is not summed into every later position. Both
 //! maps are linear and exact inverses up to rounding; `to_model` / `from_model` convert.
+//!
+//! Optionally (`chunk_frame`), the base's planar velocity commands of a chunk are modelled in
+//! the frame the base had at the chunk's first position instead of the base's own frame at
+//! each tick: the command at position h is rotated by θ_h = Σ_{j < h} ω_j Δt, the heading the
+//! chunk's own yaw-rate commands have turned the base by then. A straight drive while turning
+//! toward the goal heading is then a constant command, and a chunk that turns less than it
+//! should still drives in the direction it meant to. The yaw channel itself is unchanged, so
+//! both maps use the same θ_h and are exact inverses up to rounding. Applied before the
+//! running sums.
 
 use serde::{Deserialize, Serialize};
+
+/// Channels and scale of the chunk-frame rotation (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ChunkFrame {
+    /// base-frame forward and lateral velocity channels
+    pub vx: usize,
+    pub vy: usize,
+    /// yaw-rate channel
+    pub yaw: usize,
+    /// heading change per tick of a yaw command of 1 (environment units), rad
+    pub rad_per_unit_tick: f32,
+}
+
+impl ChunkFrame {
+    /// The action layout of `checkvla_obs::action`: channels 0, 1 (forward, lateral velocity)
+    /// and 2 (yaw rate, `BASE_YAW_RADPS` rad/s at 1) over ticks of `DT_S`.
+    pub fn base_velocity() -> ChunkFrame {
+        use checkvla_obs::action::{BASE_YAW_RADPS, DT_S};
+        ChunkFrame {
+            vx: 0,
+            vy: 1,
+            yaw: 2,
+            rad_per_unit_tick: BASE_YAW_RADPS * DT_S,
+        }
+    }
+}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ActionNormalizer {
@@ -20,6 +55,9 @@ pub struct ActionNormalizer {
     /// (H) divisor s_h of the running sum at chunk position h.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub cumulative_scale: Vec<f32>,
+    /// Base velocity commands modelled in the chunk-start frame (None: per-tick base frame).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunk_frame: Option<ChunkFrame>,
 }
 
 impl ActionNormalizer {
@@ -47,6 +85,35 @@ impl ActionNormalizer {
             std,
             cumulative: Vec::new(),
             cumulative_scale: Vec::new(),
+            chunk_frame: None,
+        }
+    }
+
+    /// Models the base velocity commands in the chunk-start frame (see the module docs); set
+    /// it before [`Self::with_cumulative`], whose scales are fitted in the model's frame.
+    pub fn with_chunk_frame(mut self, frame: Option<ChunkFrame>) -> ActionNormalizer {
+        self.chunk_frame = frame;
+        self
+    }
+
+    /// Rotates the velocity commands of normalised rows (from chunk position 0) between the
+    /// per-tick base frame and the chunk-start frame: `sign` +1 into the chunk frame, −1 back.
+    fn rotate(&self, chunk: &mut [f32], sign: f32) {
+        let Some(f) = self.chunk_frame else {
+            return;
+        };
+        let m = self.mean.len();
+        let (mx, sx) = (self.mean[f.vx], self.std[f.vx]);
+        let (my, sy) = (self.mean[f.vy], self.std[f.vy]);
+        let (mw, sw) = (self.mean[f.yaw], self.std[f.yaw]);
+        let mut theta = 0.0f64;
+        for row in chunk.chunks_exact_mut(m) {
+            let vx = (row[f.vx] * sx + mx) as f64;
+            let vy = (row[f.vy] * sy + my) as f64;
+            let (s, c) = (sign as f64 * theta).sin_cos();
+            row[f.vx] = (((c * vx - s * vy) as f32) - mx) / sx;
+            row[f.vy] = (((s * vx + c * vy) as f32) - my) / sy;
+            theta += ((row[f.yaw] * sw + mw) * f.rad_per_unit_tick) as f64;
         }
     }
 
@@ -64,7 +131,8 @@ impl ActionNormalizer {
         let mut n = 0usize;
         if !channels.is_empty() {
             for chunk in chunks {
-                let chunk = chunk.as_ref();
+                let mut chunk = chunk.as_ref().to_vec();
+                self.rotate(&mut chunk, 1.0);
                 for &c in channels {
                     let mut acc = 0.0f64;
                     for (h, s) in sq.iter_mut().enumerate() {
@@ -92,12 +160,14 @@ impl ActionNormalizer {
             std: vec![1.0; action_dim],
             cumulative: Vec::new(),
             cumulative_scale: Vec::new(),
+            chunk_frame: None,
         }
     }
 
     /// Normalised chunk rows `(n ≤ H, M)` from chunk position 0 → the space the flow model
     /// works in, in place.
     pub fn to_model(&self, chunk: &mut [f32]) {
+        self.rotate(chunk, 1.0);
         let m = self.mean.len();
         let rows = chunk.len() / m.max(1);
         for &c in &self.cumulative {
@@ -121,6 +191,7 @@ impl ActionNormalizer {
                 prev = cur;
             }
         }
+        self.rotate(chunk, -1.0);
     }
 
     pub fn action_dim(&self) -> usize {
@@ -172,6 +243,71 @@ mod tests {
         let mut y = x.to_vec();
         n.to_model(&mut y);
         y[..4].to_vec()
+    }
+
+    #[test]
+    fn the_chunk_frame_makes_a_straight_drive_while_turning_constant_and_round_trips() {
+        // M = 3 (forward, lateral, yaw rate), 0.1 rad per tick at yaw command 1
+        let f = ChunkFrame {
+            vx: 0,
+            vy: 1,
+            yaw: 2,
+            rad_per_unit_tick: 0.1,
+        };
+        let n = ActionNormalizer::identity(3).with_chunk_frame(Some(f));
+        // the base turns at 0.5 rad/s while driving along the chunk-start x axis: in its own
+        // frame the command rotates the other way, in the chunk frame it is constant
+        let h = 20;
+        let mut x = Vec::new();
+        for k in 0..h {
+            let th = 0.05 * k as f32;
+            x.extend([th.cos(), -th.sin(), 0.5]);
+        }
+        let mut z = x.clone();
+        n.to_model(&mut z);
+        for row in z.chunks(3) {
+            assert!(
+                (row[0] - 1.0).abs() < 1e-5 && row[1].abs() < 1e-5,
+                "{row:?}"
+            );
+            assert_eq!(row[2], 0.5, "the yaw channel is untouched");
+        }
+        // with a mean and std, and under running sums: exact inverses up to rounding
+        let mut rng = 7u32;
+        let mut r = || {
+            rng = rng.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (rng >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
+        };
+        let y: Vec<f32> = (0..h * 3).map(|_| r()).collect();
+        let scaled = ActionNormalizer {
+            mean: vec![0.1, -0.2, 0.05],
+            std: vec![0.4, 0.3, 0.6],
+            ..ActionNormalizer::identity(3)
+        }
+        .with_chunk_frame(Some(f));
+        let chunks: Vec<Vec<f32>> = (0..4).map(|_| (0..h * 3).map(|_| r()).collect()).collect();
+        for norm in [
+            scaled.clone(),
+            scaled.with_cumulative(&[0, 1, 2], h, chunks.iter().map(|c| &c[..])),
+        ] {
+            let mut w = y.clone();
+            norm.to_model(&mut w);
+            assert!(w.iter().zip(&y).any(|(a, b)| (a - b).abs() > 1e-3));
+            norm.from_model(&mut w);
+            for (a, b) in w.iter().zip(&y) {
+                assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+            }
+            // a prefix of rows maps like the same rows of the whole chunk
+            let mut head = y[..5 * 3].to_vec();
+            norm.to_model(&mut head);
+            let mut whole = y.clone();
+            norm.to_model(&mut whole);
+            assert_eq!(head, whole[..5 * 3]);
+        }
+        // the default has no rotation at all
+        let mut plain = y.clone();
+        ActionNormalizer::identity(3).to_model(&mut plain);
+        assert_eq!(plain, y);
     }
 
     #[test]

@@ -374,6 +374,7 @@ pub fn train_policy_from(
                 .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
                 .collect();
             ActionNormalizer::fit(&all, m, cfg.normalizer_min_std)
+                .with_chunk_frame(mc.mobility_frame.chunk_frame())
         }
     };
     // normalisation reads mean and std only, so these stay valid once the scales are fitted

@@ -8,8 +8,9 @@ use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory, T
 use checkvla_policy::policy::ChunkRequest;
 use checkvla_policy::train::{banks_at, trajectory_features};
 use checkvla_policy::{
-    chunk_target, train_policy, ActionNormalizer, CheckVlaPolicy, LossWeighting, PolicyCheckpoint,
-    PolicyConfig, PolicyError, PolicyRuntimeConfig, PolicyTrainConfig, Prediction,
+    chunk_target, train_policy, ActionNormalizer, CheckVlaPolicy, LossWeighting, MobilityFrame,
+    PolicyCheckpoint, PolicyConfig, PolicyError, PolicyRuntimeConfig, PolicyTrainConfig,
+    Prediction,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -153,8 +154,17 @@ fn random_policy_ckpt(cumulative: &[usize]) -> PolicyCheckpoint {
 }
 
 fn random_policy_ckpt_seeded(seed: u64, cumulative: &[usize]) -> PolicyCheckpoint {
+    random_policy_ckpt_framed(seed, cumulative, MobilityFrame::Base)
+}
+
+fn random_policy_ckpt_framed(
+    seed: u64,
+    cumulative: &[usize],
+    frame: MobilityFrame,
+) -> PolicyCheckpoint {
     let cfg = PolicyConfig {
         cumulative_channels: cumulative.to_vec(),
+        mobility_frame: frame,
         ..small_config(proprio_dim())
     };
     let mut rng = ChaCha8Rng::seed_from_u64(seed + 1000);
@@ -166,6 +176,7 @@ fn random_policy_ckpt_seeded(seed: u64, cumulative: &[usize]) -> PolicyCheckpoin
         std: (0..M).map(|c| 0.3 + 0.07 * c as f32).collect(),
         ..ActionNormalizer::identity(M)
     }
+    .with_chunk_frame(frame.chunk_frame())
     .with_cumulative(cumulative, 50, chunks.iter().map(Vec::as_slice));
     PolicyCheckpoint::init(&cfg, normalizer, &mut ChaCha8Rng::seed_from_u64(seed)).unwrap()
 }
@@ -211,6 +222,13 @@ fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() 
     );
     // heads that predict the clean chunk, trained on the implied chunk's squared error
     train_and_check_against_the_mean_action(&[], Prediction::Sample, LossWeighting::Sample);
+    // base velocity commands modelled in the chunk-start frame
+    train_framed_and_check_against_the_mean_action(
+        &[],
+        Prediction::Velocity,
+        LossWeighting::Uniform,
+        MobilityFrame::Chunk,
+    );
 }
 
 fn train_and_check_against_the_mean_action(
@@ -218,12 +236,27 @@ fn train_and_check_against_the_mean_action(
     prediction: Prediction,
     loss_weighting: LossWeighting,
 ) {
+    train_framed_and_check_against_the_mean_action(
+        cumulative,
+        prediction,
+        loss_weighting,
+        MobilityFrame::Base,
+    )
+}
+
+fn train_framed_and_check_against_the_mean_action(
+    cumulative: &[usize],
+    prediction: Prediction,
+    loss_weighting: LossWeighting,
+    mobility_frame: MobilityFrame,
+) {
     let demos: Vec<Trajectory> = (0..24).map(|s| synthetic_demo(100 + s, 60)).collect();
     let held_out: Vec<Trajectory> = (0..6).map(|s| synthetic_demo(900 + s, 60)).collect();
     let cfg = PolicyTrainConfig {
         model: PolicyConfig {
             cumulative_channels: cumulative.to_vec(),
             prediction,
+            mobility_frame,
             ..small_config(0)
         },
         loss_weighting,
@@ -315,11 +348,15 @@ fn train_and_check_against_the_mean_action(
         }
     }
     let (mse_policy, mse_mean) = (mse_policy / n as f64, mse_mean / n as f64);
+    // the synthetic expert commands base-frame velocities from the base-frame target, which
+    // the chunk frame turns into a function of the chunk's own yaw commands as well: a
+    // harder representation of this task, held to beating the baseline by a smaller margin
+    let margin = if mobility_frame.is_base() { 0.5 } else { 0.75 };
     assert!(
-        mse_policy < 0.5 * mse_mean,
+        mse_policy < margin * mse_mean,
         "policy MSE {mse_policy:.4} should beat the mean-action baseline {mse_mean:.4}"
     );
-    eprintln!("cumulative {cumulative:?}: held-out chunk MSE: policy {mse_policy:.4}, mean-action {mse_mean:.4}; loss {head:.3} -> {tail:.3}");
+    eprintln!("cumulative {cumulative:?}, {mobility_frame:?} frame: held-out chunk MSE: policy {mse_policy:.4}, mean-action {mse_mean:.4}; loss {head:.3} -> {tail:.3}");
 }
 
 #[test]
@@ -327,6 +364,12 @@ fn hard_prefix_is_bit_exact_and_weight_one_reproduces_the_reference() {
     // per-tick channels, and rate channels modelled as running sums over the chunk
     for (cumulative, tol) in [(&[][..], 1e-5f32), (&[0, 1, 2, 3, 4, 5, 6, 7, 9][..], 1e-4)] {
         check_hard_prefix_and_weight_one(random_policy_with(1, cumulative), tol);
+        // base velocities modelled in the chunk-start frame, alone and under running sums
+        let framed = random_policy_ckpt_framed(1, cumulative, MobilityFrame::Chunk);
+        check_hard_prefix_and_weight_one(
+            CheckVlaPolicy::new(framed, PolicyRuntimeConfig::default()).unwrap(),
+            tol,
+        );
     }
 }
 
