@@ -166,8 +166,8 @@ pub struct ArmTargets {
 }
 
 /// The current grasp of the task object: its height when the grasp began and whether it has
-/// been lifted since (meaningful while the object is held).
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+/// been lifted since.
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GraspLift {
     pub start_z: f64,
     pub lifted: bool,
@@ -182,8 +182,8 @@ pub struct EnvSnapshot {
     pub task_state: TaskState,
     pub status: Status,
     pub perturb: Option<PerturbState>,
-    pub prev_grasped: bool,
-    pub grasp_lift: GraspLift,
+    /// the task object's grasp at the end of the last tick (None: not held)
+    pub grasp: Option<GraspLift>,
     /// the pad-contact cache (contacts of the last step, which a restore cannot recompute)
     pub pad_touch: Vec<(BodyId, [f64; 2])>,
 }
@@ -210,8 +210,8 @@ pub struct KitchenEnv {
     wrist_cam: RayCamera,
     jacp: Vec<f64>,
     jacr: Vec<f64>,
-    prev_grasped: bool,
-    grasp_lift: GraspLift,
+    /// the task object's grasp at the end of the last tick (None: not held)
+    grasp: Option<GraspLift>,
     /// normal force of each finger pad on every non-robot body it touches, N (computed once
     /// per tick from the contacts of the last physics step; see [`KitchenEnv::pad_forces`])
     pad_touch: Vec<(BodyId, [f64; 2])>,
@@ -358,8 +358,7 @@ impl KitchenEnv {
             wrist_cam,
             jacp: vec![0.0; 3 * nv],
             jacr: vec![0.0; 3 * nv],
-            prev_grasped: false,
-            grasp_lift: GraspLift::default(),
+            grasp: None,
             pad_touch: Vec::new(),
             warmstart_scratch: Vec::new(),
             world,
@@ -948,31 +947,32 @@ impl KitchenEnv {
                 .map(|&i| KitchenEvent::SubgoalRegressed { index: i }),
         );
         if let Some(obj) = &task.object {
-            let g = self.object_grasped(obj);
-            if self.prev_grasped && !g {
-                events.push(KitchenEvent::GraspLost {
-                    object: obj.clone(),
-                });
-            }
-            if g {
+            self.grasp = if self.object_grasped(obj) {
                 let z = self.object_pos(obj)[2];
-                if !self.prev_grasped {
+                let mut grasp = self.grasp.unwrap_or_else(|| {
                     events.push(KitchenEvent::Grasped {
                         object: obj.clone(),
                     });
-                    self.grasp_lift = GraspLift {
+                    GraspLift {
                         start_z: z,
                         lifted: false,
-                    };
-                }
-                if !self.grasp_lift.lifted && z >= self.grasp_lift.start_z + LIFT_M {
-                    self.grasp_lift.lifted = true;
+                    }
+                });
+                if !grasp.lifted && z >= grasp.start_z + LIFT_M {
+                    grasp.lifted = true;
                     events.push(KitchenEvent::Lifted {
                         object: obj.clone(),
                     });
                 }
-            }
-            self.prev_grasped = g;
+                Some(grasp)
+            } else {
+                if self.grasp.is_some() {
+                    events.push(KitchenEvent::GraspLost {
+                        object: obj.clone(),
+                    });
+                }
+                None
+            };
         }
         if self.task_state.success(&task, &*self) {
             self.status = Status::Success;
@@ -1016,8 +1016,7 @@ impl KitchenEnv {
             task_state: self.task_state.clone(),
             status: self.status,
             perturb: self.perturb.clone(),
-            prev_grasped: self.prev_grasped,
-            grasp_lift: self.grasp_lift,
+            grasp: self.grasp,
             pad_touch: self.pad_touch.clone(),
         }
     }
@@ -1029,8 +1028,7 @@ impl KitchenEnv {
         self.task_state = s.task_state.clone();
         self.status = s.status;
         self.perturb = s.perturb.clone();
-        self.prev_grasped = s.prev_grasped;
-        self.grasp_lift = s.grasp_lift;
+        self.grasp = s.grasp;
         self.pad_touch = s.pad_touch.clone();
         Ok(())
     }

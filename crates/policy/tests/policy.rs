@@ -214,16 +214,27 @@ fn empty_bank(policy: &CheckVlaPolicy) -> KeyframeBank {
 #[test]
 fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() {
     // per-tick channels, and rate channels modelled as running sums over the chunk
-    train_and_check_against_the_mean_action(&[], Prediction::Velocity, LossWeighting::Uniform);
+    train_and_check_against_the_mean_action(
+        &[],
+        Prediction::Velocity,
+        LossWeighting::Uniform,
+        MobilityFrame::Base,
+    );
     train_and_check_against_the_mean_action(
         &[0, 1, 2],
         Prediction::Velocity,
         LossWeighting::Uniform,
+        MobilityFrame::Base,
     );
     // heads that predict the clean chunk, trained on the implied chunk's squared error
-    train_and_check_against_the_mean_action(&[], Prediction::Sample, LossWeighting::Sample);
+    train_and_check_against_the_mean_action(
+        &[],
+        Prediction::Sample,
+        LossWeighting::Sample,
+        MobilityFrame::Base,
+    );
     // base velocity commands modelled in the chunk-start frame
-    train_framed_and_check_against_the_mean_action(
+    train_and_check_against_the_mean_action(
         &[],
         Prediction::Velocity,
         LossWeighting::Uniform,
@@ -232,19 +243,6 @@ fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() 
 }
 
 fn train_and_check_against_the_mean_action(
-    cumulative: &[usize],
-    prediction: Prediction,
-    loss_weighting: LossWeighting,
-) {
-    train_framed_and_check_against_the_mean_action(
-        cumulative,
-        prediction,
-        loss_weighting,
-        MobilityFrame::Base,
-    )
-}
-
-fn train_framed_and_check_against_the_mean_action(
     cumulative: &[usize],
     prediction: Prediction,
     loss_weighting: LossWeighting,
