@@ -64,6 +64,13 @@ pub struct PolicyConfig {
     /// serialised config when it is the default.
     #[serde(skip_serializing_if = "MobilityFrame::is_base")]
     pub mobility_frame: MobilityFrame,
+    /// Fourier features of every entity's position in the base frame and of its offset from
+    /// the end effector (6 coordinates): sin and cos of ω_k x with ω_k = (π/4)·2^k rad/m for
+    /// k < position_frequencies (wavelengths from 8 m down to 8/2^(n−1) m), appended to the
+    /// entity row beside the raw coordinates. 0: raw coordinates only. Left out of the
+    /// serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub position_frequencies: usize,
 }
 
 /// Frame of the base velocity commands in the flow model's action space.
@@ -113,6 +120,9 @@ pub enum Prediction {
 /// Floor of 1 − u in the sample → velocity map (it bounds the map's gain near the data).
 pub const SAMPLE_MIN_GAP: f64 = 0.05;
 
+/// Upper bound of `PolicyConfig::position_frequencies`.
+pub const MAX_POSITION_FREQUENCIES: usize = 12;
+
 impl Prediction {
     pub fn is_velocity(&self) -> bool {
         *self == Prediction::Velocity
@@ -151,6 +161,7 @@ impl Default for PolicyConfig {
             prediction: Prediction::Velocity,
             range_scan_rays: 0,
             mobility_frame: MobilityFrame::Base,
+            position_frequencies: 0,
         }
     }
 }
@@ -231,6 +242,12 @@ impl PolicyConfig {
         }
         if self.range_scan_rays > checkvla_obs::RANGE_SCAN_MAX_RAYS {
             return bad("range_scan_rays", "at most 360 rays (0: no scan)");
+        }
+        if self.position_frequencies > MAX_POSITION_FREQUENCIES {
+            return bad(
+                "position_frequencies",
+                "at most 12 (the finest wavelength is then 4 mm; 0: raw coordinates only)",
+            );
         }
         Ok(())
     }

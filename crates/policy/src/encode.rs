@@ -32,9 +32,27 @@ pub struct ObsInputs {
     pub n_entities: usize,
 }
 
-/// Width of one entity row.
+/// Position coordinates with Fourier features (`PolicyConfig::position_frequencies`): the
+/// position in the base frame and the offset from the end effector.
+pub const FOURIER_COORDS: usize = 6;
+
+/// Width of one entity row: the scalars, the category embedding, then the Fourier features
+/// of the positions (sin, cos per coordinate and frequency).
 pub fn entity_dim(cfg: &PolicyConfig) -> usize {
-    ENTITY_SCALAR_DIM + cfg.category_dim
+    ENTITY_SCALAR_DIM + cfg.category_dim + 2 * FOURIER_COORDS * cfg.position_frequencies
+}
+
+/// Appends sin(ω_k x), cos(ω_k x) for each coordinate x of `coords` and ω_k = (π/4)·2^k,
+/// k < `n` (coordinate-major).
+fn push_fourier(out: &mut Vec<f32>, coords: &[f32], n: usize) {
+    for &x in coords {
+        for k in 0..n {
+            let w = std::f64::consts::FRAC_PI_4 * (1u64 << k) as f64;
+            let (s, c) = (w * x as f64).sin_cos();
+            out.push(s as f32);
+            out.push(c as f32);
+        }
+    }
 }
 
 /// Encodes `obs`; errors on a proprio of the wrong length or non-finite values.
@@ -99,6 +117,14 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
         let ee = obs.proprio.ee_in_base;
         entities.extend((0..3).map(|k| e.p_in_base[k] - ee[k]));
         entities.extend_from_slice(&text::embed_cached(&e.category, cfg.category_dim));
+        if cfg.position_frequencies > 0 {
+            let mut coords = [0.0f32; FOURIER_COORDS];
+            coords[..3].copy_from_slice(&e.p_in_base);
+            for k in 0..3 {
+                coords[3 + k] = e.p_in_base[k] - ee[k];
+            }
+            push_fourier(&mut entities, &coords, cfg.position_frequencies);
+        }
         if entities[start..].iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFinite { what: "entity" });
         }
@@ -155,6 +181,55 @@ mod tests {
         for k in 0..3 {
             assert!((off[k] - want[k]).abs() < 1e-6, "{off:?} vs {want:?}");
         }
+    }
+
+    #[test]
+    fn position_fourier_features_follow_the_category_embedding() {
+        let proprio = Proprio {
+            ee_in_base: [0.4, 0.1, 0.9],
+            ..Default::default()
+        };
+        let obs = Observation {
+            proprio,
+            entities: vec![ent(EntityKind::Object, "cup"), ent(EntityKind::Object, "bowl")],
+            instruction: "pick the cup".into(),
+            ..Default::default()
+        };
+        let base = PolicyConfig {
+            proprio_dim: obs.proprio.to_vec().len(),
+            ..Default::default()
+        };
+        let cfg = PolicyConfig {
+            position_frequencies: 3,
+            ..base.clone()
+        };
+        assert_eq!(entity_dim(&cfg), entity_dim(&base) + 36);
+        let (x0, x) = (
+            encode_observation(&base, &obs).unwrap(),
+            encode_observation(&cfg, &obs).unwrap(),
+        );
+        let (d0, d) = (entity_dim(&base), entity_dim(&cfg));
+        assert_eq!(x.entities.len(), 2 * d);
+        for i in 0..2 {
+            // the rows without the features are unchanged
+            assert_eq!(x.entities[i * d..i * d + d0], x0.entities[i * d0..(i + 1) * d0]);
+            let f = &x.entities[i * d + d0..(i + 1) * d];
+            let coords = [0.5, 0.0, 0.8, 0.5 - 0.4, -0.1, 0.8 - 0.9];
+            for (c, &v) in coords.iter().enumerate() {
+                for k in 0..3 {
+                    let w = std::f32::consts::FRAC_PI_4 * (1 << k) as f32;
+                    let (s, co) = (f[(c * 3 + k) * 2], f[(c * 3 + k) * 2 + 1]);
+                    assert!((s - (w * v).sin()).abs() < 1e-5, "coord {c} k {k}: {s}");
+                    assert!((co - (w * v).cos()).abs() < 1e-5, "coord {c} k {k}: {co}");
+                }
+            }
+        }
+        let bad = PolicyConfig {
+            position_frequencies: crate::config::MAX_POSITION_FREQUENCIES + 1,
+            ..base
+        };
+        let err = bad.validate().unwrap_err().to_string();
+        assert!(err.contains("position_frequencies"), "{err}");
     }
 
     #[test]

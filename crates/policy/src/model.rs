@@ -1216,6 +1216,7 @@ pub(crate) mod tests {
             prediction: Prediction::Velocity,
             range_scan_rays: 0,
             mobility_frame: Default::default(),
+            position_frequencies: 0,
         }
     }
 
