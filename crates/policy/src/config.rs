@@ -98,6 +98,10 @@ impl MobilityFrame {
     }
 }
 
+fn is_zero_f64(x: &f64) -> bool {
+    *x == 0.0
+}
+
 fn is_zero(n: &usize) -> bool {
     *n == 0
 }
@@ -295,6 +299,12 @@ pub struct PolicyTrainConfig {
     /// config when uniform).
     #[serde(skip_serializing_if = "LossWeighting::is_uniform")]
     pub loss_weighting: LossWeighting,
+    /// Probability that a sample's chunk window starts at a chunk boundary of its
+    /// demonstration (a tick that is a multiple of the horizon H: 0, H, 2H, ...), where an
+    /// open-loop chunked policy is called; otherwise (and always at 0) the window is drawn
+    /// uniformly over the task's windows. Left out of the serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero_f64")]
+    pub boundary_sample_prob: f64,
     /// Worker threads for the per-sample forward/backward (results do not depend on it).
     pub threads: usize,
 }
@@ -377,6 +387,7 @@ impl Default for PolicyTrainConfig {
             task_balanced: true,
             ema_decay: 0.999,
             flow_samples: 1,
+            boundary_sample_prob: 0.0,
             time_sampling: TimeSampling::Uniform,
             loss_weighting: LossWeighting::Uniform,
             threads: 2,

@@ -191,7 +191,10 @@ mod tests {
         };
         let obs = Observation {
             proprio,
-            entities: vec![ent(EntityKind::Object, "cup"), ent(EntityKind::Object, "bowl")],
+            entities: vec![
+                ent(EntityKind::Object, "cup"),
+                ent(EntityKind::Object, "bowl"),
+            ],
             instruction: "pick the cup".into(),
             ..Default::default()
         };
@@ -212,7 +215,10 @@ mod tests {
         assert_eq!(x.entities.len(), 2 * d);
         for i in 0..2 {
             // the rows without the features are unchanged
-            assert_eq!(x.entities[i * d..i * d + d0], x0.entities[i * d0..(i + 1) * d0]);
+            assert_eq!(
+                x.entities[i * d..i * d + d0],
+                x0.entities[i * d0..(i + 1) * d0]
+            );
             let f = &x.entities[i * d + d0..(i + 1) * d];
             let coords = [0.5, 0.0, 0.8, 0.5 - 0.4, -0.1, 0.8 - 0.9];
             for (c, &v) in coords.iter().enumerate() {

@@ -263,6 +263,26 @@ fn lr_at(cfg: &PolicyTrainConfig, step: usize) -> f64 {
     base * (cfg.min_lr_frac + (1.0 - cfg.min_lr_frac) * cos)
 }
 
+/// One chunk window (demonstration, start tick): a group (task) uniformly, then, with
+/// probability `boundary_prob` and if the group has any, one of its chunk-boundary windows
+/// uniformly, otherwise one of all its windows. At probability 0 no draw is spent on the
+/// choice, so the random stream is that of the plain task-balanced draw.
+fn draw_window<R: Rng + ?Sized>(
+    groups: &[Vec<(usize, usize)>],
+    at_boundary: &[Vec<(usize, usize)>],
+    boundary_prob: f64,
+    rng: &mut R,
+) -> (usize, usize) {
+    let g = rng.gen_range(0..groups.len());
+    let group = if boundary_prob > 0.0 && !at_boundary[g].is_empty() && rng.gen_bool(boundary_prob)
+    {
+        &at_boundary[g]
+    } else {
+        &groups[g]
+    };
+    group[rng.gen_range(0..group.len())]
+}
+
 /// Trains a policy on `demos` by conditional flow matching. Returns the checkpoint and the
 /// per-step mean loss. Deterministic given `rng` (independent of `cfg.threads`).
 ///
@@ -451,6 +471,17 @@ pub fn train_policy_from(
     } else {
         vec![windows]
     };
+    // the same groups' windows that start at a chunk boundary (tick % H == 0)
+    if !(0.0..=1.0).contains(&cfg.boundary_sample_prob) {
+        return Err(PolicyError::InvalidConfig {
+            field: "boundary_sample_prob",
+            why: "must lie in [0, 1]",
+        });
+    }
+    let at_boundary: Vec<Vec<(usize, usize)>> = by_task
+        .iter()
+        .map(|g| g.iter().copied().filter(|&(_, t)| t % h == 0).collect())
+        .collect();
 
     // ticks whose features the banks and μ_F read (fixed: the candidates follow the joints)
     let masks: Vec<Vec<bool>> = demos
@@ -488,8 +519,7 @@ pub fn train_policy_from(
         let mut samples = Vec::with_capacity(round_steps * cfg.batch_size);
         let mut wanted: Vec<Vec<u64>> = vec![Vec::new(); demos.len()];
         for _ in 0..round_steps * cfg.batch_size {
-            let group = &by_task[rng.gen_range(0..by_task.len())];
-            let (traj, tick) = group[rng.gen_range(0..group.len())];
+            let (traj, tick) = draw_window(&by_task, &at_boundary, cfg.boundary_sample_prob, rng);
             let flows = (0..cfg.flow_samples)
                 .map(|_| {
                     // uniform: f32 → f64 → f32 returns the draw itself, bit for bit
@@ -656,9 +686,63 @@ pub fn train_policy_from(
         ckpt.info
             .insert("time_sampling".into(), format!("{:?}", cfg.time_sampling));
     }
+    if cfg.boundary_sample_prob > 0.0 {
+        ckpt.info.insert(
+            "boundary_sample_prob".into(),
+            cfg.boundary_sample_prob.to_string(),
+        );
+    }
     ckpt.info.insert("demos".into(), demos.len().to_string());
     if let Some(l) = history.last() {
         ckpt.info.insert("final_loss".into(), format!("{l:.5}"));
     }
     Ok((ckpt, history))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn boundary_windows_are_drawn_at_their_rate_and_probability_zero_keeps_the_stream() {
+        let h = 5;
+        // two tasks: windows at every tick of two demonstrations each
+        let groups: Vec<Vec<(usize, usize)>> = vec![
+            (0..2).flat_map(|d| (0..23).map(move |t| (d, t))).collect(),
+            (2..4).flat_map(|d| (0..41).map(move |t| (d, t))).collect(),
+        ];
+        let at_boundary: Vec<Vec<(usize, usize)>> = groups
+            .iter()
+            .map(|g| g.iter().copied().filter(|&(_, t)| t % h == 0).collect())
+            .collect();
+        let draws = |p: f64| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+            (0..4000)
+                .map(|_| draw_window(&groups, &at_boundary, p, &mut rng))
+                .collect::<Vec<_>>()
+        };
+        let share = |d: &[(usize, usize)]| {
+            d.iter().filter(|&&(_, t)| t % h == 0).count() as f64 / d.len() as f64
+        };
+        // uniform windows start at a boundary about 1/h of the time
+        let d0 = draws(0.0);
+        assert!((share(&d0) - 0.2).abs() < 0.04, "{}", share(&d0));
+        assert!(draws(1.0).iter().all(|&(_, t)| t % h == 0));
+        // half the draws at a boundary, the other half uniform: 0.5 + 0.5/h
+        let d5 = draws(0.5);
+        assert!((share(&d5) - 0.6).abs() < 0.04, "{}", share(&d5));
+        // both tasks still drawn about equally often
+        let first = d5.iter().filter(|&&(d, _)| d < 2).count() as f64 / d5.len() as f64;
+        assert!((first - 0.5).abs() < 0.04, "{first}");
+        // probability 0 spends no draw: the plain task-balanced stream
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let plain: Vec<(usize, usize)> = (0..4000)
+            .map(|_| {
+                let g = &groups[rng.gen_range(0..groups.len())];
+                g[rng.gen_range(0..g.len())]
+            })
+            .collect();
+        assert_eq!(d0, plain);
+    }
 }
