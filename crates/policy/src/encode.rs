@@ -115,14 +115,17 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
         entities.push(text::dot(&cat, instr_v));
         entities.push(text::dot(&cat, sub_v));
         let ee = obs.proprio.ee_in_base;
-        entities.extend((0..3).map(|k| e.p_in_base[k] - ee[k]));
+        let from_ee: [f32; 3] = std::array::from_fn(|k| e.p_in_base[k] - ee[k]);
+        entities.extend_from_slice(&from_ee);
         entities.extend_from_slice(&text::embed_cached(&e.category, cfg.category_dim));
         if cfg.position_frequencies > 0 {
-            let mut coords = [0.0f32; FOURIER_COORDS];
-            coords[..3].copy_from_slice(&e.p_in_base);
-            for k in 0..3 {
-                coords[3 + k] = e.p_in_base[k] - ee[k];
-            }
+            let coords: [f32; FOURIER_COORDS] = std::array::from_fn(|k| {
+                if k < 3 {
+                    e.p_in_base[k]
+                } else {
+                    from_ee[k - 3]
+                }
+            });
             push_fourier(&mut entities, &coords, cfg.position_frequencies);
         }
         if entities[start..].iter().any(|x| !x.is_finite()) {

@@ -323,6 +323,12 @@ pub fn train_policy_from(
     let mc = &mc;
     mc.validate()?;
     cfg.memory.validate()?;
+    if !(0.0..=1.0).contains(&cfg.boundary_sample_prob) {
+        return Err(PolicyError::InvalidConfig {
+            field: "boundary_sample_prob",
+            why: "must lie in [0, 1]",
+        });
+    }
     if !(0.0..=1.0).contains(&cfg.clean_prefix_prob) {
         return Err(PolicyError::InvalidConfig {
             field: "clean_prefix_prob",
@@ -472,12 +478,6 @@ pub fn train_policy_from(
         vec![windows]
     };
     // the same groups' windows that start at a chunk boundary (tick % H == 0)
-    if !(0.0..=1.0).contains(&cfg.boundary_sample_prob) {
-        return Err(PolicyError::InvalidConfig {
-            field: "boundary_sample_prob",
-            why: "must lie in [0, 1]",
-        });
-    }
     let at_boundary: Vec<Vec<(usize, usize)>> = by_task
         .iter()
         .map(|g| g.iter().copied().filter(|&(_, t)| t % h == 0).collect())
