@@ -677,6 +677,24 @@ fn fine_tuning_starts_from_the_initial_weights_and_refuses_another_model() {
 }
 
 #[test]
+fn a_boundary_sample_rate_outside_zero_one_is_refused_naming_the_key() {
+    let demos: Vec<Trajectory> = (0..2).map(|s| synthetic_demo(80 + s, 40)).collect();
+    for bad in [-0.1, 1.5, f64::NAN] {
+        let cfg = PolicyTrainConfig {
+            model: tiny_model(),
+            steps: 5,
+            batch_size: 2,
+            boundary_sample_prob: bad,
+            ..Default::default()
+        };
+        let err = train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("boundary_sample_prob"), "{bad}: {err}");
+    }
+}
+
+#[test]
 fn consensus_executes_the_medoid_of_its_draws_and_keeps_the_hard_prefix() {
     let cfg = small_config(proprio_dim());
     let ckpt = random_policy_ckpt(&[]);
