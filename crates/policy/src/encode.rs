@@ -158,22 +158,22 @@ mod tests {
         }
     }
 
+    /// "pick the cup" with the hand at (0.4, 0.1, 0.9) in the base frame.
+    fn hand_at_040_010_090(entities: Vec<Entity>) -> Observation {
+        Observation {
+            proprio: Proprio {
+                ee_in_base: [0.4, 0.1, 0.9],
+                ..Default::default()
+            },
+            entities,
+            instruction: "pick the cup".into(),
+            ..Default::default()
+        }
+    }
+
     #[test]
     fn entity_rows_carry_the_offset_from_the_end_effector() {
-        let proprio = Proprio {
-            ee_in_base: [0.4, 0.1, 0.9],
-            ..Default::default()
-        };
-        let obs = Observation {
-            tick: 0,
-            proprio,
-            entities: vec![ent(EntityKind::Object, "cup")],
-            instruction: "pick the cup".into(),
-            subtask: String::new(),
-            head_depth: None,
-            wrist_depth: None,
-            range_scan: None,
-        };
+        let obs = hand_at_040_010_090(vec![ent(EntityKind::Object, "cup")]);
         let cfg = PolicyConfig {
             proprio_dim: obs.proprio.to_vec().len(),
             ..Default::default()
@@ -188,19 +188,10 @@ mod tests {
 
     #[test]
     fn position_fourier_features_follow_the_category_embedding() {
-        let proprio = Proprio {
-            ee_in_base: [0.4, 0.1, 0.9],
-            ..Default::default()
-        };
-        let obs = Observation {
-            proprio,
-            entities: vec![
-                ent(EntityKind::Object, "cup"),
-                ent(EntityKind::Object, "bowl"),
-            ],
-            instruction: "pick the cup".into(),
-            ..Default::default()
-        };
+        let obs = hand_at_040_010_090(vec![
+            ent(EntityKind::Object, "cup"),
+            ent(EntityKind::Object, "bowl"),
+        ]);
         let base = PolicyConfig {
             proprio_dim: obs.proprio.to_vec().len(),
             ..Default::default()
