@@ -727,6 +727,8 @@ fn run(cli: Cli) -> Result<()> {
             match stage {
                 Some(TrainStage::Policy { data, init }) => {
                     let dirs: Vec<&std::path::Path> = data.iter().map(|d| d.as_path()).collect();
+                    let defs = p.task_defs()?;
+                    let names: Vec<&str> = defs.iter().map(|t| t.name).collect();
                     let init = match init {
                         Some(dir) => Some(
                             checkvla::experiments::assets::load_policy(&AssetPaths::new(&dir))?.0,
@@ -735,16 +737,25 @@ fn run(cli: Cli) -> Result<()> {
                     };
                     let (_, hash, losses) = if init.is_some() {
                         let cfg = p.handover_policy();
-                        pipeline::train_policy_stage(&dirs, &out, &cfg, init.as_ref(), seed)?
+                        pipeline::train_policy_stage(
+                            &dirs,
+                            &names,
+                            &out,
+                            &cfg,
+                            init.as_ref(),
+                            seed,
+                        )?
                     } else if p.anneal.steps > 0 {
                         // two phases, as the pipeline trains them: [policy] into
                         // WORK/policy-round0, then [anneal] from it into --out
                         let first = AssetPaths::new(&work.join("policy-round0"));
-                        let (c, h, _) =
-                            pipeline::train_policy_stage(&dirs, &first, &p.policy, None, seed)?;
+                        let (c, h, _) = pipeline::train_policy_stage(
+                            &dirs, &names, &first, &p.policy, None, seed,
+                        )?;
                         println!("first phase: policy {h} in {}", first.policy().display());
                         let r = pipeline::train_policy_stage(
                             &dirs,
+                            &names,
                             &out,
                             &p.anneal_policy(),
                             Some(&c),
@@ -753,7 +764,7 @@ fn run(cli: Cli) -> Result<()> {
                         pipeline::join_phase_logs(&first, &out)?;
                         r
                     } else {
-                        pipeline::train_policy_stage(&dirs, &out, &p.policy, None, seed)?
+                        pipeline::train_policy_stage(&dirs, &names, &out, &p.policy, None, seed)?
                     };
                     println!(
                         "policy {} written to {}: loss {:.4} -> {:.4}",

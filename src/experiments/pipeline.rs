@@ -155,10 +155,14 @@ fn stage_progress(label: &str, total: usize) -> impl FnMut(usize) {
     }
 }
 
-/// Train the policy on the demonstrations in `data` (every folder of it), from `init`'s
-/// weights when given; writes the checkpoint and its loss curve into `out`.
+/// Train the policy on the demonstrations of `tasks` in `data` (every folder of it), from
+/// `init`'s weights when given; writes the checkpoint and its loss curve into `out`. A task
+/// without demonstrations there is an error; demonstrations of other tasks are left out (and
+/// counted on stderr), so a preset's task list means the same for `train policy` as for the
+/// pipeline.
 pub fn train_policy_stage(
     data: &[&Path],
+    tasks: &[&str],
     out: &AssetPaths,
     cfg: &PolicyTrainConfig,
     init: Option<&PolicyCheckpoint>,
@@ -168,15 +172,20 @@ pub fn train_policy_stage(
     for d in data {
         demos.extend(crate::dataset::read_all(d)?);
     }
+    let folders = || {
+        data.iter()
+            .map(|d| d.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
     if demos.is_empty() {
         anyhow::bail!(
             "no demonstrations in {}: run `checkvla collect` first",
-            data.iter()
-                .map(|d| d.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
+            folders()
         );
     }
+    let demos =
+        select_tasks(demos, tasks).with_context(|| format!("demonstrations in {}", folders()))?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut bar = stage_progress("train policy", cfg.steps);
     let started = std::time::Instant::now();
@@ -222,6 +231,46 @@ pub fn train_policy_stage(
         }))?,
     )?;
     Ok((ckpt, hash, losses))
+}
+
+/// The demonstrations of `tasks` among `demos` (in their order), or an error naming each task
+/// that has none; demonstrations of other tasks are dropped and counted on stderr.
+pub fn select_tasks(demos: Vec<Trajectory>, tasks: &[&str]) -> Result<Vec<Trajectory>> {
+    let missing: Vec<&str> = tasks
+        .iter()
+        .copied()
+        .filter(|t| !demos.iter().any(|d| d.task == *t))
+        .collect();
+    if !missing.is_empty() {
+        anyhow::bail!(
+            "no demonstrations of {}: collect them (`checkvla collect --task ...`) or leave the \
+             task out of the preset's `tasks`",
+            missing.join(", ")
+        );
+    }
+    let mut dropped: BTreeMap<String, usize> = BTreeMap::new();
+    let kept: Vec<Trajectory> = demos
+        .into_iter()
+        .filter(|d| {
+            let keep = tasks.contains(&d.task.as_str());
+            if !keep {
+                *dropped.entry(d.task.clone()).or_default() += 1;
+            }
+            keep
+        })
+        .collect();
+    if !dropped.is_empty() {
+        eprintln!(
+            "training on the preset's {} tasks; left out: {}",
+            tasks.len(),
+            dropped
+                .iter()
+                .map(|(t, n)| format!("{t} ({n})"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    Ok(kept)
 }
 
 /// After a second training phase into `second` from the policy in `first`: `second`'s loss
@@ -541,6 +590,7 @@ pub fn pipeline(
     command: &str,
 ) -> Result<PipelineManifest> {
     let tasks = preset.task_defs()?;
+    let names: Vec<&str> = tasks.iter().map(|t| t.name).collect();
     let demos_dir: PathBuf = work.join("demos");
     let creport = collect(&demos_dir, &tasks, seed, &preset.collect, &settings.env)
         .context("collecting demonstrations")?;
@@ -567,7 +617,7 @@ pub fn pipeline(
         }
     };
     let (mut ckpt, mut policy_hash) = round_policy(&round_dir(0), &key, |dir| {
-        let (c, h, _) = train_policy_stage(&[&demos_dir], dir, &preset.policy, None, seed)
+        let (c, h, _) = train_policy_stage(&[&demos_dir], &names, dir, &preset.policy, None, seed)
             .context("training the policy")?;
         Ok((c, h))
     })?;
@@ -585,6 +635,7 @@ pub fn pipeline(
         (ckpt, policy_hash) = round_policy(&dir, &key, |dir| {
             let (c, h, _) = train_policy_stage(
                 &[&demos_dir],
+                &names,
                 dir,
                 &cfg,
                 Some(&init),
@@ -619,6 +670,7 @@ pub fn pipeline(
         (ckpt, policy_hash) = round_policy(&round_dir(r), &key, |dir| {
             let (c, h, _) = train_policy_stage(
                 &dirs,
+                &names,
                 dir,
                 &ft,
                 Some(&init),
@@ -920,4 +972,49 @@ pub fn memory_summaries(
             Ok(out)
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn demo(task: &str, episode_seed: u64) -> Trajectory {
+        Trajectory {
+            task: task.into(),
+            kitchen_seed: 0,
+            episode_seed,
+            observations: vec![],
+            actions: vec![],
+            chunk_starts: vec![0],
+            success: true,
+            label: TrajectoryLabel::Nominal,
+            failure_tick: None,
+            off_label_ticks: vec![],
+            success_tick: None,
+        }
+    }
+
+    #[test]
+    fn training_keeps_the_preset_tasks_and_names_a_task_without_demonstrations() {
+        let demos = vec![
+            demo("open-drawer", 0),
+            demo("navigate-to-sink", 1),
+            demo("open-drawer", 2),
+        ];
+        let kept = select_tasks(demos.clone(), &["open-drawer"]).unwrap();
+        assert_eq!(
+            kept.iter().map(|d| d.episode_seed).collect::<Vec<_>>(),
+            vec![0, 2]
+        );
+        let all = select_tasks(demos.clone(), &["navigate-to-sink", "open-drawer"]).unwrap();
+        assert_eq!(all.len(), 3);
+        let err = select_tasks(demos, &["open-drawer", "turn-on-stove"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("turn-on-stove") && !err.contains("open-drawer,"),
+            "{err}"
+        );
+        assert!(err.contains("checkvla collect"), "{err}");
+    }
 }
