@@ -2,6 +2,8 @@
 //! u (u = 0 is pure noise, where the loss measures how well the chunk is predicted from the
 //! observation; u → 1 is nearly clean). Empty keyframe banks; windows with noise-burst ticks
 //! skipped as in training.
+//! A second line per task splits the u < 0.1 loss by the window's start tick (25-tick buckets,
+//! sample counts in brackets): which phase of a demonstration the observation fails to pin down.
 //! `cargo run --release --example policy_loss_by_u -- ASSETS_DIR DEMOS_DIR TASK [TASK...]`
 //! reads each task's first 12 demonstrations, or 12 from index `LOSS_SKIP` (an environment
 //! variable): with `collect --demos 140 --kitchens 140` the demonstrations from 70 on are in
@@ -27,6 +29,8 @@ fn main() -> anyhow::Result<()> {
         let demos = checkvla::dataset::read_task(std::path::Path::new(&a[2]), task)?;
         let mut sum = [0.0f64; BINS];
         let mut n = [0usize; BINS];
+        // u < 0.1 loss by the window's start tick, 25-tick buckets
+        let mut by_tick: std::collections::BTreeMap<usize, (f64, usize)> = Default::default();
         let skip: usize = std::env::var("LOSS_SKIP")
             .ok()
             .and_then(|v| v.parse().ok())
@@ -57,9 +61,15 @@ fn main() -> anyhow::Result<()> {
                         clean_rows: 0,
                         weight: 1.0,
                     };
-                    *s +=
+                    let l =
                         model.flow_loss(&p, None, &mut acts, &inputs, &BankTokens::empty(), &ft)?;
+                    *s += l;
                     *c += 1;
+                    if b == 0 {
+                        let e = by_tick.entry(t / 25).or_default();
+                        e.0 += l;
+                        e.1 += 1;
+                    }
                 }
             }
         }
@@ -70,6 +80,15 @@ fn main() -> anyhow::Result<()> {
             .map(|(s, &c)| format!("{:.3}", s / c.max(1) as f64))
             .collect();
         println!("{task:<28} mean {all:.3}  by u decile: {}", bins.join(" "));
+        let ticks: Vec<String> = by_tick
+            .iter()
+            .map(|(k, (s, c))| format!("{}-{}: {:.2} ({c})", 25 * k, 25 * k + 24, s / *c as f64))
+            .collect();
+        println!(
+            "{:<28} u < 0.1 by window start tick: {}",
+            "",
+            ticks.join(", ")
+        );
     }
     Ok(())
 }

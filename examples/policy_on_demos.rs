@@ -5,7 +5,8 @@
 //! - per sampler seed: success and end tick;
 //! - where the hand is, relative to the nearest visible object, the tick the gripper is first
 //!   commanded closed (expert and policy);
-//! - the base at tick 49 (end of the first chunk) minus where the expert's episode ended;
+//! - the base at tick 49 (end of the first chunk) minus where the expert's episode ended, and
+//!   minus where the expert's base was at tick 49 (in the expert's heading frame);
 //! - the first chunk's vertical hand travel over 25 ticks (ee dz + torso), minus the
 //!   expert's, and how it moves when every observed entity is raised or lowered by 10 cm
 //!   (a policy that reads the scene moves it by the same 10 cm).
@@ -128,9 +129,13 @@ fn main() -> anyhow::Result<()> {
         // the recorded actions, replayed
         let mut env = new_env()?;
         let mut expert_close = String::from("never");
+        let mut expert49 = None;
         for act in &d.actions {
             if env.status != Status::Running {
                 break;
+            }
+            if env.tick == 49 {
+                expert49 = Some(env.base_pose());
             }
             if expert_close == "never" && act[action::GRIPPER] < 0.0 {
                 expert_close = grasp_offset(&env);
@@ -143,6 +148,7 @@ fn main() -> anyhow::Result<()> {
         let obs0 = new_env()?.observe();
         let expert_dz = vertical_travel(&d.actions.concat(), m, VERTICAL_TICKS);
         let (mut outcomes, mut closes, mut bases, mut dzs) = (vec![], vec![], vec![], vec![]);
+        let mut bases49 = Vec::new();
         for s in 0..seeds {
             let mut env = new_env()?;
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(s);
@@ -177,6 +183,16 @@ fn main() -> anyhow::Result<()> {
                         (b.x_m - goal.x_m) * 100.0,
                         (b.y_m - goal.y_m) * 100.0
                     ));
+                    if let Some(e) = expert49 {
+                        // in the expert's base frame at that tick: along its heading, to its left
+                        let (dx, dy) = (b.x_m - e.x_m, b.y_m - e.y_m);
+                        let (s, c) = e.yaw_rad.sin_cos();
+                        bases49.push(format!(
+                            "({:+.0} along, {:+.0} left) cm",
+                            (c * dx + s * dy) * 100.0,
+                            (-s * dx + c * dy) * 100.0
+                        ));
+                    }
                 }
                 let act = &chunk[j * m..(j + 1) * m];
                 if close == "never" && act[action::GRIPPER] < 0.0 {
@@ -209,6 +225,10 @@ fn main() -> anyhow::Result<()> {
         println!(
             "  base at tick 49 − expert's final base: {}",
             bases.join(" | ")
+        );
+        println!(
+            "  base at tick 49 − expert's base at tick 49: {}",
+            bases49.join(" | ")
         );
         println!(
             "  vertical travel over {VERTICAL_TICKS} ticks − expert's: {} m",

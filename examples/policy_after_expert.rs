@@ -1,0 +1,172 @@
+//! Diagnostic: where an open-loop episode goes wrong, and whether the policy can finish a task
+//! from a state the expert reached. For each test episode of TASK the policy runs open loop
+//! (empty keyframe bank, the default consensus draws), optionally after the scripted expert
+//! has driven the episode's first EXPERT_TICKS ticks (the policy's first call then comes at
+//! that tick); on a copy of the same episode the expert runs alone. Both report success,
+//! whether the task object was ever held, the closest approach of the hand to the target (the
+//! task object, or else the handle of the first subgoal's articulation) with the hand's
+//! offset from it (base frame) and where the base stood then, the hand's offset at the first
+//! tick the gripper was commanded closed, whether the task object was visible at tick 0, and
+//! the first subgoal's articulation state at the end.
+//! `cargo run --release --example policy_after_expert -- ASSETS_DIR TASK EPISODES [EXPERT_TICKS]`
+use checkvla::experiments::assets::AssetPaths;
+use checkvla::experiments::run::{episode_specs, WorldCache};
+use checkvla::kitchen::env::{KitchenEnv, Status};
+use checkvla::kitchen::expert::{Expert, ExpertConfig};
+use checkvla::kitchen::tasks::WorldView;
+use checkvla_control::ExecutionMode;
+use checkvla_policy::{BankTokens, CheckVlaPolicy, ChunkRequest, PolicyRuntimeConfig};
+use rand::SeedableRng;
+
+#[derive(Default, Debug)]
+struct Trace {
+    min_d: f64,
+    min_tick: u64,
+    min_off: [f64; 3],
+    close_tick: Option<u64>,
+    close_off: [f64; 3],
+    base_at_min: [f64; 3],
+    grasped: bool,
+    success: bool,
+    /// the task object was visible at tick 0 (None: the task has no object)
+    visible0: Option<bool>,
+    /// the first subgoal's articulation state at the end (NaN without one)
+    art_end: f64,
+}
+
+/// The hand's offset from the target (base frame): the task object, or else the handle of
+/// the first subgoal's articulation.
+fn off(env: &KitchenEnv, obj: &str) -> [f64; 3] {
+    let target = match env.task.subgoals[0].articulation.as_deref() {
+        Some(a) if obj.is_empty() => env
+            .world
+            .articulation(a)
+            .map(|ids| env.data.site_xpos(ids.handle_site))
+            .unwrap_or([f64::NAN; 3]),
+        _ => env.object_pos(obj),
+    };
+    let o = env.to_base(target);
+    let e = env.ee_in_base();
+    [e[0] - o[0], e[1] - o[1], e[2] - o[2]]
+}
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    anyhow::ensure!(
+        a.len() >= 4,
+        "arguments: ASSETS_DIR TASK EPISODES [EXPERT_TICKS]"
+    );
+    let paths = AssetPaths::new(std::path::Path::new(&a[1]));
+    let task = &a[2];
+    let n: usize = a[3].parse()?;
+    let expert_ticks: u64 = a.get(4).map_or(Ok(0), |v| v.parse())?;
+    let (ckpt, _) = checkvla::experiments::assets::load_policy(&paths)?;
+    let runtime = PolicyRuntimeConfig {
+        detector_samples: 0,
+        consensus_samples: checkvla::settings::Settings::default()
+            .policy
+            .consensus_samples,
+        ..Default::default()
+    };
+    let mut pol = CheckVlaPolicy::new(ckpt, runtime)?;
+    let (h, m) = (pol.config().horizon, pol.config().action_dim);
+    let def = checkvla::kitchen::tasks::task(task)?;
+    let specs = episode_specs(
+        task,
+        ExecutionMode::OpenLoop,
+        n,
+        0,
+        None,
+        checkvla::kitchen::Split::Test,
+    )?;
+    let cache = WorldCache::default();
+    let (mut ok, mut held) = ([0usize; 2], [0usize; 2]);
+    let env_cfg = checkvla::settings::Settings::default().env;
+    for s in &specs {
+        let world = cache.get(s.kitchen_seed)?;
+        let mut out = Vec::new();
+        for use_policy in [true, false] {
+            let mut env = KitchenEnv::new(world.clone(), &def, s.episode_seed, env_cfg.clone())?;
+            let obj = env.task.object.clone().unwrap_or_default();
+            let mut expert = Expert::new(ExpertConfig::default());
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(s.episode_seed);
+            let mut chunk = Vec::new();
+            let visible0 = env
+                .task
+                .object_category
+                .clone()
+                .map(|cat| env.observe().entities.iter().any(|e| e.category == cat));
+            let mut tr = Trace {
+                min_d: f64::INFINITY,
+                ..Default::default()
+            };
+            while env.status == Status::Running {
+                let ex = expert.act(&env).to_vec();
+                let act: Vec<f32> = if use_policy && env.tick >= expert_ticks {
+                    let j = (env.tick - expert_ticks) as usize % h;
+                    if j == 0 {
+                        chunk = pol
+                            .sample(
+                                &env.observe(),
+                                &BankTokens::empty(),
+                                &ChunkRequest::unguided(10),
+                                0,
+                                &mut rng,
+                            )?
+                            .actions;
+                    }
+                    chunk[j * m..(j + 1) * m].to_vec()
+                } else {
+                    ex
+                };
+                let o = off(&env, &obj);
+                let d = (o[0] * o[0] + o[1] * o[1] + o[2] * o[2]).sqrt();
+                if d < tr.min_d {
+                    tr.min_d = d;
+                    tr.min_tick = env.tick;
+                    tr.min_off = o;
+                    let b = env.base_pose();
+                    tr.base_at_min = [b.x_m, b.y_m, b.yaw_rad];
+                }
+                if act[checkvla_obs::action::GRIPPER] < 0.0 && tr.close_tick.is_none() {
+                    tr.close_tick = Some(env.tick);
+                    tr.close_off = o;
+                }
+                env.step(&act)?;
+                tr.grasped |= env.grasped(&obj);
+            }
+            tr.success = env.status == Status::Success;
+            tr.visible0 = visible0;
+            tr.art_end = env.task.subgoals[0]
+                .articulation
+                .as_deref()
+                .map_or(f64::NAN, |a| env.articulation(a));
+            out.push(tr);
+        }
+        let f = |v: [f64; 3]| format!("({:+.3},{:+.3},{:+.3})", v[0], v[1], v[2]);
+        for (i, (who, tr)) in ["policy", "expert"].iter().zip(&out).enumerate() {
+            ok[i] += tr.success as usize;
+            held[i] += tr.grasped as usize;
+            println!(
+                "k{:3} e{:2} {who}: vis0 {} ok {} art {:.2} grasp {} min_d {:.3} @{:3} off {} base {} close {:?} off {}",
+                s.kitchen_seed,
+                s.episode_seed,
+                tr.visible0.map_or("-", |v| if v { "1" } else { "0" }),
+                tr.success as u8,
+                tr.art_end,
+                tr.grasped as u8,
+                tr.min_d,
+                tr.min_tick,
+                f(tr.min_off),
+                f(tr.base_at_min),
+                tr.close_tick,
+                f(tr.close_off)
+            );
+        }
+    }
+    println!(
+        "{task}, {n} test episodes, the expert driving the first {expert_ticks} ticks: policy {} successes ({} held the object), expert alone {} ({})",
+        ok[0], held[0], ok[1], held[1]
+    );
+    Ok(())
+}
