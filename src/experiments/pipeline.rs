@@ -1012,7 +1012,7 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("turn-on-stove") && !err.contains("open-drawer,"),
+            err.contains("turn-on-stove") && !err.contains("open-drawer"),
             "{err}"
         );
         assert!(err.contains("checkvla collect"), "{err}");
