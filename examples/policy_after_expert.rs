@@ -9,13 +9,15 @@
 //! tick the gripper was commanded closed, whether the task object was visible at tick 0, and
 //! the first subgoal's articulation state at the end.
 //! `cargo run --release --example policy_after_expert -- ASSETS_DIR TASK EPISODES [EXPERT_TICKS]`
+mod common;
+
 use checkvla::experiments::assets::AssetPaths;
 use checkvla::experiments::run::{episode_specs, WorldCache};
 use checkvla::kitchen::env::{KitchenEnv, Status};
 use checkvla::kitchen::expert::{Expert, ExpertConfig};
 use checkvla::kitchen::tasks::WorldView;
 use checkvla_control::ExecutionMode;
-use checkvla_policy::{BankTokens, CheckVlaPolicy, ChunkRequest, PolicyRuntimeConfig};
+use checkvla_policy::{CheckVlaPolicy, PolicyRuntimeConfig};
 use rand::SeedableRng;
 
 #[derive(Default, Debug)]
@@ -105,15 +107,7 @@ fn main() -> anyhow::Result<()> {
                 let act: Vec<f32> = if use_policy && env.tick >= expert_ticks {
                     let j = (env.tick - expert_ticks) as usize % h;
                     if j == 0 {
-                        chunk = pol
-                            .sample(
-                                &env.observe(),
-                                &BankTokens::empty(),
-                                &ChunkRequest::unguided(10),
-                                0,
-                                &mut rng,
-                            )?
-                            .actions;
+                        chunk = common::open_loop_chunk(&mut pol, &env.observe(), &mut rng)?;
                     }
                     chunk[j * m..(j + 1) * m].to_vec()
                 } else {

@@ -13,6 +13,8 @@
 //!
 //! `cargo run --release --example policy_on_demos -- ASSETS DEMOS|test TASK [N] [SEEDS] [K]`
 //! (K: `consensus_samples`, default 1).
+mod common;
+
 use std::sync::Arc;
 
 use checkvla::experiments::assets::AssetPaths;
@@ -157,15 +159,7 @@ fn main() -> anyhow::Result<()> {
             while env.status == Status::Running {
                 let j = (env.tick as usize) % h;
                 if j == 0 {
-                    chunk = pol
-                        .sample(
-                            &env.observe(),
-                            &BankTokens::empty(),
-                            &ChunkRequest::unguided(10),
-                            0,
-                            &mut rng,
-                        )?
-                        .actions;
+                    chunk = common::open_loop_chunk(&mut pol, &env.observe(), &mut rng)?;
                     if env.tick == 0 {
                         dzs.push(format!(
                             "{:+.3}",

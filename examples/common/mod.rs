@@ -1,4 +1,6 @@
-//! What the diagnostic examples share: the `TASK KITCHEN SEED` arguments.
+//! What the diagnostic examples share: the `TASK KITCHEN SEED` arguments and the open-loop
+//! policy call. Each example uses only some of it.
+#![allow(dead_code)]
 use std::sync::Arc;
 
 use anyhow::Context;
@@ -14,4 +16,22 @@ pub fn task_kitchen_seed() -> anyhow::Result<(TaskDef, Arc<KitchenWorld>, u64)> 
     let world = Arc::new(KitchenWorld::build(arg(2)?.parse().context(usage)?)?);
     let seed = arg(3)?.parse().context(usage)?;
     Ok((task, world, seed))
+}
+
+/// One unguided open-loop chunk of `pol` for `obs` (10 Euler steps, empty keyframe bank), as
+/// the diagnostics call the policy.
+pub fn open_loop_chunk(
+    pol: &mut checkvla_policy::CheckVlaPolicy,
+    obs: &checkvla_obs::Observation,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> anyhow::Result<Vec<f32>> {
+    Ok(pol
+        .sample(
+            obs,
+            &checkvla_policy::BankTokens::empty(),
+            &checkvla_policy::ChunkRequest::unguided(10),
+            0,
+            rng,
+        )?
+        .actions)
 }
