@@ -147,6 +147,10 @@ enum Command {
         /// move pick and place stances by up to this much (m), a fresh draw at every plan
         #[arg(long, default_value_t = 0.0)]
         stance_jitter: f64,
+        /// hold at each pick and place stance until the next chunk boundary (tick a multiple
+        /// of H = 50) before the arm moves
+        #[arg(long)]
+        sync_stances: bool,
         /// print JSON lines (per episode, then a summary)
         #[arg(long)]
         json: bool,
@@ -182,6 +186,10 @@ enum Command {
         /// every plan, so the arm must reach objects the base did not line up exactly
         #[arg(long, default_value_t = 0.0)]
         stance_jitter: f64,
+        /// hold at each pick and place stance until the next chunk boundary before the arm
+        /// moves, so every reach starts with a fresh policy call in open-loop execution
+        #[arg(long)]
+        sync_stances: bool,
         /// distinct training kitchens per task
         #[arg(long, default_value_t = 70)]
         kitchens: usize,
@@ -534,6 +542,7 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             noise,
             stance_jitter,
+            sync_stances,
             json,
         } => {
             use checkvla::kitchen::expert::{run_expert_episodes, ExpertConfig};
@@ -551,6 +560,11 @@ fn run(cli: Cli) -> Result<()> {
                 noise,
                 &ExpertConfig {
                     stance_jitter_m: stance_jitter,
+                    stance_sync_period: if sync_stances {
+                        checkvla::experiments::collect::CollectConfig::default().chunk_len as u64
+                    } else {
+                        0
+                    },
                     ..ExpertConfig::default()
                 },
             )?;
@@ -666,6 +680,7 @@ fn run(cli: Cli) -> Result<()> {
             recovery_rate,
             continue_ticks,
             stance_jitter,
+            sync_stances,
             kitchens,
             config,
             sets,
@@ -680,6 +695,7 @@ fn run(cli: Cli) -> Result<()> {
                 recovery_rate,
                 continue_ticks,
                 stance_jitter_m: stance_jitter,
+                sync_stances,
                 ..Default::default()
             };
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;

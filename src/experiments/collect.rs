@@ -61,6 +61,11 @@ pub struct CollectConfig {
     /// demonstrations and the serialised config unchanged.
     #[serde(skip_serializing_if = "is_zero")]
     pub stance_jitter_m: f64,
+    /// Chunk-synchronised stances (`ExpertConfig::stance_sync_period` = `chunk_len`): the base
+    /// waits at each pick and place stance until the next chunk boundary before the arm
+    /// moves. false leaves the demonstrations and the serialised config unchanged.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub sync_stances: bool,
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -80,6 +85,7 @@ impl Default for CollectConfig {
             recovery_rate: 0.0,
             continue_ticks: 0,
             stance_jitter_m: 0.0,
+            sync_stances: false,
         }
     }
 }
@@ -108,6 +114,11 @@ pub fn demonstrate(
     let mut expert = Expert::new(ExpertConfig {
         stance_jitter_m: cfg.stance_jitter_m,
         stance_seed: episode_seed,
+        stance_sync_period: if cfg.sync_stances {
+            cfg.chunk_len as u64
+        } else {
+            0
+        },
         ..ExpertConfig::default()
     });
     let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x6465_6d6f_6e73_7472);

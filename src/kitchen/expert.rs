@@ -36,6 +36,12 @@ pub struct ExpertConfig {
     pub stance_jitter_m: f64,
     /// Seed of the stance jitter draws (the episode seed, so an episode stays reproducible).
     pub stance_seed: u64,
+    /// Chunk-synchronised stances: with a period P > 0, a base that has arrived at a pick or
+    /// place stance holds still until the next tick that is a multiple of P before the arm
+    /// moves, so the reach always starts at the first tick of an open-loop chunk (P = the
+    /// chunk length H), from a fresh observation of where the base actually stands. 0 (the
+    /// default) goes on at once.
+    pub stance_sync_period: u64,
 }
 
 impl Default for ExpertConfig {
@@ -46,6 +52,7 @@ impl Default for ExpertConfig {
             trace: false,
             stance_jitter_m: 0.0,
             stance_seed: 0,
+            stance_sync_period: 0,
         }
     }
 }
@@ -186,6 +193,9 @@ pub struct Expert {
     /// a cabinet door that swung or was swept back toward closed after it was opened, being
     /// opened again before the object bound for that cabinet is picked
     reopen: Option<String>,
+    /// the base has arrived at the current pick or place stance and waits for the next
+    /// synchronised tick ([`ExpertConfig::stance_sync_period`])
+    at_stance: bool,
 }
 
 /// A standard normal draw (Box-Muller), from `rng` only.
@@ -280,6 +290,7 @@ impl Expert {
             route: Route::default(),
             fresh: false,
             reopen: None,
+            at_stance: false,
         }
     }
 
@@ -335,6 +346,17 @@ impl Expert {
         self.stage_ticks = 0;
         self.fresh = true;
         self.mem.round_probe = None;
+        self.at_stance = false;
+    }
+
+    /// A drive to a pick or place stance has arrived (or timed out) this tick: true when the
+    /// next stage may begin at the next tick. With [`ExpertConfig::stance_sync_period`] P > 0
+    /// the base holds at the stance (the caller keeps driving to it) until the next tick is a
+    /// multiple of P.
+    fn stance_reached(&mut self, env: &KitchenEnv, arrived: bool) -> bool {
+        self.at_stance |= arrived;
+        let p = self.cfg.stance_sync_period;
+        self.at_stance && (p == 0 || (env.tick + 1) % p == 0)
     }
 
     fn retry(&mut self, s: Stage) {
@@ -859,7 +881,8 @@ impl Expert {
                     g.torso = torso_for(mode, self.mem.grasp_ee[2] + 0.1);
                 }
                 self.arm(env, &g, 1.0, &mut a);
-                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                let arrived = self.drive(env, base, &mut a) || self.stage_ticks > 300;
+                if self.stance_reached(env, arrived) {
                     self.goto(Stage::PreGrasp);
                 }
             }
@@ -1072,7 +1095,8 @@ impl Expert {
                         return a;
                     }
                 }
-                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                let arrived = self.drive(env, base, &mut a) || self.stage_ticks > 300;
+                if self.stance_reached(env, arrived) {
                     self.goto(Stage::PrePlace);
                 }
             }
@@ -1293,7 +1317,8 @@ impl Expert {
                 let mut g = self.tuck(env, GraspMode::Side);
                 g.grip = 1.0;
                 self.arm(env, &g, 1.0, &mut a);
-                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                let arrived = self.drive(env, base, &mut a) || self.stage_ticks > 300;
+                if self.stance_reached(env, arrived) {
                     self.goto(Stage::PreGrasp);
                 }
             }
@@ -1938,7 +1963,8 @@ impl Expert {
                 let mut g = self.tuck(env, GraspMode::Side);
                 g.grip = 1.0;
                 self.arm(env, &g, 1.0, &mut a);
-                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                let arrived = self.drive(env, base, &mut a) || self.stage_ticks > 300;
+                if self.stance_reached(env, arrived) {
                     self.goto(Stage::PreGrasp);
                 }
             }
@@ -2096,7 +2122,8 @@ impl Expert {
                 let mut g = self.tuck(env, GraspMode::Side);
                 g.grip = -1.0;
                 self.arm(env, &g, 1.0, &mut a);
-                if self.drive(env, base, &mut a) || self.stage_ticks > 300 {
+                let arrived = self.drive(env, base, &mut a) || self.stage_ticks > 300;
+                if self.stance_reached(env, arrived) {
                     self.goto(Stage::PreGrasp);
                 }
             }
@@ -3194,6 +3221,71 @@ mod tests {
             "{jittered:?}"
         );
         assert!(check_stance_jitter(0.2).is_err() && check_stance_jitter(-0.01).is_err());
+    }
+
+    #[test]
+    fn synchronised_stances_start_every_reach_at_a_chunk_boundary_and_the_expert_still_places() {
+        // with stance_sync_period = 50 the pre-grasp and the pre-place stages (the arm leaving
+        // its driving pose at a stance) begin at ticks that are multiples of 50, with the base
+        // still in between; without it they begin wherever the drive ends
+        let w = world(3);
+        let t = tasks::task("pick-counter-to-sink").unwrap();
+        let run = |period: u64, seed: u64| {
+            let mut env = KitchenEnv::new(Arc::clone(&w), &t, seed, EnvConfig::default()).unwrap();
+            let mut ex = Expert::new(ExpertConfig {
+                stance_sync_period: period,
+                stance_seed: seed,
+                ..ExpertConfig::default()
+            });
+            let mut starts = Vec::new();
+            let mut last = ex.stage();
+            // base speed (m/s) over the ticks just before each start
+            let mut speed_before = Vec::new();
+            let mut speeds = std::collections::VecDeque::new();
+            while env.status == Status::Running {
+                let a = ex.act(&env);
+                if ex.stage() != last && matches!(ex.stage(), Stage::PreGrasp | Stage::PrePlace) {
+                    // the new stage's first action is the next tick's
+                    starts.push(env.tick + 1);
+                    speed_before.push(speeds.iter().copied().fold(0.0, f64::max));
+                }
+                last = ex.stage();
+                let p0 = env.base_pose();
+                env.step(&a).unwrap();
+                let p1 = env.base_pose();
+                speeds.push_back((p1.x_m - p0.x_m).hypot(p1.y_m - p0.y_m) * 10.0);
+                if speeds.len() > 3 {
+                    speeds.pop_front();
+                }
+            }
+            (env.status, starts, speed_before, env.tick)
+        };
+        let (mut longer, mut off_boundary) = (0, 0);
+        for seed in 0..3 {
+            let (s0, starts0, _, ticks0) = run(0, seed);
+            let (s1, starts1, speed1, ticks1) = run(50, seed);
+            assert_eq!(s0, Status::Success);
+            assert_eq!(s1, Status::Success, "seed {seed}: synchronised stances");
+            assert_eq!(
+                starts1.len(),
+                2,
+                "one pick and one place stance: {starts1:?}"
+            );
+            assert!(starts1.iter().all(|t| t % 50 == 0), "{starts1:?}");
+            assert!(
+                speed1.iter().all(|&v| v < 0.05),
+                "base moving at the start: {speed1:?}"
+            );
+            assert_eq!(starts0.len(), 2);
+            off_boundary += starts0.iter().filter(|&&t| t % 50 != 0).count();
+            longer += usize::from(ticks1 > ticks0);
+        }
+        // unsynchronised reaches start anywhere; waiting costs time in most episodes
+        assert!(
+            off_boundary >= 5,
+            "{off_boundary} of 6 unsynchronised starts off a boundary"
+        );
+        assert!(longer >= 2, "{longer}");
     }
 
     #[test]
