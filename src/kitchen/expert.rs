@@ -196,6 +196,8 @@ pub struct Expert {
     /// the base has arrived at the current pick or place stance and waits for the next
     /// synchronised tick ([`ExpertConfig::stance_sync_period`])
     at_stance: bool,
+    /// the base pose at the latest synchronised tick (the latest chunk boundary)
+    boundary_pose: Option<Pose2>,
 }
 
 /// A standard normal draw (Box-Muller), from `rng` only.
@@ -291,6 +293,7 @@ impl Expert {
             fresh: false,
             reopen: None,
             at_stance: false,
+            boundary_pose: None,
         }
     }
 
@@ -352,11 +355,25 @@ impl Expert {
     /// A drive to a pick or place stance has arrived (or timed out) this tick: true when the
     /// next stage may begin at the next tick. With [`ExpertConfig::stance_sync_period`] P > 0
     /// the base holds at the stance (the caller keeps driving to it) until the next tick is a
-    /// multiple of P.
+    /// multiple of P, unless it already stood there (within 2 cm and 0.03 rad) at the latest
+    /// multiple of P: then the chunk that began there saw the stance, and the arm goes on.
     fn stance_reached(&mut self, env: &KitchenEnv, arrived: bool) -> bool {
-        self.at_stance |= arrived;
         let p = self.cfg.stance_sync_period;
-        self.at_stance && (p == 0 || (env.tick + 1) % p == 0)
+        if p == 0 {
+            return arrived;
+        }
+        if arrived && !self.at_stance {
+            let now = env.base_pose();
+            let unmoved = self.boundary_pose.is_some_and(|b| {
+                (b.x_m - now.x_m).hypot(b.y_m - now.y_m) < 0.02
+                    && wrap(b.yaw_rad - now.yaw_rad).abs() < 0.03
+            });
+            if unmoved {
+                return true;
+            }
+        }
+        self.at_stance |= arrived;
+        self.at_stance && (env.tick + 1) % p == 0
     }
 
     fn retry(&mut self, s: Stage) {
@@ -392,6 +409,10 @@ impl Expert {
 
     /// The expert action for the current tick.
     pub fn act(&mut self, env: &KitchenEnv) -> [f32; action::DIM] {
+        let p = self.cfg.stance_sync_period;
+        if p > 0 && env.tick % p == 0 {
+            self.boundary_pose = Some(env.base_pose());
+        }
         let cur = env.task_state.current();
         if cur != self.subgoal {
             self.subgoal = cur;
@@ -3229,8 +3250,8 @@ mod tests {
         // its driving pose at a stance) begin at ticks that are multiples of 50, with the base
         // still in between; without it they begin wherever the drive ends
         let w = world(3);
-        let t = tasks::task("pick-counter-to-sink").unwrap();
-        let run = |period: u64, seed: u64| {
+        let run = |task: &str, period: u64, seed: u64| {
+            let t = tasks::task(task).unwrap();
             let mut env = KitchenEnv::new(Arc::clone(&w), &t, seed, EnvConfig::default()).unwrap();
             let mut ex = Expert::new(ExpertConfig {
                 stance_sync_period: period,
@@ -3262,8 +3283,8 @@ mod tests {
         };
         let (mut longer, mut off_boundary) = (0, 0);
         for seed in 0..3 {
-            let (s0, starts0, _, ticks0) = run(0, seed);
-            let (s1, starts1, speed1, ticks1) = run(50, seed);
+            let (s0, starts0, _, ticks0) = run("pick-counter-to-sink", 0, seed);
+            let (s1, starts1, speed1, ticks1) = run("pick-counter-to-sink", 50, seed);
             assert_eq!(s0, Status::Success);
             assert_eq!(s1, Status::Success, "seed {seed}: synchronised stances");
             assert_eq!(
