@@ -71,6 +71,14 @@ pub struct PolicyConfig {
     /// serialised config when 0.
     #[serde(skip_serializing_if = "is_zero")]
     pub position_frequencies: usize,
+    /// The policy sees the base's odometry pose (x, y and heading in the episode's start frame)
+    /// as the start pose (0, 0, 0) at every tick. That frame moves with every episode's start,
+    /// so the pose says nothing about where things are; what it does is tell training episodes
+    /// apart, which lets a policy recall a demonstration's reach from the pose instead of
+    /// reading it off the object. Base velocity stays. Left out of the serialised config when
+    /// false.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub hide_odometry: bool,
 }
 
 /// Frame of the base velocity commands in the flow model's action space.
@@ -166,6 +174,7 @@ impl Default for PolicyConfig {
             range_scan_rays: 0,
             mobility_frame: MobilityFrame::Base,
             position_frequencies: 0,
+            hide_odometry: false,
         }
     }
 }

@@ -71,6 +71,12 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
     if proprio.iter().any(|x| !x.is_finite()) {
         return Err(PolicyError::NonFinite { what: "proprio" });
     }
+    if cfg.hide_odometry {
+        // `Proprio::to_vec` layout: base_vel 0..3, odom x, y, sin yaw, cos yaw 3..7
+        if let Some(odom) = proprio.get_mut(3..7) {
+            odom.copy_from_slice(&[0.0, 0.0, 0.0, 1.0]);
+        }
+    }
     if cfg.range_scan_rays > 0 {
         let scan = obs.range_scan.as_deref().unwrap_or(&[]);
         if scan.len() != cfg.range_scan_rays {
@@ -302,5 +308,33 @@ mod tests {
         }
         obs.range_scan = Some(vec![1.0, f32::NAN, 1.0, 1.0]);
         assert!(encode_observation(&cfg, &obs).is_err());
+    }
+
+    #[test]
+    fn hidden_odometry_reads_every_pose_as_the_start_pose_and_keeps_the_rest() {
+        let mut obs = Observation::default();
+        obs.proprio.base_vel = [0.2, -0.1, 0.3];
+        obs.proprio.base_odom = [1.5, -2.0, 0.7];
+        obs.proprio.torso_m = 0.25;
+        let p = obs.proprio.to_vec();
+        let cfg = PolicyConfig {
+            proprio_dim: p.len(),
+            hide_odometry: true,
+            ..Default::default()
+        };
+        let x = encode_observation(&cfg, &obs).unwrap().proprio;
+        assert_eq!(&x[3..7], &[0.0, 0.0, 0.0, 1.0]);
+        assert_eq!(&x[..3], &p[..3], "base velocity stays");
+        assert_eq!(&x[7..], &p[7..], "arm, torso and gripper state stay");
+        // two poses, one encoding; without the setting the pose is read
+        let mut moved = obs.clone();
+        moved.proprio.base_odom = [-3.0, 0.5, -2.0];
+        assert_eq!(encode_observation(&cfg, &moved).unwrap().proprio, x);
+        let plain = PolicyConfig {
+            hide_odometry: false,
+            ..cfg.clone()
+        };
+        assert_eq!(encode_observation(&plain, &obs).unwrap().proprio, p);
+        assert_ne!(encode_observation(&plain, &moved).unwrap().proprio, p);
     }
 }

@@ -1217,6 +1217,7 @@ pub(crate) mod tests {
             range_scan_rays: 0,
             mobility_frame: Default::default(),
             position_frequencies: 0,
+            hide_odometry: false,
         }
     }
 
