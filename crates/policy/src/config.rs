@@ -79,7 +79,22 @@ pub struct PolicyConfig {
     /// false.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub hide_odometry: bool,
+    /// Target slots: the entities most relevant to the subtask prompt (the dot product of the
+    /// category's and the prompt's text embeddings, ties broken by distance to the hand), this
+    /// many, each as its offset from the end effector, its position in the base frame and the
+    /// relevance ([`TARGET_SLOT_DIM`] values; zeros where fewer entities are visible), read
+    /// beside the proprio vector by the prefix and by the manipulation expert's state token.
+    /// The entity tokens carry the same numbers; the slots give the expert's state a direct
+    /// path to them. 0: none. Left out of the serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub target_slots: usize,
 }
+
+/// Values per target slot (`PolicyConfig::target_slots`): offset from the end effector (3),
+/// position in the base frame (3), relevance to the subtask prompt (1).
+pub const TARGET_SLOT_DIM: usize = 7;
+/// Most target slots a policy may have.
+pub const MAX_TARGET_SLOTS: usize = 4;
 
 /// Frame of the base velocity commands in the flow model's action space.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -175,6 +190,7 @@ impl Default for PolicyConfig {
             mobility_frame: MobilityFrame::Base,
             position_frequencies: 0,
             hide_odometry: false,
+            target_slots: 0,
         }
     }
 }
@@ -188,9 +204,15 @@ impl PolicyConfig {
     pub fn manip_channels(&self) -> usize {
         self.action_dim - self.mobility_channels
     }
-    /// Length of the prefix's proprio input: the proprio vector and the range scan.
+    /// Length of the prefix's proprio input: the proprio vector, the target slots and the
+    /// range scan.
     pub fn prefix_proprio_dim(&self) -> usize {
-        self.proprio_dim + self.range_scan_rays
+        self.state_dim() + self.range_scan_rays
+    }
+    /// Length of the proprio vector and the target slots (the experts' state tokens read
+    /// `..state_dim`: mobility `..base_state_dim`, manipulation the rest).
+    pub fn state_dim(&self) -> usize {
+        self.proprio_dim + TARGET_SLOT_DIM * self.target_slots
     }
     /// Length of the pooled feature F_t: pooled_tokens × d_model.
     pub fn feature_len(&self) -> usize {
@@ -224,6 +246,9 @@ impl PolicyConfig {
         }
         if self.base_state_dim == 0 || self.base_state_dim >= self.proprio_dim {
             return bad("base_state_dim", "must lie in 1..proprio_dim");
+        }
+        if self.target_slots > MAX_TARGET_SLOTS {
+            return bad("target_slots", "must be at most 4");
         }
         if self.patch == 0 || self.horizon == 0 || self.horizon % self.patch != 0 {
             return bad("patch", "horizon must be a positive multiple of patch");

@@ -55,6 +55,32 @@ fn push_fourier(out: &mut Vec<f32>, coords: &[f32], n: usize) {
     }
 }
 
+/// Appends the target slots (`PolicyConfig::target_slots`) to `out`: the entities most
+/// relevant to the subtask prompt `sub_v`, highest relevance first (ties: nearest to the hand).
+fn push_target_slots(out: &mut Vec<f32>, cfg: &PolicyConfig, obs: &Observation, sub_v: &[f32]) {
+    let ee = obs.proprio.ee_in_base;
+    let mut ranked: Vec<(f32, f32, &checkvla_obs::Entity)> = obs
+        .entities
+        .iter()
+        .map(|e| {
+            let rel = text::dot(&text::embed_cached(&e.category, cfg.text_dim), sub_v);
+            let d2: f32 = (0..3).map(|k| (e.p_in_base[k] - ee[k]).powi(2)).sum();
+            (rel, d2, e)
+        })
+        .collect();
+    ranked.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)));
+    for slot in 0..cfg.target_slots {
+        match ranked.get(slot) {
+            Some(&(rel, _, e)) => {
+                out.extend((0..3).map(|k| e.p_in_base[k] - ee[k]));
+                out.extend_from_slice(&e.p_in_base);
+                out.push(rel);
+            }
+            None => out.extend([0.0; crate::config::TARGET_SLOT_DIM]),
+        }
+    }
+}
+
 /// Encodes `obs`; errors on a proprio of the wrong length or non-finite values.
 pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsInputs, PolicyError> {
     let mut text_v = Vec::with_capacity(2 * cfg.text_dim);
@@ -75,6 +101,12 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
         // `Proprio::to_vec` layout: base_vel 0..3, odom x, y, sin yaw, cos yaw 3..7
         if let Some(odom) = proprio.get_mut(3..7) {
             odom.copy_from_slice(&[0.0, 0.0, 0.0, 1.0]);
+        }
+    }
+    if cfg.target_slots > 0 {
+        push_target_slots(&mut proprio, cfg, obs, sub_v);
+        if proprio.iter().any(|x| !x.is_finite()) {
+            return Err(PolicyError::NonFinite { what: "entity" });
         }
     }
     if cfg.range_scan_rays > 0 {
@@ -149,6 +181,7 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::TARGET_SLOT_DIM;
     use checkvla_obs::{Entity, Proprio};
 
     fn ent(kind: EntityKind, category: &str) -> Entity {
@@ -336,5 +369,65 @@ mod tests {
         };
         assert_eq!(encode_observation(&plain, &obs).unwrap().proprio, p);
         assert_ne!(encode_observation(&plain, &moved).unwrap().proprio, p);
+    }
+
+    #[test]
+    fn target_slots_carry_the_entities_the_subtask_names_first_and_pad_with_zeros() {
+        let ent = |category: &str, p: [f32; 3]| Entity {
+            kind: EntityKind::Object,
+            category: category.into(),
+            seen: Seen::Head,
+            p_in_base: p,
+            yaw_in_base: 0.0,
+            half_size: [0.03; 3],
+            state: 0.0,
+            in_gripper: false,
+        };
+        let mut obs = Observation {
+            subtask: "pick the cup from the counter and place it in the sink".into(),
+            ..Default::default()
+        };
+        obs.proprio.ee_in_base = [0.4, 0.0, 1.0];
+        obs.entities = vec![
+            ent("apple", [0.5, 0.2, 0.9]),
+            ent("cup", [0.7, -0.1, 0.95]),
+            ent("sink", [1.2, 0.5, 0.85]),
+        ];
+        let p = obs.proprio.to_vec();
+        let cfg = PolicyConfig {
+            proprio_dim: p.len(),
+            target_slots: 3,
+            ..Default::default()
+        };
+        let x = encode_observation(&cfg, &obs).unwrap().proprio;
+        assert_eq!(x.len(), cfg.prefix_proprio_dim());
+        assert_eq!(&x[..p.len()], &p[..]);
+        let slot =
+            |i: usize| &x[p.len() + i * TARGET_SLOT_DIM..p.len() + (i + 1) * TARGET_SLOT_DIM];
+        // the cup and the sink (both named) before the apple, each as offset, position, relevance
+        let firsts: Vec<[f32; 3]> = (0..3)
+            .map(|i| [slot(i)[3], slot(i)[4], slot(i)[5]])
+            .collect();
+        assert!(
+            firsts[..2].contains(&[0.7, -0.1, 0.95]) && firsts[..2].contains(&[1.2, 0.5, 0.85]),
+            "{firsts:?}"
+        );
+        assert_eq!(firsts[2], [0.5, 0.2, 0.9]);
+        let cup = (0..3).find(|&i| firsts[i] == [0.7, -0.1, 0.95]).unwrap();
+        assert!((slot(cup)[0] - 0.3).abs() < 1e-6 && (slot(cup)[2] + 0.05).abs() < 1e-6);
+        assert!(
+            slot(cup)[6] > slot(2)[6] + 0.1,
+            "relevance {} vs {}",
+            slot(cup)[6],
+            slot(2)[6]
+        );
+        // fewer entities than slots: zeros
+        obs.entities.truncate(1);
+        let x = encode_observation(&cfg, &obs).unwrap().proprio;
+        assert_eq!(x.len(), cfg.prefix_proprio_dim());
+        assert!(x[p.len() + TARGET_SLOT_DIM..].iter().all(|&v| v == 0.0));
+        // a non-finite entity is refused even when it is not among the kept tokens
+        obs.entities[0].p_in_base[0] = f32::NAN;
+        assert!(encode_observation(&cfg, &obs).is_err());
     }
 }

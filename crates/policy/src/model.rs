@@ -207,7 +207,7 @@ impl PolicyModel {
             "man",
             cfg.mobility_channels,
             cfg.manip_channels(),
-            cfg.base_state_dim..cfg.proprio_dim,
+            cfg.base_state_dim..cfg.state_dim(),
         );
         let blocks = (0..cfg.expert_layers)
             .map(|l| {
@@ -1218,6 +1218,7 @@ pub(crate) mod tests {
             mobility_frame: Default::default(),
             position_frequencies: 0,
             hide_odometry: false,
+            target_slots: 0,
         }
     }
 
