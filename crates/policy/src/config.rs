@@ -79,13 +79,14 @@ pub struct PolicyConfig {
     /// false.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub hide_odometry: bool,
-    /// Target slots: the entities most relevant to the subtask prompt (the dot product of the
-    /// category's and the prompt's text embeddings, ties broken by distance to the hand), this
-    /// many, each as its offset from the end effector, its position in the base frame and the
-    /// relevance ([`TARGET_SLOT_DIM`] values; zeros where fewer entities are visible), read
-    /// beside the proprio vector by the prefix and by the manipulation expert's state token.
-    /// The entity tokens carry the same numbers; the slots give the expert's state a direct
-    /// path to them. 0: none. Left out of the serialised config when 0.
+    /// Target slots per entity kind: the objects most relevant to the subtask prompt (the
+    /// dot product of the category's and the prompt's text embeddings, ties broken by distance
+    /// to the hand), this many, then as many fixture parts ranked the same way; each slot is
+    /// the entity's offset from the end effector, its position in the base frame and the
+    /// relevance ([`TARGET_SLOT_DIM`] values; zeros where fewer are visible), read beside the
+    /// proprio vector by the prefix and by the manipulation expert's state token. The entity
+    /// tokens carry the same numbers; the slots give the expert's state a direct path to
+    /// them. 0: none. Left out of the serialised config when 0.
     #[serde(skip_serializing_if = "is_zero")]
     pub target_slots: usize,
 }
@@ -212,7 +213,7 @@ impl PolicyConfig {
     /// Length of the proprio vector and the target slots (the experts' state tokens read
     /// `..state_dim`: mobility `..base_state_dim`, manipulation the rest).
     pub fn state_dim(&self) -> usize {
-        self.proprio_dim + TARGET_SLOT_DIM * self.target_slots
+        self.proprio_dim + 2 * TARGET_SLOT_DIM * self.target_slots
     }
     /// Length of the pooled feature F_t: pooled_tokens × d_model.
     pub fn feature_len(&self) -> usize {

@@ -55,28 +55,32 @@ fn push_fourier(out: &mut Vec<f32>, coords: &[f32], n: usize) {
     }
 }
 
-/// Appends the target slots (`PolicyConfig::target_slots`) to `out`: the entities most
-/// relevant to the subtask prompt `sub_v`, highest relevance first (ties: nearest to the hand).
+/// Appends the target slots (`PolicyConfig::target_slots`) to `out`: the objects most
+/// relevant to the subtask prompt `sub_v`, then the fixture parts most relevant to it, each
+/// highest relevance first (ties: nearest to the hand).
 fn push_target_slots(out: &mut Vec<f32>, cfg: &PolicyConfig, obs: &Observation, sub_v: &[f32]) {
     let ee = obs.proprio.ee_in_base;
-    let mut ranked: Vec<(f32, f32, &checkvla_obs::Entity)> = obs
-        .entities
-        .iter()
-        .map(|e| {
-            let rel = text::dot(&text::embed_cached(&e.category, cfg.text_dim), sub_v);
-            let d2: f32 = (0..3).map(|k| (e.p_in_base[k] - ee[k]).powi(2)).sum();
-            (rel, d2, e)
-        })
-        .collect();
-    ranked.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)));
-    for slot in 0..cfg.target_slots {
-        match ranked.get(slot) {
-            Some(&(rel, _, e)) => {
-                out.extend((0..3).map(|k| e.p_in_base[k] - ee[k]));
-                out.extend_from_slice(&e.p_in_base);
-                out.push(rel);
+    for kind in [EntityKind::Object, EntityKind::FixturePart] {
+        let mut ranked: Vec<(f32, f32, &checkvla_obs::Entity)> = obs
+            .entities
+            .iter()
+            .filter(|e| e.kind == kind)
+            .map(|e| {
+                let rel = text::dot(&text::embed_cached(&e.category, cfg.text_dim), sub_v);
+                let d2: f32 = (0..3).map(|k| (e.p_in_base[k] - ee[k]).powi(2)).sum();
+                (rel, d2, e)
+            })
+            .collect();
+        ranked.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)));
+        for slot in 0..cfg.target_slots {
+            match ranked.get(slot) {
+                Some(&(rel, _, e)) => {
+                    out.extend((0..3).map(|k| e.p_in_base[k] - ee[k]));
+                    out.extend_from_slice(&e.p_in_base);
+                    out.push(rel);
+                }
+                None => out.extend([0.0; crate::config::TARGET_SLOT_DIM]),
             }
-            None => out.extend([0.0; crate::config::TARGET_SLOT_DIM]),
         }
     }
 }
@@ -372,9 +376,9 @@ mod tests {
     }
 
     #[test]
-    fn target_slots_carry_the_entities_the_subtask_names_first_and_pad_with_zeros() {
-        let ent = |category: &str, p: [f32; 3]| Entity {
-            kind: EntityKind::Object,
+    fn target_slots_carry_the_named_object_and_fixture_part_first_and_pad_with_zeros() {
+        let ent = |kind: EntityKind, category: &str, p: [f32; 3]| Entity {
+            kind,
             category: category.into(),
             seen: Seen::Head,
             p_in_base: p,
@@ -389,43 +393,35 @@ mod tests {
         };
         obs.proprio.ee_in_base = [0.4, 0.0, 1.0];
         obs.entities = vec![
-            ent("apple", [0.5, 0.2, 0.9]),
-            ent("cup", [0.7, -0.1, 0.95]),
-            ent("sink", [1.2, 0.5, 0.85]),
+            ent(EntityKind::Object, "apple", [0.5, 0.2, 0.9]),
+            ent(EntityKind::FixturePart, "sink", [1.2, 0.5, 0.85]),
+            ent(EntityKind::Object, "cup", [0.7, -0.1, 0.95]),
         ];
         let p = obs.proprio.to_vec();
         let cfg = PolicyConfig {
             proprio_dim: p.len(),
-            target_slots: 3,
+            target_slots: 2,
             ..Default::default()
         };
         let x = encode_observation(&cfg, &obs).unwrap().proprio;
         assert_eq!(x.len(), cfg.prefix_proprio_dim());
+        assert_eq!(x.len(), p.len() + 4 * TARGET_SLOT_DIM);
         assert_eq!(&x[..p.len()], &p[..]);
         let slot =
             |i: usize| &x[p.len() + i * TARGET_SLOT_DIM..p.len() + (i + 1) * TARGET_SLOT_DIM];
-        // the cup and the sink (both named) before the apple, each as offset, position, relevance
-        let firsts: Vec<[f32; 3]> = (0..3)
-            .map(|i| [slot(i)[3], slot(i)[4], slot(i)[5]])
-            .collect();
+        // objects first, the named cup before the apple; then the sink; offsets from the hand
+        assert_eq!(&slot(0)[3..6], &[0.7, -0.1, 0.95]);
+        assert!((slot(0)[0] - 0.3).abs() < 1e-6 && (slot(0)[2] + 0.05).abs() < 1e-6);
+        assert_eq!(&slot(1)[3..6], &[0.5, 0.2, 0.9]);
         assert!(
-            firsts[..2].contains(&[0.7, -0.1, 0.95]) && firsts[..2].contains(&[1.2, 0.5, 0.85]),
-            "{firsts:?}"
-        );
-        assert_eq!(firsts[2], [0.5, 0.2, 0.9]);
-        let cup = (0..3).find(|&i| firsts[i] == [0.7, -0.1, 0.95]).unwrap();
-        assert!((slot(cup)[0] - 0.3).abs() < 1e-6 && (slot(cup)[2] + 0.05).abs() < 1e-6);
-        assert!(
-            slot(cup)[6] > slot(2)[6] + 0.1,
+            slot(0)[6] > slot(1)[6] + 0.1,
             "relevance {} vs {}",
-            slot(cup)[6],
-            slot(2)[6]
+            slot(0)[6],
+            slot(1)[6]
         );
-        // fewer entities than slots: zeros
-        obs.entities.truncate(1);
-        let x = encode_observation(&cfg, &obs).unwrap().proprio;
-        assert_eq!(x.len(), cfg.prefix_proprio_dim());
-        assert!(x[p.len() + TARGET_SLOT_DIM..].iter().all(|&v| v == 0.0));
+        assert_eq!(&slot(2)[3..6], &[1.2, 0.5, 0.85]);
+        // one fixture part for two slots: the second is zeros
+        assert!(slot(3).iter().all(|&v| v == 0.0));
         // a non-finite entity is refused even when it is not among the kept tokens
         obs.entities[0].p_in_base[0] = f32::NAN;
         assert!(encode_observation(&cfg, &obs).is_err());
