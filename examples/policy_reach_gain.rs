@@ -7,6 +7,9 @@
 //! under each move is divided by the 5 cm: a gain of 1 is a reach that goes where the object
 //! is, 0 one that ignores it. The same with every entity moved alike (the scene as a base
 //! standing 5 cm off would see it) says whether the reach reads the scene at all.
+//! REACH_LEAD is a number of ticks or `stance` (the default): from the first tick after which
+//! the base stays still until the close, i.e. the reach as planned from where the base stopped
+//! (with jittered stances the only tick where the reach can be known from the observation).
 //! `cargo run --release --example policy_reach_gain -- ASSETS_DIR DEMOS_DIR TASK [N] [REACH_LEAD]`
 mod common;
 
@@ -58,12 +61,19 @@ fn main() -> anyhow::Result<()> {
     let (ckpt, _) = checkvla::experiments::assets::load_policy(&AssetPaths::new(a[1].as_ref()))?;
     let demos = checkvla::dataset::read_task(std::path::Path::new(&a[2]), &a[3])?;
     let n: usize = a.get(4).map_or(Ok(12), |s| s.parse())?;
-    let lead: usize = a.get(5).map_or(Ok(20), |s| s.parse())?;
+    // a number of ticks, or "stance": from the first tick after which the base stays still
+    // until the close (the reach planned from where the base actually stopped)
+    let lead_arg = a.get(5).map_or("stance", String::as_str);
+    let lead: usize = if lead_arg == "stance" {
+        0
+    } else {
+        lead_arg.parse()?
+    };
     let mut pol = CheckVlaPolicy::new(ckpt, PolicyRuntimeConfig::default())?;
     let horizon = pol.config().horizon;
     anyhow::ensure!(
-        lead >= 1 && lead < horizon,
-        "REACH_LEAD must be in 1..{horizon}"
+        lead_arg == "stance" || (lead >= 1 && lead < horizon),
+        "REACH_LEAD must be `stance` or in 1..{horizon}"
     );
     let cm = |v: [f64; 3]| {
         format!(
@@ -84,7 +94,17 @@ fn main() -> anyhow::Result<()> {
         let Some(close) = d.actions.iter().position(|x| x[action::GRIPPER] < 0.0) else {
             continue;
         };
-        if close < lead {
+        let lead = if lead_arg == "stance" {
+            let moving = |t: usize| {
+                let v = d.observations[t].proprio.base_vel;
+                v[0].hypot(v[1]) > 0.02 || v[2].abs() > 0.05
+            };
+            let still_from = (0..close).rev().find(|&t| moving(t)).map_or(0, |t| t + 1);
+            close - still_from
+        } else {
+            lead
+        };
+        if lead == 0 || close < lead || lead >= horizon {
             continue;
         }
         let t0 = close - lead;
@@ -128,9 +148,10 @@ fn main() -> anyhow::Result<()> {
                 .sqrt(),
         );
         let mut row = format!(
-            "kitchen {:4} t0 {:3}: expert {} policy {} |",
+            "kitchen {:4} t0 {:3} lead {:2}: expert {} policy {} |",
             d.kitchen_seed,
             t0,
+            lead,
             cm(expert),
             cm(p)
         );
@@ -167,7 +188,7 @@ fn main() -> anyhow::Result<()> {
         v[v.len() / 2]
     };
     println!(
-        "{} demonstrations, reach planned {lead} ticks before the close: |policy − expert| median {:.1} cm; median gain x {:+.2} y {:+.2} z {:+.2} (1 = follows the object); every entity moved: x {:+.2} y {:+.2} z {:+.2}",
+        "{} demonstrations, reach planned {lead_arg} ticks before the close: |policy − expert| median {:.1} cm; median gain x {:+.2} y {:+.2} z {:+.2} (1 = follows the object); every entity moved: x {:+.2} y {:+.2} z {:+.2}",
         used,
         100.0 * med(&mut errs),
         med(&mut gains[0]),
