@@ -8,6 +8,11 @@
 //! demonstrations, the first-tick sideways step of its chunk is compared with the synthetic
 //! target (correlation, RMS error against the target's own spread) and with the object
 //! moved 2 cm sideways (gain 1: the policy follows the entity).
+//! Environment switches: `STRIP=proprio` keeps only the end effector's position in the proprio
+//! vector, `STRIP=entities` only the task object's entity (both: `STRIP=proprio,entities`);
+//! `ON_TRAIN=1` scores the first 20 training demonstrations instead of the held-out ones;
+//! `BANK=1` reads each observation with the keyframe bank training built for its tick (empty
+//! otherwise); `VERBOSE=1` prints every scored observation.
 //! `cargo run --release --example policy_reads_entities -- PRESET DEMOS_DIR TASK [STEPS] [TRAIN_N]`
 mod common;
 
@@ -56,6 +61,21 @@ fn relabel(d: &Trajectory) -> Option<Trajectory> {
     out.observations.truncate(n);
     out.actions.truncate(n);
     out.success_tick = None;
+    let strip = std::env::var("STRIP").unwrap_or_default();
+    for o in out.observations.iter_mut() {
+        if strip.contains("proprio") {
+            let p = &mut o.proprio;
+            *p = checkvla_obs::Proprio {
+                arm_q: vec![0.0; p.arm_q.len()],
+                ee_in_base: p.ee_in_base,
+                ..Default::default()
+            };
+        }
+        if strip.contains("entities") {
+            let i = target(o).expect("in view");
+            o.entities = vec![o.entities[i].clone()];
+        }
+    }
     for (t, o) in out.observations.iter().enumerate() {
         let mut a = [0.0f32; action::DIM];
         a[action::GRIPPER] = 1.0;
@@ -76,10 +96,7 @@ fn main() -> anyhow::Result<()> {
     let demos = checkvla::dataset::read_task(std::path::Path::new(&a[2]), &a[3])?;
     let steps: usize = a.get(4).map_or(Ok(3000), |s| s.parse())?;
     let train_n: usize = a.get(5).map_or(Ok(80), |s| s.parse())?;
-    let relabelled: Vec<Trajectory> = demos
-        .iter()
-        .filter_map(relabel)
-        .collect();
+    let relabelled: Vec<Trajectory> = demos.iter().filter_map(relabel).collect();
     anyhow::ensure!(
         relabelled.len() > train_n + 5,
         "{} usable demonstrations, need more than {train_n} + 5",
@@ -99,25 +116,63 @@ fn main() -> anyhow::Result<()> {
         tail(&losses[..100.min(losses.len())]),
         tail(&losses[losses.len().saturating_sub(100)..])
     );
+    // with BANK set, each observation is read with the bank training built for its tick
+    let with_bank = std::env::var("BANK").is_ok();
+    let model = ckpt.model()?;
+    let (store, mu, mcfg) = (
+        ckpt.store.clone(),
+        ckpt.feature_mean.clone(),
+        ckpt.config.clone(),
+    );
+    let mem = checkvla_policy::train::bank_config(&cfg.memory, &mcfg);
+    let mut facts = model.acts::<f32>(mem.budget * mcfg.pooled_tokens);
+    let mut bank_of = |d: &Trajectory, t: usize| -> anyhow::Result<checkvla_policy::BankTokens> {
+        if !with_bank {
+            return Ok(checkvla_policy::BankTokens::empty());
+        }
+        let f =
+            checkvla_policy::train::trajectory_features(&model, &store, &mut facts, d, t + 1, &mu)?;
+        Ok(checkvla_policy::train::banks_at(&mcfg, &mem, d, &f, &[t as u64])?.remove(0))
+    };
     let mut pol = CheckVlaPolicy::new(ckpt, PolicyRuntimeConfig::default())?;
-    let first = |pol: &mut CheckVlaPolicy, o: &Observation| -> anyhow::Result<f64> {
+    let first = |pol: &mut CheckVlaPolicy,
+                 o: &Observation,
+                 bank: &checkvla_policy::BankTokens|
+     -> anyhow::Result<f64> {
         let mut s = 0.0;
         for k in 0..4u64 {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(k);
-            s += common::open_loop_chunk(pol, o, &mut rng)?[CH] as f64 / 4.0;
+            s += pol
+                .sample(
+                    o,
+                    bank,
+                    &checkvla_policy::ChunkRequest::unguided(10),
+                    0,
+                    &mut rng,
+                )?
+                .actions[CH] as f64
+                / 4.0;
         }
         Ok(s)
     };
     let (mut xs, mut ys, mut gains) = (Vec::new(), Vec::new(), Vec::new());
-    for d in held {
+    let on_train = std::env::var("ON_TRAIN").is_ok();
+    for d in if on_train { &train[..20] } else { held } {
         for t in (0..d.observations.len()).step_by(25) {
             let o = &d.observations[t];
             let want = synthetic_step(o).expect("relabelled") as f64;
-            let got = first(&mut pol, o)?;
+            let bank = bank_of(d, t)?;
+            let got = first(&mut pol, o, &bank)?;
             let mut moved = o.clone();
             let i = target(o).expect("relabelled");
             moved.entities[i].p_in_base[1] += MOVE_M;
-            let got_moved = first(&mut pol, &moved)?;
+            let got_moved = first(&mut pol, &moved, &bank)?;
+            if std::env::var("VERBOSE").is_ok() {
+                println!(
+                    "seed {} t {t}: want {want:+.3} got {got:+.3} moved {got_moved:+.3}",
+                    d.episode_seed
+                );
+            }
             xs.push(want);
             ys.push(got);
             // the target moves by 10 · 2 cm = 0.2 unless clamped

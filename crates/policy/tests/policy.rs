@@ -812,3 +812,137 @@ fn noise_scale_zero_gives_one_deterministic_chunk_and_one_is_the_default() {
     assert_ne!(h, chunk(&mut unit, 4));
     assert_ne!(h, chunk(&mut zero, 4));
 }
+
+/// Sideways spread of the apple in [`entity_only_demo`], m: ±5 cm, the scale a reach must
+/// resolve.
+const APPLE_Y_SPREAD_M: f32 = 0.1;
+/// Sideways end-effector command per metre of the apple's sideways position.
+const APPLE_Y_GAIN: f32 = 16.0;
+
+/// A demonstration whose action depends only on where the "apple" entity is: the proprio
+/// vector carries nothing about it (one swinging joint), a "cup" distractor sits elsewhere,
+/// and the apple's place in the entity list is random. The apple stays put in the base
+/// frame, so the whole chunk is the same function of its position: the sideways command is
+/// `APPLE_Y_GAIN` times the apple's sideways position (centimetres matter).
+fn entity_only_demo(seed: u64, t_len: usize) -> Trajectory {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let p: [f32; 3] = [
+        rng.gen_range(0.3..1.0),
+        APPLE_Y_SPREAD_M * rng.gen_range(-0.5..0.5),
+        rng.gen_range(0.6..1.0),
+    ];
+    let cup = [rng.gen_range(0.3..1.0), rng.gen_range(-0.5..0.5), 0.9];
+    let apple_first = rng.gen_bool(0.5);
+    let mut observations = Vec::new();
+    let mut actions = Vec::new();
+    for t in 0..t_len {
+        let mut a = vec![0.0f32; M];
+        a[4] = (APPLE_Y_GAIN * p[1]).clamp(-1.0, 1.0);
+        a[3] = (2.0 * (p[0] - 0.65)).clamp(-1.0, 1.0);
+        let entities = if apple_first {
+            vec![entity("apple", p), entity("cup", cup)]
+        } else {
+            vec![entity("cup", cup), entity("apple", p)]
+        };
+        observations.push(Observation {
+            tick: t as u64,
+            proprio: Proprio {
+                arm_q: vec![0.3 * (t as f32 * std::f32::consts::TAU / 16.0).sin()],
+                ..Default::default()
+            },
+            entities,
+            instruction: "pick the apple".into(),
+            subtask: "pick up the apple".into(),
+            head_depth: None,
+            wrist_depth: None,
+            range_scan: None,
+        });
+        actions.push(a);
+    }
+    Trajectory {
+        task: "synthetic-entity".into(),
+        kitchen_seed: seed,
+        episode_seed: seed,
+        observations,
+        actions,
+        chunk_starts: vec![0],
+        success: true,
+        label: TrajectoryLabel::Nominal,
+        failure_tick: None,
+        off_label_ticks: Vec::new(),
+        success_tick: None,
+    }
+}
+
+/// The entity path works end to end: a policy learns a command that only an entity token's
+/// position carries, on held-out scenes, and moving the entity by 1 cm moves the command by
+/// what the label's gain says (a policy that memorised its demonstrations would not follow).
+#[test]
+fn the_policy_reads_an_entity_position_that_only_the_entity_tokens_carry() {
+    let demos: Vec<Trajectory> = (0..48).map(|s| entity_only_demo(300 + s, 20)).collect();
+    let held_out: Vec<Trajectory> = (0..16).map(|s| entity_only_demo(700 + s, 20)).collect();
+    let cfg = PolicyTrainConfig {
+        model: small_config(0),
+        steps: 800,
+        batch_size: 16,
+        refresh_every_steps: 400,
+        warmup_steps: 30,
+        optimizer: checkvla_nn::AdamWConfig {
+            lr: 2e-3,
+            weight_decay: 1e-4,
+            max_grad_norm: Some(1.0),
+            ..Default::default()
+        },
+        threads: 2,
+        ..Default::default()
+    };
+    let (ckpt, hist) =
+        train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(5)).unwrap();
+    let mut policy = CheckVlaPolicy::new(ckpt, PolicyRuntimeConfig::default()).unwrap();
+    let bank = checkvla_policy::BankTokens::empty();
+    let mut first = |o: &Observation| -> f64 {
+        let mut rng = ChaCha8Rng::seed_from_u64(o.tick);
+        let a = policy
+            .sample(o, &bank, &ChunkRequest::unguided(10), 0, &mut rng)
+            .unwrap()
+            .actions;
+        (0..10).map(|h| a[h * M + 4] as f64).sum::<f64>() / 10.0
+    };
+    let (mut err, mut spread, mut gains) = (0.0, 0.0, Vec::new());
+    for d in &held_out {
+        let o = &d.observations[5];
+        let want = d.actions[5][4] as f64;
+        let got = first(o);
+        err += (got - want).powi(2);
+        spread += want.powi(2);
+        let i = o
+            .entities
+            .iter()
+            .position(|e| e.category == "apple")
+            .unwrap();
+        let mut moved = o.clone();
+        const MOVE_M: f32 = 0.01;
+        moved.entities[i].p_in_base[1] += MOVE_M;
+        if want.abs() < 0.6 {
+            gains.push((first(&moved) - got) / (APPLE_Y_GAIN * MOVE_M) as f64);
+        }
+    }
+    gains.sort_by(f64::total_cmp);
+    let gain = gains[gains.len() / 2];
+    eprintln!(
+        "loss {:.3} -> {:.3}; held-out RMS {:.3} against the target's spread {:.3}; median gain {gain:+.2} over {}",
+        hist[..20].iter().sum::<f64>() / 20.0,
+        hist[hist.len() - 20..].iter().sum::<f64>() / 20.0,
+        (err / held_out.len() as f64).sqrt(),
+        (spread / held_out.len() as f64).sqrt(),
+        gains.len()
+    );
+    assert!(
+        err < 0.25 * spread,
+        "held-out error {err:.3} against spread {spread:.3}"
+    );
+    assert!(
+        gain > 0.5,
+        "moving the apple should move the action: gain {gain:.2}"
+    );
+}
