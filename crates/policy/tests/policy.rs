@@ -119,6 +119,16 @@ fn small_config(proprio_dim: usize) -> PolicyConfig {
     }
 }
 
+/// AdamW for the short training runs of these tests.
+fn test_optimizer() -> checkvla_nn::AdamWConfig {
+    checkvla_nn::AdamWConfig {
+        lr: 2e-3,
+        weight_decay: 1e-4,
+        max_grad_norm: Some(1.0),
+        ..Default::default()
+    }
+}
+
 /// A model small enough for training runs of a few steps.
 fn tiny_model() -> PolicyConfig {
     PolicyConfig {
@@ -262,12 +272,7 @@ fn train_and_check_against_the_mean_action(
         batch_size: 16,
         refresh_every_steps: 250,
         warmup_steps: 30,
-        optimizer: checkvla_nn::AdamWConfig {
-            lr: 2e-3,
-            weight_decay: 1e-4,
-            max_grad_norm: Some(1.0),
-            ..Default::default()
-        },
+        optimizer: test_optimizer(),
         threads: 2,
         ..Default::default()
     };
@@ -887,12 +892,7 @@ fn the_policy_reads_an_entity_position_that_only_the_entity_tokens_carry() {
         batch_size: 16,
         refresh_every_steps: 400,
         warmup_steps: 30,
-        optimizer: checkvla_nn::AdamWConfig {
-            lr: 2e-3,
-            weight_decay: 1e-4,
-            max_grad_norm: Some(1.0),
-            ..Default::default()
-        },
+        optimizer: test_optimizer(),
         threads: 2,
         ..Default::default()
     };
