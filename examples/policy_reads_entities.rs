@@ -175,8 +175,9 @@ fn main() -> anyhow::Result<()> {
             }
             xs.push(want);
             ys.push(got);
-            // the target moves by 10 · 2 cm = 0.2 unless clamped
-            if want.abs() < 0.75 {
+            // the target moves by 10 · 2 cm = 0.2 unless clamped; a held object moves with the
+            // hand, so nothing should follow it there
+            if want.abs() < 0.75 && !o.entities[i].in_gripper {
                 gains.push((got_moved - got) / (10.0 * MOVE_M as f64));
             }
         }
@@ -200,7 +201,7 @@ fn main() -> anyhow::Result<()> {
         .sqrt();
     gains.sort_by(f64::total_cmp);
     println!(
-        "held out: {} observations of {} demonstrations: correlation {:.2}, RMS error {:.3} against the target's spread {:.3}; median gain {:+.2} over {} unclamped (1 = follows the entity)",
+        "held out: {} observations of {} demonstrations: correlation {:.2}, RMS error {:.3} against the target's spread {:.3}; median gain {:+.2} over {} unclamped ticks with the object not in the hand (1 = follows the entity)",
         xs.len(),
         held.len(),
         cov / (sx * sy).max(1e-12),
