@@ -201,9 +201,10 @@ fn main() -> anyhow::Result<()> {
         .sqrt();
     gains.sort_by(f64::total_cmp);
     println!(
-        "held out: {} observations of {} demonstrations: correlation {:.2}, RMS error {:.3} against the target's spread {:.3}; median gain {:+.2} over {} unclamped ticks with the object not in the hand (1 = follows the entity)",
+        "{}: {} observations of {} demonstrations: correlation {:.2}, RMS error {:.3} against the target's spread {:.3}; median gain {:+.2} over {} unclamped ticks with the object not in the hand (1 = follows the entity)",
+        if on_train { "training" } else { "held out" },
         xs.len(),
-        held.len(),
+        if on_train { 20 } else { held.len() },
         cov / (sx * sy).max(1e-12),
         rmse,
         sx,
