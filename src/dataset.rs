@@ -126,7 +126,7 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use checkvla_obs::{Observation, Proprio, TrajectoryLabel};
+    use checkvla_obs::{Observation, Proprio};
 
     fn traj(seed: u64) -> Trajectory {
         let obs = Observation {
@@ -142,19 +142,13 @@ mod tests {
             wrist_depth: None,
             range_scan: None,
         };
-        Trajectory {
-            task: "open-drawer".into(),
-            kitchen_seed: 3,
-            episode_seed: seed,
-            observations: vec![obs; 3],
-            actions: vec![vec![0.25; 10]; 3],
-            chunk_starts: vec![0],
-            success: true,
-            label: TrajectoryLabel::Nominal,
-            failure_tick: None,
-            off_label_ticks: Vec::new(),
-            success_tick: None,
-        }
+        Trajectory::successful(
+            "open-drawer",
+            3,
+            seed,
+            vec![obs; 3],
+            vec![vec![0.25; 10]; 3],
+        )
     }
 
     #[test]

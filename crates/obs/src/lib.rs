@@ -315,6 +315,30 @@ pub struct Trajectory {
 }
 
 impl Trajectory {
+    /// A successful nominal trajectory whose one chunk starts at tick 0, with no failure,
+    /// off-label ticks or recorded success tick (synthetic demonstrations, fixtures).
+    pub fn successful(
+        task: &str,
+        kitchen_seed: u64,
+        episode_seed: u64,
+        observations: Vec<Observation>,
+        actions: Vec<Vec<f32>>,
+    ) -> Self {
+        Trajectory {
+            task: task.into(),
+            kitchen_seed,
+            episode_seed,
+            observations,
+            actions,
+            chunk_starts: vec![0],
+            success: true,
+            label: TrajectoryLabel::Nominal,
+            failure_tick: None,
+            off_label_ticks: Vec::new(),
+            success_tick: None,
+        }
+    }
+
     /// Ticks at which a training chunk window may start: every recorded tick, or those before
     /// `success_tick`.
     pub fn window_starts(&self) -> usize {

@@ -14,7 +14,7 @@
 //! are `PolicyTrainConfig::default()` with the full preset's `text_dim = 256` and
 //! `boundary_sample_prob = 0.5`).
 
-use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory, TrajectoryLabel};
+use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory};
 use checkvla_policy::config::TimeSampling;
 use checkvla_policy::policy::ChunkRequest;
 use checkvla_policy::{
@@ -70,19 +70,7 @@ fn demo(seed: u64, len: usize, approach: f32) -> Trajectory {
         });
         actions.push(a);
     }
-    Trajectory {
-        task: "approach-toy".into(),
-        kitchen_seed: seed,
-        episode_seed: seed,
-        observations,
-        actions,
-        chunk_starts: vec![0],
-        success: true,
-        label: TrajectoryLabel::Nominal,
-        failure_tick: None,
-        off_label_ticks: Vec::new(),
-        success_tick: None,
-    }
+    Trajectory::successful("approach-toy", seed, seed, observations, actions)
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

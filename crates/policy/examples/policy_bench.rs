@@ -6,7 +6,7 @@
 
 use std::time::Instant;
 
-use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory, TrajectoryLabel};
+use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory};
 use checkvla_policy::policy::ChunkRequest;
 use checkvla_policy::{
     train_policy, ActionNormalizer, BankTokens, CheckVlaPolicy, PolicyCheckpoint, PolicyConfig,
@@ -157,19 +157,7 @@ fn main() {
                         .collect()
                 })
                 .collect();
-            Trajectory {
-                task: "bench".into(),
-                kitchen_seed: k as u64,
-                episode_seed: k as u64,
-                observations,
-                actions,
-                chunk_starts: vec![0],
-                success: true,
-                label: TrajectoryLabel::Nominal,
-                failure_tick: None,
-                off_label_ticks: Vec::new(),
-                success_tick: None,
-            }
+            Trajectory::successful("bench", k as u64, k as u64, observations, actions)
         })
         .collect();
     for threads in [1usize, 2] {

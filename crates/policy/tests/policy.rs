@@ -4,7 +4,7 @@
 
 use checkvla_control::{ChunkPolicy, RequestKind, RewriteRule, SampleRequest};
 use checkvla_memory::{KeyframeBank, MemoryConfig};
-use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory, TrajectoryLabel};
+use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory};
 use checkvla_policy::policy::ChunkRequest;
 use checkvla_policy::train::{banks_at, trajectory_features};
 use checkvla_policy::{
@@ -90,19 +90,7 @@ fn synthetic_demo(seed: u64, t_len: usize) -> Trajectory {
         p = [p[0] - 0.04 * a[0], p[1] - 0.04 * a[1], p[2] - 0.02 * a[2]];
         actions.push(a);
     }
-    Trajectory {
-        task: "synthetic".into(),
-        kitchen_seed: seed,
-        episode_seed: seed,
-        observations,
-        actions,
-        chunk_starts: vec![0],
-        success: true,
-        label: TrajectoryLabel::Nominal,
-        failure_tick: None,
-        off_label_ticks: Vec::new(),
-        success_tick: None,
-    }
+    Trajectory::successful("synthetic", seed, seed, observations, actions)
 }
 
 fn small_config(proprio_dim: usize) -> PolicyConfig {
@@ -864,19 +852,7 @@ fn entity_only_demo(seed: u64, t_len: usize) -> Trajectory {
         });
         actions.push(a);
     }
-    Trajectory {
-        task: "synthetic-entity".into(),
-        kitchen_seed: seed,
-        episode_seed: seed,
-        observations,
-        actions,
-        chunk_starts: vec![0],
-        success: true,
-        label: TrajectoryLabel::Nominal,
-        failure_tick: None,
-        off_label_ticks: Vec::new(),
-        success_tick: None,
-    }
+    Trajectory::successful("synthetic-entity", seed, seed, observations, actions)
 }
 
 /// The entity path works end to end: a policy learns a command that only an entity token's
