@@ -111,23 +111,7 @@ fn main() -> anyhow::Result<()> {
         let obs = &d.observations[t0];
         // the task object: the entity of the instruction's category nearest the hand at close
         let hand = d.observations[close].proprio.ee_in_base;
-        let Some(target) = obs
-            .entities
-            .iter()
-            .enumerate()
-            .filter(|(_, e)| {
-                !e.category.is_empty() && obs.instruction.contains(&format!("the {} ", e.category))
-            })
-            .min_by(|(_, x), (_, y)| {
-                let d2 = |e: &checkvla_obs::Entity| {
-                    (0..3)
-                        .map(|i| (e.p_in_base[i] - hand[i]).powi(2))
-                        .sum::<f32>()
-                };
-                d2(x).total_cmp(&d2(y))
-            })
-            .map(|(i, _)| i)
-        else {
+        let Some(target) = common::instruction_object_near(obs, hand) else {
             continue;
         };
         used += 1;

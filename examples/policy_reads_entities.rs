@@ -25,20 +25,7 @@ const MOVE_M: f32 = 0.02;
 
 /// Index of the task object's entity: the instruction's category nearest the hand.
 fn target(obs: &Observation) -> Option<usize> {
-    let ee = obs.proprio.ee_in_base;
-    obs.entities
-        .iter()
-        .enumerate()
-        .filter(|(_, e)| obs.instruction.contains(&format!("the {} ", e.category)))
-        .min_by(|(_, a), (_, b)| {
-            let d = |e: &checkvla_obs::Entity| {
-                (0..3)
-                    .map(|k| (e.p_in_base[k] - ee[k]).powi(2))
-                    .sum::<f32>()
-            };
-            d(a).total_cmp(&d(b))
-        })
-        .map(|(i, _)| i)
+    common::instruction_object_near(obs, obs.proprio.ee_in_base)
 }
 
 fn synthetic_step(obs: &Observation) -> Option<f32> {

@@ -560,11 +560,11 @@ fn run(cli: Cli) -> Result<()> {
                 noise,
                 &ExpertConfig {
                     stance_jitter_m: stance_jitter,
-                    stance_sync_period: if sync_stances {
-                        checkvla::experiments::collect::CollectConfig::default().chunk_len as u64
-                    } else {
-                        0
-                    },
+                    stance_sync_period: checkvla::experiments::collect::CollectConfig {
+                        sync_stances,
+                        ..Default::default()
+                    }
+                    .stance_sync_period(),
                     ..ExpertConfig::default()
                 },
             )?;

@@ -18,6 +18,22 @@ pub fn task_kitchen_seed() -> anyhow::Result<(TaskDef, Arc<KitchenWorld>, u64)> 
     Ok((task, world, seed))
 }
 
+/// Index of the task object in `obs`: among the entities whose category the instruction names
+/// ("... the {category} ..."), the one nearest `point` (base frame); None when none is visible.
+pub fn instruction_object_near(obs: &checkvla_obs::Observation, point: [f32; 3]) -> Option<usize> {
+    let d2 = |e: &checkvla_obs::Entity| -> f32 {
+        (0..3).map(|k| (e.p_in_base[k] - point[k]).powi(2)).sum()
+    };
+    obs.entities
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| {
+            !e.category.is_empty() && obs.instruction.contains(&format!("the {} ", e.category))
+        })
+        .min_by(|(_, a), (_, b)| d2(a).total_cmp(&d2(b)))
+        .map(|(i, _)| i)
+}
+
 /// One unguided open-loop chunk of `pol` for `obs` (10 Euler steps, empty keyframe bank), as
 /// the diagnostics call the policy.
 pub fn open_loop_chunk(

@@ -90,6 +90,18 @@ impl Default for CollectConfig {
     }
 }
 
+impl CollectConfig {
+    /// `ExpertConfig::stance_sync_period` of these settings: the chunk length with
+    /// `sync_stances`, else 0.
+    pub fn stance_sync_period(&self) -> u64 {
+        if self.sync_stances {
+            self.chunk_len as u64
+        } else {
+            0
+        }
+    }
+}
+
 /// The tasks policies train on: atomic and composite-seen (composite-unseen are held out).
 pub fn training_tasks() -> Vec<TaskDef> {
     crate::kitchen::tasks::registry()
@@ -114,11 +126,7 @@ pub fn demonstrate(
     let mut expert = Expert::new(ExpertConfig {
         stance_jitter_m: cfg.stance_jitter_m,
         stance_seed: episode_seed,
-        stance_sync_period: if cfg.sync_stances {
-            cfg.chunk_len as u64
-        } else {
-            0
-        },
+        stance_sync_period: cfg.stance_sync_period(),
         ..ExpertConfig::default()
     });
     let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x6465_6d6f_6e73_7472);

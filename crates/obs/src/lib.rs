@@ -43,6 +43,22 @@ pub struct Entity {
     pub in_gripper: bool,
 }
 
+impl Entity {
+    /// An object the head camera sees, axis-aligned with the base, not held.
+    pub fn head_object(category: &str, p_in_base: [f32; 3], half_size: [f32; 3]) -> Self {
+        Entity {
+            kind: EntityKind::Object,
+            category: category.into(),
+            seen: Seen::Head,
+            p_in_base,
+            yaw_in_base: 0.0,
+            half_size,
+            state: 0.0,
+            in_gripper: false,
+        }
+    }
+}
+
 /// Proprioception: what the robot knows about its own body.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Proprio {

@@ -14,7 +14,7 @@
 //! are `PolicyTrainConfig::default()` with the full preset's `text_dim = 256` and
 //! `boundary_sample_prob = 0.5`).
 
-use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory};
+use checkvla_obs::{Entity, Observation, Proprio, Trajectory};
 use checkvla_policy::config::TimeSampling;
 use checkvla_policy::policy::ChunkRequest;
 use checkvla_policy::{
@@ -28,16 +28,7 @@ const M: usize = checkvla_obs::action::DIM;
 const CH: usize = 4;
 
 fn entity(category: &str, p: [f32; 3]) -> Entity {
-    Entity {
-        kind: EntityKind::Object,
-        category: category.into(),
-        seen: Seen::Head,
-        p_in_base: p,
-        yaw_in_base: 0.0,
-        half_size: [0.04, 0.04, 0.05],
-        state: 0.0,
-        in_gripper: false,
-    }
+    Entity::head_object(category, p, [0.04, 0.04, 0.05])
 }
 
 fn demo(seed: u64, len: usize, approach: f32) -> Trajectory {

@@ -91,7 +91,15 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
     text_v.extend_from_slice(&text::embed_cached(&obs.instruction, cfg.text_dim));
     text_v.extend_from_slice(&text::embed_cached(&obs.subtask, cfg.text_dim));
     let (instr_v, sub_v) = text_v.split_at(cfg.text_dim);
-    let mut proprio = obs.proprio.to_vec();
+    let mut proprio = if cfg.hide_odometry {
+        checkvla_obs::Proprio {
+            base_odom: [0.0; 3],
+            ..obs.proprio.clone()
+        }
+        .to_vec()
+    } else {
+        obs.proprio.to_vec()
+    };
     if proprio.len() != cfg.proprio_dim {
         return Err(PolicyError::ProprioDim {
             expected: cfg.proprio_dim,
@@ -100,12 +108,6 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
     }
     if proprio.iter().any(|x| !x.is_finite()) {
         return Err(PolicyError::NonFinite { what: "proprio" });
-    }
-    if cfg.hide_odometry {
-        // `Proprio::to_vec` layout: base_vel 0..3, odom x, y, sin yaw, cos yaw 3..7
-        if let Some(odom) = proprio.get_mut(3..7) {
-            odom.copy_from_slice(&[0.0, 0.0, 0.0, 1.0]);
-        }
     }
     if cfg.target_slots > 0 {
         push_target_slots(&mut proprio, cfg, obs, sub_v);

@@ -4,7 +4,7 @@
 
 use checkvla_control::{ChunkPolicy, RequestKind, RewriteRule, SampleRequest};
 use checkvla_memory::{KeyframeBank, MemoryConfig};
-use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory};
+use checkvla_obs::{Entity, Observation, Proprio, Trajectory};
 use checkvla_policy::policy::ChunkRequest;
 use checkvla_policy::train::{banks_at, trajectory_features};
 use checkvla_policy::{
@@ -44,16 +44,7 @@ fn expert_action(p: [f32; 3]) -> Vec<f32> {
 }
 
 fn entity(category: &str, p: [f32; 3]) -> Entity {
-    Entity {
-        kind: EntityKind::Object,
-        category: category.into(),
-        seen: Seen::Head,
-        p_in_base: p,
-        yaw_in_base: 0.0,
-        half_size: [0.04, 0.04, 0.05],
-        state: 0.0,
-        in_gripper: false,
-    }
+    Entity::head_object(category, p, [0.04, 0.04, 0.05])
 }
 
 fn synthetic_demo(seed: u64, t_len: usize) -> Trajectory {
