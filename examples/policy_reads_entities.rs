@@ -12,7 +12,9 @@
 //! vector, `STRIP=entities` only the task object's entity (both: `STRIP=proprio,entities`);
 //! `ON_TRAIN=1` scores the first 20 training demonstrations instead of the held-out ones;
 //! `BANK=1` reads each observation with the keyframe bank training built for its tick (empty
-//! otherwise); `VERBOSE=1` prints every scored observation.
+//! otherwise); `VERBOSE=1` prints every scored observation; `FLOW_STEPS=10,1` scores the same
+//! policy with each listed number of Euler steps (default 10; 1 step is the denoiser's clean
+//! estimate from pure noise, E[chunk | observation] as the network has learnt it).
 //! `cargo run --release --example policy_reads_entities -- PRESET DEMOS_DIR TASK [STEPS] [TRAIN_N]`
 mod common;
 
@@ -123,6 +125,7 @@ fn main() -> anyhow::Result<()> {
     };
     let mut pol = CheckVlaPolicy::new(ckpt, PolicyRuntimeConfig::default())?;
     let first = |pol: &mut CheckVlaPolicy,
+                 fs: usize,
                  o: &Observation,
                  bank: &checkvla_policy::BankTokens|
      -> anyhow::Result<f64> {
@@ -133,7 +136,7 @@ fn main() -> anyhow::Result<()> {
                 .sample(
                     o,
                     bank,
-                    &checkvla_policy::ChunkRequest::unguided(10),
+                    &checkvla_policy::ChunkRequest::unguided(fs),
                     0,
                     &mut rng,
                 )?
@@ -142,53 +145,59 @@ fn main() -> anyhow::Result<()> {
         }
         Ok(s)
     };
-    let (mut xs, mut ys, mut gains) = (Vec::new(), Vec::new(), Vec::new());
-    let on_train = std::env::var("ON_TRAIN").is_ok();
-    for d in if on_train { &train[..20] } else { held } {
-        for t in (0..d.observations.len()).step_by(25) {
-            let o = &d.observations[t];
-            let want = synthetic_step(o).expect("relabelled") as f64;
-            let bank = bank_of(d, t)?;
-            let got = first(&mut pol, o, &bank)?;
-            let mut moved = o.clone();
-            let i = target(o).expect("relabelled");
-            moved.entities[i].p_in_base[1] += MOVE_M;
-            let got_moved = first(&mut pol, &moved, &bank)?;
-            if std::env::var("VERBOSE").is_ok() {
-                println!(
-                    "seed {} t {t}: want {want:+.3} got {got:+.3} moved {got_moved:+.3}",
-                    d.episode_seed
-                );
-            }
-            xs.push(want);
-            ys.push(got);
-            // the target moves by 10 · 2 cm = 0.2 unless clamped; a held object moves with the
-            // hand, so nothing should follow it there
-            if want.abs() < 0.75 && !o.entities[i].in_gripper {
-                gains.push((got_moved - got) / (10.0 * MOVE_M as f64));
+    let flow_steps: Vec<usize> = std::env::var("FLOW_STEPS")
+        .unwrap_or_else(|_| "10".into())
+        .split(',')
+        .map(|s| s.trim().parse())
+        .collect::<Result<_, _>>()?;
+    for fs in flow_steps {
+        let (mut xs, mut ys, mut gains) = (Vec::new(), Vec::new(), Vec::new());
+        let on_train = std::env::var("ON_TRAIN").is_ok();
+        for d in if on_train { &train[..20] } else { held } {
+            for t in (0..d.observations.len()).step_by(25) {
+                let o = &d.observations[t];
+                let want = synthetic_step(o).expect("relabelled") as f64;
+                let bank = bank_of(d, t)?;
+                let got = first(&mut pol, fs, o, &bank)?;
+                let mut moved = o.clone();
+                let i = target(o).expect("relabelled");
+                moved.entities[i].p_in_base[1] += MOVE_M;
+                let got_moved = first(&mut pol, fs, &moved, &bank)?;
+                if std::env::var("VERBOSE").is_ok() {
+                    println!(
+                        "seed {} t {t}: want {want:+.3} got {got:+.3} moved {got_moved:+.3}",
+                        d.episode_seed
+                    );
+                }
+                xs.push(want);
+                ys.push(got);
+                // the target moves by 10 · 2 cm = 0.2 unless clamped; a held object moves with the
+                // hand, so nothing should follow it there
+                if want.abs() < 0.75 && !o.entities[i].in_gripper {
+                    gains.push((got_moved - got) / (10.0 * MOVE_M as f64));
+                }
             }
         }
-    }
-    let n = xs.len() as f64;
-    let (mx, my) = (xs.iter().sum::<f64>() / n, ys.iter().sum::<f64>() / n);
-    let cov: f64 = xs
-        .iter()
-        .zip(&ys)
-        .map(|(x, y)| (x - mx) * (y - my))
-        .sum::<f64>()
-        / n;
-    let sx = (xs.iter().map(|x| (x - mx).powi(2)).sum::<f64>() / n).sqrt();
-    let sy = (ys.iter().map(|y| (y - my).powi(2)).sum::<f64>() / n).sqrt();
-    let rmse = (xs
-        .iter()
-        .zip(&ys)
-        .map(|(x, y)| (x - y).powi(2))
-        .sum::<f64>()
-        / n)
-        .sqrt();
-    gains.sort_by(f64::total_cmp);
-    println!(
-        "{}: {} observations of {} demonstrations: correlation {:.2}, RMS error {:.3} against the target's spread {:.3}; median gain {:+.2} over {} unclamped ticks with the object not in the hand (1 = follows the entity)",
+        let n = xs.len() as f64;
+        let (mx, my) = (xs.iter().sum::<f64>() / n, ys.iter().sum::<f64>() / n);
+        let cov: f64 = xs
+            .iter()
+            .zip(&ys)
+            .map(|(x, y)| (x - mx) * (y - my))
+            .sum::<f64>()
+            / n;
+        let sx = (xs.iter().map(|x| (x - mx).powi(2)).sum::<f64>() / n).sqrt();
+        let sy = (ys.iter().map(|y| (y - my).powi(2)).sum::<f64>() / n).sqrt();
+        let rmse = (xs
+            .iter()
+            .zip(&ys)
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f64>()
+            / n)
+            .sqrt();
+        gains.sort_by(f64::total_cmp);
+        println!(
+        "{fs} flow steps, {}: {} observations of {} demonstrations: correlation {:.2}, RMS error {:.3} against the target's spread {:.3}; median gain {:+.2} over {} unclamped ticks with the object not in the hand (1 = follows the entity)",
         if on_train { "training" } else { "held out" },
         xs.len(),
         if on_train { 20 } else { held.len() },
@@ -198,5 +207,6 @@ fn main() -> anyhow::Result<()> {
         gains.get(gains.len() / 2).copied().unwrap_or(f64::NAN),
         gains.len()
     );
+    }
     Ok(())
 }

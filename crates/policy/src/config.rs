@@ -89,7 +89,19 @@ pub struct PolicyConfig {
     /// them. 0: none. Left out of the serialised config when 0.
     #[serde(skip_serializing_if = "is_zero")]
     pub target_slots: usize,
+    /// Near-field features of every entity's offset from the end effector: tanh(d / s) of
+    /// each of its three coordinates d for each scale s here (metres), appended to the entity
+    /// row. A linear embedding of raw metres moves by 0.02 w for a 2 cm change, next to
+    /// one-hot flags and category embeddings of order 1; tanh(d / 0.1) has slope 10 per metre
+    /// within the last decimetre of a reach and saturates beyond it, so the centimetres that
+    /// decide a grasp become an input of order 1. Empty: raw coordinates only. Left out of the
+    /// serialised config when empty.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub near_field_scales_m: Vec<f32>,
 }
+
+/// Most near-field scales a policy may have (`PolicyConfig::near_field_scales_m`).
+pub const MAX_NEAR_FIELD_SCALES: usize = 8;
 
 /// Values per target slot (`PolicyConfig::target_slots`): offset from the end effector (3),
 /// position in the base frame (3), relevance to the subtask prompt (1).
@@ -192,6 +204,7 @@ impl Default for PolicyConfig {
             position_frequencies: 0,
             hide_odometry: false,
             target_slots: 0,
+            near_field_scales_m: Vec::new(),
         }
     }
 }
@@ -286,6 +299,17 @@ impl PolicyConfig {
             return bad(
                 "position_frequencies",
                 "at most 12 (the finest wavelength is then 4 mm; 0: raw coordinates only)",
+            );
+        }
+        if self.near_field_scales_m.len() > MAX_NEAR_FIELD_SCALES
+            || self
+                .near_field_scales_m
+                .iter()
+                .any(|s| !(s.is_finite() && *s >= 1e-3))
+        {
+            return bad(
+                "near_field_scales_m",
+                "at most 8 scales, each a finite length of at least 0.001 m (e.g. [0.1]; []: none)",
             );
         }
         Ok(())

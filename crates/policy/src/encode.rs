@@ -36,10 +36,14 @@ pub struct ObsInputs {
 /// position in the base frame and the offset from the end effector.
 pub const FOURIER_COORDS: usize = 6;
 
-/// Width of one entity row: the scalars, the category embedding, then the Fourier features
-/// of the positions (sin, cos per coordinate and frequency).
+/// Width of one entity row: the scalars, the category embedding, the Fourier features of the
+/// positions (sin, cos per coordinate and frequency), then the near-field features of the
+/// offset from the end effector (three per scale).
 pub fn entity_dim(cfg: &PolicyConfig) -> usize {
-    ENTITY_SCALAR_DIM + cfg.category_dim + 2 * FOURIER_COORDS * cfg.position_frequencies
+    ENTITY_SCALAR_DIM
+        + cfg.category_dim
+        + 2 * FOURIER_COORDS * cfg.position_frequencies
+        + 3 * cfg.near_field_scales_m.len()
 }
 
 /// Appends sin(ω_k x), cos(ω_k x) for each coordinate x of `coords` and ω_k = (π/4)·2^k,
@@ -172,6 +176,9 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
             });
             push_fourier(&mut entities, &coords, cfg.position_frequencies);
         }
+        for &s in &cfg.near_field_scales_m {
+            entities.extend(from_ee.iter().map(|d| (d / s).tanh()));
+        }
         if entities[start..].iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFinite { what: "entity" });
         }
@@ -275,6 +282,63 @@ mod tests {
         };
         let err = bad.validate().unwrap_err().to_string();
         assert!(err.contains("position_frequencies"), "{err}");
+    }
+
+    #[test]
+    fn near_field_features_resolve_centimetres_of_the_offset_from_the_hand() {
+        let obs = hand_at_040_010_090(vec![
+            ent(EntityKind::Object, "cup"),
+            ent(EntityKind::Object, "bowl"),
+        ]);
+        let base = PolicyConfig {
+            proprio_dim: obs.proprio.to_vec().len(),
+            position_frequencies: 2,
+            ..Default::default()
+        };
+        let cfg = PolicyConfig {
+            near_field_scales_m: vec![0.05, 0.2],
+            ..base.clone()
+        };
+        assert_eq!(entity_dim(&cfg), entity_dim(&base) + 6);
+        let (x0, x) = (
+            encode_observation(&base, &obs).unwrap(),
+            encode_observation(&cfg, &obs).unwrap(),
+        );
+        let (d0, d) = (entity_dim(&base), entity_dim(&cfg));
+        let off = [0.5f32 - 0.4, 0.0 - 0.1, 0.8 - 0.9];
+        for i in 0..2 {
+            assert_eq!(
+                x.entities[i * d..i * d + d0],
+                x0.entities[i * d0..(i + 1) * d0]
+            );
+            let f = &x.entities[i * d + d0..(i + 1) * d];
+            for (j, s) in [0.05f32, 0.2].into_iter().enumerate() {
+                for k in 0..3 {
+                    let want = (off[k] / s).tanh();
+                    assert!((f[3 * j + k] - want).abs() < 1e-6, "scale {s} coord {k}");
+                }
+            }
+        }
+        // a 2 cm move of the hand moves the 5 cm feature by about 0.4 near the object, the raw
+        // offset by 0.02
+        let mut near = hand_at_040_010_090(vec![ent(EntityKind::Object, "cup")]);
+        near.proprio.ee_in_base = [0.5, 0.0, 0.8];
+        let mut moved = near.clone();
+        moved.proprio.ee_in_base[1] -= 0.02;
+        let (a, b) = (
+            encode_observation(&cfg, &near).unwrap().entities,
+            encode_observation(&cfg, &moved).unwrap().entities,
+        );
+        assert!((b[17] - a[17] - 0.02).abs() < 1e-6);
+        assert!((b[d0 + 1] - a[d0 + 1] - (0.4f32).tanh()).abs() < 1e-5);
+        for bad in [vec![0.0], vec![f32::NAN], vec![0.1; 9]] {
+            let cfg = PolicyConfig {
+                near_field_scales_m: bad,
+                ..base.clone()
+            };
+            let err = cfg.validate().unwrap_err().to_string();
+            assert!(err.contains("near_field_scales_m"), "{err}");
+        }
     }
 
     #[test]

@@ -1219,6 +1219,7 @@ pub(crate) mod tests {
             position_frequencies: 0,
             hide_odometry: false,
             target_slots: 0,
+            near_field_scales_m: Vec::new(),
         }
     }
 
