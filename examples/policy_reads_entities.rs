@@ -14,7 +14,8 @@
 //! `BANK=1` reads each observation with the keyframe bank training built for its tick (empty
 //! otherwise); `VERBOSE=1` prints every scored observation; `FLOW_STEPS=10,1` scores the same
 //! policy with each listed number of Euler steps (default 10; 1 step is the denoiser's clean
-//! estimate from pure noise, E[chunk | observation] as the network has learnt it).
+//! estimate from pure noise, E[chunk | observation] as the network has learnt it); `SEED`
+//! seeds training (default 1).
 //! `cargo run --release --example policy_reads_entities -- PRESET DEMOS_DIR TASK [STEPS] [TRAIN_N]`
 mod common;
 
@@ -94,7 +95,8 @@ fn main() -> anyhow::Result<()> {
     let (train, held) = relabelled.split_at(train_n);
     let mut cfg = preset.policy.clone();
     cfg.steps = steps;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let seed: u64 = std::env::var("SEED").map_or(Ok(1), |s| s.parse())?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let t0 = std::time::Instant::now();
     let (ckpt, losses) = checkvla_policy::train_policy(train, &cfg, |_| {}, &mut rng)?;
     let tail = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
