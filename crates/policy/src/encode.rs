@@ -329,7 +329,9 @@ mod tests {
             encode_observation(&cfg, &near).unwrap().entities,
             encode_observation(&cfg, &moved).unwrap().entities,
         );
-        assert!((b[17] - a[17] - 0.02).abs() < 1e-6);
+        // the raw offset's sideways coordinate closes the entity scalars (x, y, z last)
+        let raw_y = ENTITY_SCALAR_DIM - 2;
+        assert!((b[raw_y] - a[raw_y] - 0.02).abs() < 1e-6);
         assert!((b[d0 + 1] - a[d0 + 1] - (0.4f32).tanh()).abs() < 1e-5);
         for bad in [vec![0.0], vec![f32::NAN], vec![0.1; 9]] {
             let cfg = PolicyConfig {
