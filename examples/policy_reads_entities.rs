@@ -152,32 +152,36 @@ fn main() -> anyhow::Result<()> {
         .split(',')
         .map(|s| s.trim().parse())
         .collect::<Result<_, _>>()?;
+    let on_train = std::env::var("ON_TRAIN").is_ok();
+    // the scored ticks and their banks, built once for every flow-step count
+    let mut scored = Vec::new();
+    for d in if on_train { &train[..20] } else { held } {
+        for t in (0..d.observations.len()).step_by(25) {
+            scored.push((d, t, bank_of(d, t)?));
+        }
+    }
     for fs in flow_steps {
         let (mut xs, mut ys, mut gains) = (Vec::new(), Vec::new(), Vec::new());
-        let on_train = std::env::var("ON_TRAIN").is_ok();
-        for d in if on_train { &train[..20] } else { held } {
-            for t in (0..d.observations.len()).step_by(25) {
-                let o = &d.observations[t];
-                let want = synthetic_step(o).expect("relabelled") as f64;
-                let bank = bank_of(d, t)?;
-                let got = first(&mut pol, fs, o, &bank)?;
-                let mut moved = o.clone();
-                let i = target(o).expect("relabelled");
-                moved.entities[i].p_in_base[1] += MOVE_M;
-                let got_moved = first(&mut pol, fs, &moved, &bank)?;
-                if std::env::var("VERBOSE").is_ok() {
-                    println!(
-                        "seed {} t {t}: want {want:+.3} got {got:+.3} moved {got_moved:+.3}",
-                        d.episode_seed
-                    );
-                }
-                xs.push(want);
-                ys.push(got);
-                // the target moves by 10 · 2 cm = 0.2 unless clamped; a held object moves with the
-                // hand, so nothing should follow it there
-                if want.abs() < 0.75 && !o.entities[i].in_gripper {
-                    gains.push((got_moved - got) / (10.0 * MOVE_M as f64));
-                }
+        for &(d, t, ref bank) in &scored {
+            let o = &d.observations[t];
+            let want = synthetic_step(o).expect("relabelled") as f64;
+            let got = first(&mut pol, fs, o, bank)?;
+            let mut moved = o.clone();
+            let i = target(o).expect("relabelled");
+            moved.entities[i].p_in_base[1] += MOVE_M;
+            let got_moved = first(&mut pol, fs, &moved, bank)?;
+            if std::env::var("VERBOSE").is_ok() {
+                println!(
+                    "seed {} t {t}: want {want:+.3} got {got:+.3} moved {got_moved:+.3}",
+                    d.episode_seed
+                );
+            }
+            xs.push(want);
+            ys.push(got);
+            // the target moves by 10 · 2 cm = 0.2 unless clamped; a held object moves with the
+            // hand, so nothing should follow it there
+            if want.abs() < 0.75 && !o.entities[i].in_gripper {
+                gains.push((got_moved - got) / (10.0 * MOVE_M as f64));
             }
         }
         let n = xs.len() as f64;
