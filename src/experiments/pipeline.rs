@@ -155,8 +155,13 @@ fn stage_progress(label: &str, total: usize) -> impl FnMut(usize) {
     }
 }
 
+/// The policy training's state in `OUT/checkpoints/` while it runs (removed once the
+/// checkpoint is written): rerunning the same command resumes from the latest round.
+pub const TRAIN_STATE_FILE: &str = "policy.resume";
+
 /// Train the policy on the demonstrations of `tasks` in `data` (every folder of it), from
-/// `init`'s weights when given; writes the checkpoint and its loss curve into `out`. A task
+/// `init`'s weights when given; writes the checkpoint and its loss curve into `out`. An
+/// interrupted training resumes from the start of its latest round ([`TRAIN_STATE_FILE`]). A task
 /// without demonstrations there is an error; demonstrations of other tasks are left out (and
 /// counted on stderr), so a preset's task list means the same for `train policy` as for the
 /// pipeline.
@@ -187,19 +192,65 @@ pub fn train_policy_stage(
     let demos =
         select_tasks(demos, tasks).with_context(|| format!("demonstrations in {}", folders()))?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    // the run's state at the start of every round, so an interrupted training resumes there
+    let state_path = out.root.join("checkpoints").join(TRAIN_STATE_FILE);
+    let from = match std::fs::read(&state_path) {
+        Ok(bytes) => {
+            let s = checkvla_policy::TrainState::from_bytes(&bytes).with_context(|| {
+                format!(
+                    "reading the saved training state {} (delete it to start the training over)",
+                    state_path.display()
+                )
+            })?;
+            Some(s)
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => return Err(e).with_context(|| format!("reading {}", state_path.display())),
+    };
+    let resumed_at = from.as_ref().map_or(0, |s| s.step());
+    let earlier_prep_s = from.as_ref().map_or(0.0, |s| s.refresh_s());
+    std::fs::create_dir_all(state_path.parent().unwrap())?;
+    let mut save = |s: &checkvla_policy::TrainState| {
+        let tmp = state_path.with_extension("resume.tmp");
+        std::fs::write(&tmp, s.to_bytes())
+            .and_then(|_| std::fs::rename(&tmp, &state_path))
+            .map_err(|e| {
+                checkvla_policy::PolicyError::Resume(format!(
+                    "writing {}: {e}",
+                    state_path.display()
+                ))
+            })
+    };
     let mut bar = stage_progress("train policy", cfg.steps);
     let started = std::time::Instant::now();
     let mut round_prep_s = 0.0;
-    let (mut ckpt, losses) = checkvla_policy::train_policy_from(
+    let (mut ckpt, losses) = checkvla_policy::train_policy_resumable(
         &demos,
         cfg,
         init,
+        from,
+        Some(&mut save),
         |p| {
+            if p.step == resumed_at + 1 && resumed_at > 0 {
+                // the first report comes after the state was checked against this run
+                eprintln!(
+                    "resumed policy training at step {resumed_at} of {} from {}",
+                    cfg.steps,
+                    state_path.display()
+                );
+            }
             round_prep_s = p.refresh_s;
             bar(p.step)
         },
         &mut rng,
-    )?;
+    )
+    .map_err(|e| match e {
+        checkvla_policy::PolicyError::Resume(_) => anyhow::anyhow!(
+            "{e}: delete {} to start the training over",
+            state_path.display()
+        ),
+        e => e.into(),
+    })?;
     let wall_s = started.elapsed().as_secs_f64();
     if let Some(i) = init {
         ckpt.info.insert("init_policy".into(), i.to_bytes().1);
@@ -230,6 +281,21 @@ pub fn train_policy_stage(
             "ms_per_step": 1e3 * wall_s / cfg.steps.max(1) as f64,
         }))?,
     )?;
+    if resumed_at > 0 {
+        // the timing covers this process only: say so rather than mix two runs' clocks
+        let p = out.root.join("checkpoints/policy_timing.json");
+        let mut t: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p)?)?;
+        t["resumed_at_step"] = resumed_at.into();
+        t["ms_per_step"] = (1e3 * wall_s / (cfg.steps - resumed_at).max(1) as f64).into();
+        t["round_preparation_s"] = (round_prep_s - earlier_prep_s).into();
+        std::fs::write(&p, serde_json::to_string_pretty(&t)?)?;
+    }
+    match std::fs::remove_file(&state_path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(e).with_context(|| format!("removing {}", state_path.display()))
+        }
+        _ => {}
+    }
     Ok((ckpt, hash, losses))
 }
 

@@ -63,6 +63,29 @@ impl<T: Scalar> AdamW<T> {
         }
     }
 
+    /// The first and second moments (one per parameter, in store order), for saving a
+    /// training run that can be resumed.
+    pub fn moments(&self) -> (&[T], &[T]) {
+        (&self.m, &self.v)
+    }
+
+    /// Restores the step count and moments saved by [`AdamW::moments`]; refuses moments of
+    /// another length than this optimiser's store.
+    pub fn restore(&mut self, t: u64, m: &[T], v: &[T]) -> Result<(), String> {
+        if m.len() != self.m.len() || v.len() != self.v.len() {
+            return Err(format!(
+                "optimiser moments of {} and {} values, the store has {} parameters",
+                m.len(),
+                v.len(),
+                self.m.len()
+            ));
+        }
+        self.t = t;
+        self.m.copy_from_slice(m);
+        self.v.copy_from_slice(v);
+        Ok(())
+    }
+
     /// Clips the gradients (if configured) and updates every parameter.
     /// Gradients are left in place; call [`ParamStore::zero_grad`] before the next backward.
     pub fn step(&mut self, store: &mut ParamStore<T>) -> StepStats {

@@ -38,6 +38,7 @@ pub mod model;
 pub mod normalize;
 pub mod policy;
 pub mod probe;
+pub mod resume;
 pub mod sampler;
 pub mod text;
 pub mod train;
@@ -55,10 +56,13 @@ pub use policy::{
     SampledChunk,
 };
 pub use probe::{probe_labels, FeatureProbe, ProbeConfig, ProbeSequence};
+pub use resume::TrainState;
 pub use sampler::{
     integrate, FlowPath, Guidance, GuidanceMode, SamplerConfig, SamplerError, VelocityField,
 };
-pub use train::{chunk_target, train_policy, train_policy_from, TrainProgress};
+pub use train::{
+    chunk_target, train_policy, train_policy_from, train_policy_resumable, SaveState, TrainProgress,
+};
 
 /// Everything this crate can fail with; none of it panics on bad input.
 #[derive(Debug, thiserror::Error)]
@@ -102,4 +106,6 @@ pub enum PolicyError {
     Data(String),
     #[error("network produced non-finite values")]
     NonFiniteOutput,
+    #[error("resuming policy training: {0}")]
+    Resume(String),
 }

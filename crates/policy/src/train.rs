@@ -22,6 +22,7 @@ use crate::config::{PolicyConfig, PolicyTrainConfig, TimeSampling};
 use crate::encode::encode_observation;
 use crate::model::{BankTokens, FlowTarget, ModelActs, PolicyModel};
 use crate::normalize::ActionNormalizer;
+use crate::resume::TrainState;
 use crate::PolicyError;
 
 /// Samples whose gradients one worker accumulates into one slab, in sample order. Fixed (not
@@ -310,9 +311,49 @@ pub fn train_policy_from(
     demos: &[Trajectory],
     cfg: &PolicyTrainConfig,
     init: Option<&PolicyCheckpoint>,
+    progress: impl FnMut(&TrainProgress),
+    rng: &mut ChaCha8Rng,
+) -> Result<(PolicyCheckpoint, Vec<f64>), PolicyError> {
+    train_policy_resumable(demos, cfg, init, None, None, progress, rng)
+}
+
+/// The caller's store for [`TrainState`]s: called at the start of every round after the
+/// first; an error ends the training with it.
+pub type SaveState<'a> = &'a mut dyn FnMut(&TrainState) -> Result<(), PolicyError>;
+
+/// As [`train_policy_from`], resumable: `save` receives the run's state at the start of every
+/// round after the first, and a run given such a state (`from`) continues from its step with
+/// the same result, bit for bit, as the run that saved it would have reached (the thread
+/// count may differ). A state saved by a run started with another configuration, other
+/// demonstrations, another initial checkpoint or another generator state is refused.
+pub fn train_policy_resumable(
+    demos: &[Trajectory],
+    cfg: &PolicyTrainConfig,
+    init: Option<&PolicyCheckpoint>,
+    from: Option<TrainState>,
+    mut save: Option<SaveState<'_>>,
     mut progress: impl FnMut(&TrainProgress),
     rng: &mut ChaCha8Rng,
 ) -> Result<(PolicyCheckpoint, Vec<f64>), PolicyError> {
+    let fingerprint = (from.is_some() || save.is_some())
+        .then(|| crate::resume::fingerprint(demos, cfg, init, rng));
+    if let (Some(f), Some(s)) = (&fingerprint, &from) {
+        if s.fingerprint() != f {
+            return Err(PolicyError::Resume(format!(
+                "the saved training state (step {}) belongs to a run started with another \
+                 configuration, other demonstrations, another initial checkpoint or another \
+                 seed",
+                s.step()
+            )));
+        }
+        if s.step() >= cfg.steps {
+            return Err(PolicyError::Resume(format!(
+                "the saved training state is at step {}, the run has {} steps",
+                s.step(),
+                cfg.steps
+            )));
+        }
+    }
     let mut mc = cfg.model.clone();
     if mc.proprio_dim == 0 {
         mc.proprio_dim = demos
@@ -500,7 +541,49 @@ pub fn train_policy_from(
 
     let mut step = 0;
     let mut refresh_s = 0.0;
+    if let Some(s) = from {
+        let n = ckpt.store.n_params();
+        if s.values.len() != n || s.ema.is_some() != ema.is_some() {
+            return Err(PolicyError::Resume(format!(
+                "the saved training state holds {} parameters{}, the model has {n}{}",
+                s.values.len(),
+                if s.ema.is_some() { " and an EMA" } else { "" },
+                if ema.is_some() { " and an EMA" } else { "" },
+            )));
+        }
+        ckpt.store.values_mut().copy_from_slice(&s.values);
+        opt.restore(s.header.adam_t, &s.m, &s.v)
+            .map_err(PolicyError::Resume)?;
+        ema = s.ema;
+        history = s.history;
+        step = s.header.step;
+        refresh_s = s.header.refresh_s;
+        *rng = s.header.rng.restore()?;
+    }
+    let resumed_at = step;
     while step < cfg.steps {
+        if let (Some(save), Some(f)) = (save.as_mut(), &fingerprint) {
+            if step > resumed_at {
+                let (m, v) = opt.moments();
+                save(&TrainState {
+                    header: crate::resume::Header {
+                        fingerprint: f.clone(),
+                        step,
+                        refresh_s,
+                        adam_t: opt.t,
+                        rng: crate::resume::RngState::of(rng),
+                        n_params: ckpt.store.n_params(),
+                        ema: ema.is_some(),
+                        history_len: history.len(),
+                    },
+                    values: ckpt.store.values().to_vec(),
+                    m: m.to_vec(),
+                    v: v.to_vec(),
+                    ema: ema.clone(),
+                    history: history.clone(),
+                })?;
+            }
+        }
         let round_steps = cfg.refresh_every_steps.min(cfg.steps - step);
         let refresh_started = std::time::Instant::now();
         // 1. features of every demo tick under the current weights, centred by their mean

@@ -543,6 +543,95 @@ fn training_is_bit_identical_for_any_thread_count() {
 }
 
 #[test]
+fn a_resumed_training_ends_bit_identical_to_the_uninterrupted_one() {
+    use checkvla_policy::{train_policy_resumable, PolicyError, TrainState};
+    let demos: Vec<Trajectory> = (0..3).map(|s| synthetic_demo(40 + s, 30)).collect();
+    let cfg = PolicyTrainConfig {
+        model: tiny_model(),
+        steps: 9,
+        batch_size: 5,
+        refresh_every_steps: 3,
+        ema_decay: 0.9,
+        threads: 1,
+        ..Default::default()
+    };
+    let (whole, h_whole) =
+        train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(8)).unwrap();
+    // a run that saves its state at every round start (steps 3 and 6) through bytes
+    let mut saved: Vec<Vec<u8>> = Vec::new();
+    let mut save = |s: &TrainState| -> Result<(), PolicyError> {
+        saved.push(s.to_bytes());
+        Ok(())
+    };
+    let (a, _) = train_policy_resumable(
+        &demos,
+        &cfg,
+        None,
+        None,
+        Some(&mut save),
+        |_| {},
+        &mut ChaCha8Rng::seed_from_u64(8),
+    )
+    .unwrap();
+    assert_eq!(
+        a.store.values(),
+        whole.store.values(),
+        "saving changes nothing"
+    );
+    assert_eq!(saved.len(), 2);
+    // resume from step 3 on another thread count: the same weights and loss history
+    let state = TrainState::from_bytes(&saved[0]).unwrap();
+    assert_eq!(state.step(), 3);
+    let mut first_step = None;
+    let (b, h_b) = train_policy_resumable(
+        &demos,
+        &PolicyTrainConfig {
+            threads: 2,
+            ..cfg.clone()
+        },
+        None,
+        Some(state),
+        None,
+        |p| {
+            first_step.get_or_insert(p.step);
+        },
+        &mut ChaCha8Rng::seed_from_u64(8),
+    )
+    .unwrap();
+    assert_eq!(first_step, Some(4), "the resumed run starts at step 4");
+    assert_eq!(h_b, h_whole);
+    assert_eq!(b.store.values(), whole.store.values());
+    assert_eq!(b.feature_mean, whole.feature_mean);
+    // a state of another run (other seed, other step count) is refused by name
+    for (seed, steps) in [(9, 9), (8, 12)] {
+        let err = train_policy_resumable(
+            &demos,
+            &PolicyTrainConfig {
+                steps,
+                ..cfg.clone()
+            },
+            None,
+            Some(TrainState::from_bytes(&saved[1]).unwrap()),
+            None,
+            |_| {},
+            &mut ChaCha8Rng::seed_from_u64(seed),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("another"), "{err}");
+    }
+    // truncated or foreign bytes are an error, not a panic
+    let s = &saved[1];
+    for bad in [
+        &s[..s.len() - 4],
+        &s[..20],
+        b"not a state at all".as_slice(),
+    ] {
+        assert!(TrainState::from_bytes(bad).is_err());
+    }
+}
+
+#[test]
 fn bad_requests_and_observations_are_errors_not_panics() {
     let mut policy = random_policy(4);
     let mut obs = synthetic_demo(8, 1).observations.remove(0);
