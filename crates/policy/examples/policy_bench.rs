@@ -2,7 +2,10 @@
 //! training throughput (samples/s). Run: `cargo run --release -p checkvla-policy --example
 //! policy_bench [-- D_MODEL D_FF [K]]` (the crate's default sizes without arguments; K consensus
 //! draws per chunk, default 1, in two batches on two threads when K > 1; the shipped policy's
-//! sizes are in assets/checkpoints/policy.json).
+//! sizes are in assets/checkpoints/policy.json). `CONFIG_FROM=assets/checkpoints/policy.json`
+//! takes the whole model configuration from a checkpoint's sidecar instead (every key, the
+//! near-field features and the prediction target included; fresh weights, since the timing does
+//! not depend on their values, and the synthetic observation's proprio width).
 
 use std::time::Instant;
 
@@ -58,13 +61,28 @@ fn main() {
         .skip(1)
         .map(|a| a.parse().expect("arguments: D_MODEL D_FF [K]"))
         .collect();
-    let base = PolicyConfig::default();
-    let cfg = PolicyConfig {
-        proprio_dim: obs.proprio.to_vec().len(),
-        d_model: args.first().copied().unwrap_or(base.d_model),
-        d_ff: args.get(1).copied().unwrap_or(base.d_ff),
-        text_dim: 256,
-        ..base
+    let cfg = match std::env::var_os("CONFIG_FROM") {
+        Some(path) => {
+            let text = std::fs::read_to_string(&path).expect("CONFIG_FROM: a readable sidecar");
+            let v: serde_json::Value = serde_json::from_str(&text).expect("sidecar JSON");
+            let c: PolicyConfig =
+                serde_json::from_value(v["config"].clone()).expect("the sidecar's `config`");
+            println!("model configuration from {}", path.to_string_lossy());
+            PolicyConfig {
+                proprio_dim: obs.proprio.to_vec().len(),
+                ..c
+            }
+        }
+        None => {
+            let base = PolicyConfig::default();
+            PolicyConfig {
+                proprio_dim: obs.proprio.to_vec().len(),
+                d_model: args.first().copied().unwrap_or(base.d_model),
+                d_ff: args.get(1).copied().unwrap_or(base.d_ff),
+                text_dim: 256,
+                ..base
+            }
+        }
     };
     println!("d_model {} d_ff {}", cfg.d_model, cfg.d_ff);
     let ckpt =
