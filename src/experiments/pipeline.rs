@@ -212,14 +212,17 @@ pub fn train_policy_stage(
     std::fs::create_dir_all(state_path.parent().unwrap())?;
     let mut save = |s: &checkvla_policy::TrainState| {
         let tmp = state_path.with_extension("resume.tmp");
+        let err = |what: &str, e: std::io::Error| {
+            checkvla_policy::PolicyError::SaveState(format!("{what}: {e}"))
+        };
         std::fs::write(&tmp, s.to_bytes())
-            .and_then(|_| std::fs::rename(&tmp, &state_path))
-            .map_err(|e| {
-                checkvla_policy::PolicyError::Resume(format!(
-                    "writing {}: {e}",
-                    state_path.display()
-                ))
-            })
+            .map_err(|e| err(&format!("writing {}", tmp.display()), e))?;
+        std::fs::rename(&tmp, &state_path).map_err(|e| {
+            err(
+                &format!("renaming {} to {}", tmp.display(), state_path.display()),
+                e,
+            )
+        })
     };
     let mut bar = stage_progress("train policy", cfg.steps);
     let started = std::time::Instant::now();

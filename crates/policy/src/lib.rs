@@ -108,4 +108,6 @@ pub enum PolicyError {
     NonFiniteOutput,
     #[error("resuming policy training: {0}")]
     Resume(String),
+    #[error("saving the policy training's state: {0}")]
+    SaveState(String),
 }

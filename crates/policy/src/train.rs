@@ -318,7 +318,7 @@ pub fn train_policy_from(
 }
 
 /// The caller's store for [`TrainState`]s: called at the start of every round after the
-/// first; an error ends the training with it.
+/// first; an error (say [`PolicyError::SaveState`]) ends the training with it.
 pub type SaveState<'a> = &'a mut dyn FnMut(&TrainState) -> Result<(), PolicyError>;
 
 /// As [`train_policy_from`], resumable: `save` receives the run's state at the start of every
