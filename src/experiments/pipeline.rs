@@ -270,29 +270,25 @@ pub fn train_policy_stage(
         "policy flow-matching loss",
         &losses,
     )?;
-    // where the training time went (wall clock; not part of the checkpoint or its hash)
+    // where the training time went (wall clock; not part of the checkpoint or its hash); a
+    // resumed run times this process only, rather than mix two runs' clocks
+    let mut timing = serde_json::json!({
+        "steps": cfg.steps,
+        "batch_size": cfg.batch_size,
+        "threads": cfg.threads,
+        "refresh_every_steps": cfg.refresh_every_steps,
+        "demonstrations": demos.len(),
+        "wall_s": wall_s,
+        "round_preparation_s": round_prep_s - earlier_prep_s,
+        "ms_per_step": 1e3 * wall_s / (cfg.steps - resumed_at).max(1) as f64,
+    });
+    if resumed_at > 0 {
+        timing["resumed_at_step"] = resumed_at.into();
+    }
     std::fs::write(
         out.root.join("checkpoints/policy_timing.json"),
-        serde_json::to_string_pretty(&serde_json::json!({
-            "steps": cfg.steps,
-            "batch_size": cfg.batch_size,
-            "threads": cfg.threads,
-            "refresh_every_steps": cfg.refresh_every_steps,
-            "demonstrations": demos.len(),
-            "wall_s": wall_s,
-            "round_preparation_s": round_prep_s,
-            "ms_per_step": 1e3 * wall_s / cfg.steps.max(1) as f64,
-        }))?,
+        serde_json::to_string_pretty(&timing)?,
     )?;
-    if resumed_at > 0 {
-        // the timing covers this process only: say so rather than mix two runs' clocks
-        let p = out.root.join("checkpoints/policy_timing.json");
-        let mut t: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p)?)?;
-        t["resumed_at_step"] = resumed_at.into();
-        t["ms_per_step"] = (1e3 * wall_s / (cfg.steps - resumed_at).max(1) as f64).into();
-        t["round_preparation_s"] = (round_prep_s - earlier_prep_s).into();
-        std::fs::write(&p, serde_json::to_string_pretty(&t)?)?;
-    }
     match std::fs::remove_file(&state_path) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
             return Err(e).with_context(|| format!("removing {}", state_path.display()))
