@@ -98,7 +98,26 @@ pub struct PolicyConfig {
     /// serialised config when empty.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub near_field_scales_m: Vec<f32>,
+    /// Goal-anchored base running sums (needs `cumulative_channels` to hold the forward and
+    /// lateral channels 0 and 1). The flow model sees the base's forward and lateral running
+    /// sums minus a straight path toward an anchor: the entity most relevant to the subtask
+    /// prompt (relevance at least [`ANCHOR_MIN_RELEVANCE`], ties broken by distance to the
+    /// hand), moved this many metres back toward the base along the line of sight (no anchor
+    /// within this distance, or when no such entity is visible). The path reaches the anchor
+    /// at the chunk's last position, linearly in the position. Where a drive ends at a stance
+    /// a fixed distance before its target, the model's target is then nearly the same for
+    /// every target position, and the position itself enters exactly, by the normaliser,
+    /// instead of through what the network reads off the entity tokens. 0: off. Left out of
+    /// the serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero_f32")]
+    pub mobility_anchor_m: f32,
 }
+
+/// Least relevance to the subtask prompt of a mobility anchor's entity
+/// (`PolicyConfig::mobility_anchor_m`).
+pub const ANCHOR_MIN_RELEVANCE: f32 = 0.3;
+/// Largest `PolicyConfig::mobility_anchor_m`.
+pub const MAX_MOBILITY_ANCHOR_M: f32 = 2.0;
 
 /// Most near-field scales a policy may have (`PolicyConfig::near_field_scales_m`).
 pub const MAX_NEAR_FIELD_SCALES: usize = 8;
@@ -135,6 +154,10 @@ impl MobilityFrame {
 }
 
 fn is_zero_f64(x: &f64) -> bool {
+    *x == 0.0
+}
+
+fn is_zero_f32(x: &f32) -> bool {
     *x == 0.0
 }
 
@@ -205,6 +228,7 @@ impl Default for PolicyConfig {
             hide_odometry: false,
             target_slots: 0,
             near_field_scales_m: Vec::new(),
+            mobility_anchor_m: 0.0,
         }
     }
 }
@@ -227,6 +251,10 @@ impl PolicyConfig {
     /// `..state_dim`: mobility `..base_state_dim`, manipulation the rest).
     pub fn state_dim(&self) -> usize {
         self.proprio_dim + 2 * TARGET_SLOT_DIM * self.target_slots
+    }
+    /// The normaliser's goal anchor for this configuration (`mobility_anchor_m`).
+    pub fn anchor(&self) -> Option<crate::normalize::MobilityAnchor> {
+        (self.mobility_anchor_m > 0.0).then(crate::normalize::MobilityAnchor::base_velocity)
     }
     /// Length of the pooled feature F_t: pooled_tokens × d_model.
     pub fn feature_len(&self) -> usize {
@@ -310,6 +338,24 @@ impl PolicyConfig {
             return bad(
                 "near_field_scales_m",
                 "at most 8 scales, each a finite length of at least 0.001 m (e.g. [0.1]; []: none)",
+            );
+        }
+        if !(self.mobility_anchor_m.is_finite()
+            && (0.0..=MAX_MOBILITY_ANCHOR_M).contains(&self.mobility_anchor_m))
+        {
+            return bad(
+                "mobility_anchor_m",
+                "a distance in [0, 2] m (e.g. 0.85; 0: off)",
+            );
+        }
+        if self.mobility_anchor_m > 0.0
+            && (self.action_dim != checkvla_obs::action::DIM
+                || !self.cumulative_channels.contains(&0)
+                || !self.cumulative_channels.contains(&1))
+        {
+            return bad(
+                "mobility_anchor_m",
+                "needs the environment's action layout and cumulative_channels holding the forward and lateral channels 0 and 1 (e.g. cumulative_channels = [0, 1, 2])",
             );
         }
         Ok(())

@@ -89,6 +89,40 @@ fn push_target_slots(out: &mut Vec<f32>, cfg: &PolicyConfig, obs: &Observation, 
     }
 }
 
+/// The anchor point of a chunk that starts at `obs` (`PolicyConfig::mobility_anchor_m`), in
+/// the base frame (x, y): None when the option is off; (0, 0) when no entity is relevant
+/// enough to the subtask prompt or the most relevant one is within the distance already.
+/// An object in the gripper is never the anchor (a carry drives to where it goes).
+pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<[f32; 2]> {
+    let standoff = cfg.mobility_anchor_m;
+    if standoff <= 0.0 {
+        return None;
+    }
+    let sub_v = text::embed_cached(&obs.subtask, cfg.text_dim);
+    let ee = obs.proprio.ee_in_base;
+    let best = obs
+        .entities
+        .iter()
+        .filter(|e| !e.in_gripper)
+        .map(|e| {
+            let rel = text::dot(&text::embed_cached(&e.category, cfg.text_dim), &sub_v);
+            let d2: f32 = (0..3).map(|k| (e.p_in_base[k] - ee[k]).powi(2)).sum();
+            (rel, d2, e)
+        })
+        .filter(|(rel, _, _)| *rel >= crate::config::ANCHOR_MIN_RELEVANCE)
+        .min_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)));
+    let Some((_, _, e)) = best else {
+        return Some([0.0, 0.0]);
+    };
+    let (x, y) = (e.p_in_base[0], e.p_in_base[1]);
+    let d = x.hypot(y);
+    if !(d.is_finite() && d > standoff) {
+        return Some([0.0, 0.0]);
+    }
+    let k = 1.0 - standoff / d;
+    Some([k * x, k * y])
+}
+
 /// Encodes `obs`; errors on a proprio of the wrong length or non-finite values.
 pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsInputs, PolicyError> {
     let mut text_v = Vec::with_capacity(2 * cfg.text_dim);
@@ -493,5 +527,75 @@ mod tests {
         // a non-finite entity is refused even when it is not among the kept tokens
         obs.entities[0].p_in_base[0] = f32::NAN;
         assert!(encode_observation(&cfg, &obs).is_err());
+    }
+
+    #[test]
+    fn the_mobility_anchor_is_the_named_entity_moved_back_along_the_line_of_sight() {
+        let at = |mut e: Entity, p: [f32; 3]| {
+            e.p_in_base = p;
+            e
+        };
+        let mut obs = Observation {
+            entities: vec![
+                at(
+                    ent(EntityKind::FixturePart, "microwave button"),
+                    [1.0, 1.0, 0.9],
+                ),
+                at(
+                    ent(EntityKind::FixturePart, "drawer handle"),
+                    [3.0, 4.0, 0.5],
+                ),
+                at(ent(EntityKind::Object, "cup"), [0.3, -0.2, 0.9]),
+            ],
+            instruction: "open the drawer".into(),
+            subtask: "open the drawer".into(),
+            ..Default::default()
+        };
+        let off = PolicyConfig {
+            text_dim: 256,
+            ..Default::default()
+        };
+        assert_eq!(mobility_anchor(&off, &obs), None);
+        let cfg = PolicyConfig {
+            mobility_anchor_m: 1.0,
+            ..off
+        };
+        // the handle 5 m away, anchored 1 m short of it: 0.8 of the way
+        let a = mobility_anchor(&cfg, &obs).unwrap();
+        assert!(
+            (a[0] - 2.4).abs() < 1e-5 && (a[1] - 3.2).abs() < 1e-5,
+            "{a:?}"
+        );
+        // within the distance: no drive toward it
+        obs.entities[1].p_in_base = [0.6, 0.0, 0.5];
+        assert_eq!(mobility_anchor(&cfg, &obs), Some([0.0, 0.0]));
+        // nothing the subtask names is visible: no anchor
+        obs.subtask = "press the stove knob".into();
+        obs.entities.retain(|e| e.category != "microwave button");
+        assert_eq!(mobility_anchor(&cfg, &obs), Some([0.0, 0.0]));
+        // the object in the gripper is skipped for the place target
+        obs.subtask = "put the cup in the drawer".into();
+        obs.entities[0].p_in_base = [0.0, 3.0, 0.5];
+        obs.entities[1].in_gripper = true;
+        let a = mobility_anchor(&cfg, &obs).unwrap();
+        assert!(a[0].abs() < 1e-5 && (a[1] - 2.0).abs() < 1e-5, "{a:?}");
+        // the anchor needs the forward and lateral running sums, and a sane distance
+        let with = |cumulative: Vec<usize>, m: f32| PolicyConfig {
+            proprio_dim: 20,
+            cumulative_channels: cumulative,
+            mobility_anchor_m: m,
+            ..Default::default()
+        };
+        assert!(with(vec![0, 1, 2], 0.85).validate().is_ok());
+        for bad in [
+            with(vec![], 0.85),
+            with(vec![0, 2], 0.85),
+            with(vec![0, 1], -1.0),
+            with(vec![0, 1], 3.0),
+            with(vec![0, 1], f32::NAN),
+        ] {
+            let err = bad.validate().unwrap_err().to_string();
+            assert!(err.contains("mobility_anchor_m"), "{err}");
+        }
     }
 }

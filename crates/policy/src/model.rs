@@ -1216,6 +1216,7 @@ pub(crate) mod tests {
             prediction: Prediction::Velocity,
             range_scan_rays: 0,
             mobility_frame: Default::default(),
+            mobility_anchor_m: 0.0,
             position_frequencies: 0,
             hide_odometry: false,
             target_slots: 0,

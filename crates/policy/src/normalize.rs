@@ -16,8 +16,38 @@
 //! should still drives in the direction it meant to. The yaw channel itself is unchanged, so
 //! both maps use the same θ_h and are exact inverses up to rounding. Applied before the
 //! running sums.
+//!
+//! Optionally (`anchor`), the forward and lateral running sums are modelled relative to a
+//! straight path toward an anchor point (x, y) in the base frame at the chunk's first position,
+//! which the caller computes from the observation (`encode::mobility_anchor`):
+//! z_h − α_h · x / (d · σ · s_h) with α_h = (h + 1) / H and d the metres a command of 1 drives
+//! the base per tick. The path reaches the anchor at the last position. Both maps take the same
+//! anchor and stay exact inverses.
 
 use serde::{Deserialize, Serialize};
+
+/// Channels and scale of the goal-anchored running sums (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MobilityAnchor {
+    /// forward and lateral velocity channels (both cumulative)
+    pub vx: usize,
+    pub vy: usize,
+    /// metres the base drives per tick at a command of 1 (environment units)
+    pub m_per_unit_tick: f32,
+}
+
+impl MobilityAnchor {
+    /// The action layout of `checkvla_obs::action`: channels 0 and 1 at `BASE_LIN_MPS` m/s
+    /// over ticks of `DT_S`.
+    pub fn base_velocity() -> MobilityAnchor {
+        use checkvla_obs::action::{BASE_LIN_MPS, DT_S};
+        MobilityAnchor {
+            vx: 0,
+            vy: 1,
+            m_per_unit_tick: BASE_LIN_MPS * DT_S,
+        }
+    }
+}
 
 /// Channels and scale of the chunk-frame rotation (see the module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -58,6 +88,9 @@ pub struct ActionNormalizer {
     /// Base velocity commands modelled in the chunk-start frame (None: per-tick base frame).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chunk_frame: Option<ChunkFrame>,
+    /// Forward and lateral running sums modelled relative to a path toward an anchor (None: not).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anchor: Option<MobilityAnchor>,
 }
 
 impl ActionNormalizer {
@@ -86,6 +119,7 @@ impl ActionNormalizer {
             cumulative: Vec::new(),
             cumulative_scale: Vec::new(),
             chunk_frame: None,
+            anchor: None,
         }
     }
 
@@ -94,6 +128,33 @@ impl ActionNormalizer {
     pub fn with_chunk_frame(mut self, frame: Option<ChunkFrame>) -> ActionNormalizer {
         self.chunk_frame = frame;
         self
+    }
+
+    /// Models the forward and lateral running sums relative to a path toward the anchor that
+    /// [`Self::to_model`] and [`Self::from_model`] are given (see the module docs); both channels
+    /// must be cumulative by then.
+    pub fn with_anchor(mut self, anchor: Option<MobilityAnchor>) -> ActionNormalizer {
+        self.anchor = anchor;
+        self
+    }
+
+    /// Adds `sign` × the anchor path to the model-space rows of `chunk` (from position 0).
+    fn shift_anchor(&self, chunk: &mut [f32], anchor: Option<[f32; 2]>, sign: f32) {
+        let (Some(spec), Some(xy)) = (self.anchor, anchor) else {
+            return;
+        };
+        let m = self.mean.len();
+        let horizon = self.cumulative_scale.len();
+        if horizon == 0 || xy == [0.0, 0.0] {
+            return;
+        }
+        for (h, row) in chunk.chunks_exact_mut(m).enumerate().take(horizon) {
+            let alpha = (h + 1) as f32 / horizon as f32;
+            let s = self.cumulative_scale[h];
+            for (c, x) in [(spec.vx, xy[0]), (spec.vy, xy[1])] {
+                row[c] += sign * alpha * x / (spec.m_per_unit_tick * self.std[c] * s);
+            }
+        }
     }
 
     /// Rotates the velocity commands of normalised rows (from chunk position 0) between the
@@ -161,12 +222,14 @@ impl ActionNormalizer {
             cumulative: Vec::new(),
             cumulative_scale: Vec::new(),
             chunk_frame: None,
+            anchor: None,
         }
     }
 
     /// Normalised chunk rows `(n ≤ H, M)` from chunk position 0 → the space the flow model
-    /// works in, in place.
-    pub fn to_model(&self, chunk: &mut [f32]) {
+    /// works in, in place. `anchor`: the anchor point of the chunk's observation, read only by
+    /// a normaliser with an anchor (None there: no anchor visible, the plain running sums).
+    pub fn to_model(&self, chunk: &mut [f32], anchor: Option<[f32; 2]>) {
         self.rotate(chunk, 1.0);
         let m = self.mean.len();
         let rows = chunk.len() / m.max(1);
@@ -177,10 +240,12 @@ impl ActionNormalizer {
                 chunk[h * m + c] = acc / s;
             }
         }
+        self.shift_anchor(chunk, anchor, -1.0);
     }
 
-    /// Inverse of [`Self::to_model`], in place.
-    pub fn from_model(&self, chunk: &mut [f32]) {
+    /// Inverse of [`Self::to_model`] with the same anchor, in place.
+    pub fn from_model(&self, chunk: &mut [f32], anchor: Option<[f32; 2]>) {
+        self.shift_anchor(chunk, anchor, 1.0);
         let m = self.mean.len();
         let rows = chunk.len() / m.max(1);
         for &c in &self.cumulative {
@@ -241,7 +306,7 @@ mod tests {
 
     fn y_full_head(n: &ActionNormalizer, x: &[f32]) -> Vec<f32> {
         let mut y = x.to_vec();
-        n.to_model(&mut y);
+        n.to_model(&mut y, None);
         y[..4].to_vec()
     }
 
@@ -264,7 +329,7 @@ mod tests {
             x.extend([th.cos(), -th.sin(), 0.5]);
         }
         let mut z = x.clone();
-        n.to_model(&mut z);
+        n.to_model(&mut z, None);
         for row in z.chunks(3) {
             assert!(
                 (row[0] - 1.0).abs() < 1e-5 && row[1].abs() < 1e-5,
@@ -291,22 +356,22 @@ mod tests {
             scaled.with_cumulative(&[0, 1, 2], h, chunks.iter().map(|c| &c[..])),
         ] {
             let mut w = y.clone();
-            norm.to_model(&mut w);
+            norm.to_model(&mut w, None);
             assert!(w.iter().zip(&y).any(|(a, b)| (a - b).abs() > 1e-3));
-            norm.from_model(&mut w);
+            norm.from_model(&mut w, None);
             for (a, b) in w.iter().zip(&y) {
                 assert!((a - b).abs() < 1e-5, "{a} vs {b}");
             }
             // a prefix of rows maps like the same rows of the whole chunk
             let mut head = y[..5 * 3].to_vec();
-            norm.to_model(&mut head);
+            norm.to_model(&mut head, None);
             let mut whole = y.clone();
-            norm.to_model(&mut whole);
+            norm.to_model(&mut whole, None);
             assert_eq!(head, whole[..5 * 3]);
         }
         // the default has no rotation at all
         let mut plain = y.clone();
-        ActionNormalizer::identity(3).to_model(&mut plain);
+        ActionNormalizer::identity(3).to_model(&mut plain, None);
         assert_eq!(plain, y);
     }
 
@@ -324,25 +389,92 @@ mod tests {
         // |running sum| at h is h + 1 in every chunk
         assert_eq!(n.cumulative_scale, vec![1.0, 2.0, 3.0, 4.0]);
         let mut z = chunks[0].clone();
-        n.to_model(&mut z);
+        n.to_model(&mut z, None);
         assert_eq!(z, vec![1.0, 0.3, 1.0, -0.2, 1.0, 0.1, 1.0, 0.0]);
         let x = vec![0.5, 0.3, -0.25, -0.2, 1.0, 0.1, -1.0, 0.0];
         let mut y = x.clone();
-        n.to_model(&mut y);
+        n.to_model(&mut y, None);
         assert!((y[2] - 0.125).abs() < 1e-6, "(0.5 − 0.25) / 2: {}", y[2]);
-        n.from_model(&mut y);
+        n.from_model(&mut y, None);
         for (a, b) in x.iter().zip(&y) {
             assert!((a - b).abs() < 1e-6);
         }
         // a shorter prefix of rows maps like the same rows of a whole chunk
         let mut head = x[..4].to_vec();
-        n.to_model(&mut head);
+        n.to_model(&mut head, None);
         assert_eq!(head, y_full_head(&n, &x));
         // no cumulative channels: both maps are the identity
         let plain = ActionNormalizer::identity(2);
         let mut w = x.clone();
-        plain.to_model(&mut w);
-        plain.from_model(&mut w);
+        plain.to_model(&mut w, None);
+        plain.from_model(&mut w, None);
         assert_eq!(w, x);
+    }
+
+    #[test]
+    fn an_anchor_makes_a_drive_to_it_zero_and_both_maps_stay_inverses() {
+        // M = 3 (forward, lateral, yaw), H = 10, 0.05 m per tick at a command of 1
+        let h = 10;
+        let spec = MobilityAnchor {
+            vx: 0,
+            vy: 1,
+            m_per_unit_tick: 0.05,
+        };
+        let scaled = ActionNormalizer {
+            mean: vec![0.0, 0.0, 0.1],
+            std: vec![0.5, 0.25, 0.6],
+            ..ActionNormalizer::identity(3)
+        };
+        let chunks: Vec<Vec<f32>> = (0..6)
+            .map(|i| {
+                (0..h * 3)
+                    .map(|j| ((i * 7 + j * 3) % 5) as f32 * 0.3 - 0.6)
+                    .collect()
+            })
+            .collect();
+        let n = scaled
+            .clone()
+            .with_cumulative(&[0, 1, 2], h, chunks.iter().map(|c| &c[..]))
+            .with_anchor(Some(spec));
+        // a constant drive of (0.4, -0.2) per unit command for H ticks reaches
+        // (0.4, -0.2) × 0.05 × H m: exactly the anchor's straight path
+        let anchor = [0.4 * 0.05 * h as f32, -0.2 * 0.05 * h as f32];
+        let mut x: Vec<f32> = (0..h).flat_map(|_| [0.4, -0.2, 0.3]).collect();
+        n.normalize(&mut x);
+        let mut z = x.clone();
+        n.to_model(&mut z, Some(anchor));
+        for row in z.chunks(3) {
+            assert!(row[0].abs() < 1e-5 && row[1].abs() < 1e-5, "{row:?}");
+        }
+        // without an anchor (none visible) the same chunk keeps its plain running sums
+        let mut plain = x.clone();
+        n.to_model(&mut plain, None);
+        assert!(plain[3 * (h - 1)] > 1.0, "{plain:?}");
+        let mut zero = x.clone();
+        n.to_model(&mut zero, Some([0.0, 0.0]));
+        assert_eq!(zero, plain);
+        // the yaw channel is untouched by the anchor
+        assert_eq!(z[3 * (h - 1) + 2], plain[3 * (h - 1) + 2]);
+        // exact inverses for any chunk and anchor, on prefixes too
+        let y = chunks[3].clone();
+        for a in [Some([1.3, -0.7]), Some([0.0, 2.0]), None] {
+            let mut w = y.clone();
+            n.to_model(&mut w, a);
+            n.from_model(&mut w, a);
+            for (p, q) in w.iter().zip(&y) {
+                assert!((p - q).abs() < 1e-5, "{p} vs {q}");
+            }
+            let mut head = y[..4 * 3].to_vec();
+            n.to_model(&mut head, a);
+            let mut whole = y.clone();
+            n.to_model(&mut whole, a);
+            assert_eq!(head, whole[..4 * 3]);
+        }
+        // a normaliser without an anchor ignores the one it is given
+        let mut w = y.clone();
+        scaled.to_model(&mut w, Some([1.0, 1.0]));
+        let mut v = y.clone();
+        scaled.to_model(&mut v, None);
+        assert_eq!(w, v);
     }
 }

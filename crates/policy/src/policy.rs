@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::PolicyCheckpoint;
 use crate::detectors::{flow_path_variance, mc_action_entropy, sampling_disagreement};
-use crate::encode::encode_observation;
+use crate::encode::{encode_observation, mobility_anchor};
 use crate::model::{BankTokens, ExpertActs, ModelActs, PolicyModel, PrefixActs};
 use crate::normalize::ActionNormalizer;
 use crate::sampler::{
@@ -338,6 +338,7 @@ impl CheckVlaPolicy {
         let cfg = &self.model.cfg;
         let (h, m) = (cfg.horizon, cfg.action_dim);
         let inputs = encode_observation(cfg, obs)?;
+        let anchor = mobility_anchor(cfg, obs);
         let p = self.store.params();
         self.model
             .prefix_forward(&p, &mut self.acts.prefix, &inputs, bank)?;
@@ -349,7 +350,7 @@ impl CheckVlaPolicy {
         }
         self.normalizer.normalize(&mut reference);
         // the remaining reference's rows: running sums from the chunk's first position
-        self.normalizer.to_model(&mut reference);
+        self.normalizer.to_model(&mut reference, anchor);
         let guidance = Guidance {
             reference: &reference,
             reference_len: req.reference_len,
@@ -410,7 +411,7 @@ impl CheckVlaPolicy {
         for n in &extra_noise {
             let mut path = FlowPath::default();
             let mut s = integrate(&mut field, n, h, m, guidance, sampler, Some(&mut path))?;
-            self.normalizer.from_model(&mut s);
+            self.normalizer.from_model(&mut s, anchor);
             samples.push(s);
             paths.push(path);
         }
@@ -420,7 +421,7 @@ impl CheckVlaPolicy {
             .iter_mut()
             .filter(|y| y.iter().all(|x| x.is_finite()))
         {
-            self.normalizer.from_model(y);
+            self.normalizer.from_model(y, anchor);
             self.normalizer.denormalize(y);
             for a in y.iter_mut() {
                 *a = a.clamp(-1.0, 1.0);

@@ -19,7 +19,7 @@ use rayon::prelude::*;
 
 use crate::checkpoint::PolicyCheckpoint;
 use crate::config::{PolicyConfig, PolicyTrainConfig, TimeSampling};
-use crate::encode::encode_observation;
+use crate::encode::{encode_observation, mobility_anchor};
 use crate::model::{BankTokens, FlowTarget, ModelActs, PolicyModel};
 use crate::normalize::ActionNormalizer;
 use crate::resume::TrainState;
@@ -466,7 +466,9 @@ pub fn train_policy_resumable(
                 .step_by(8)
                 .map(move |t| chunk_target(na, t, h, m))
         });
-        normalizer = normalizer.with_cumulative(&mc.cumulative_channels, h, windows);
+        normalizer = normalizer
+            .with_cumulative(&mc.cumulative_channels, h, windows)
+            .with_anchor(mc.anchor());
     }
 
     let mut ckpt = match init {
@@ -664,9 +666,10 @@ pub fn train_policy_resumable(
                         let mut loss = 0.0;
                         for s in group {
                             let d = &demos[s.traj];
-                            let inputs = encode_observation(mc, &d.observations[s.tick])?;
+                            let obs = &d.observations[s.tick];
+                            let inputs = encode_observation(mc, obs)?;
                             let mut target = chunk_target(&norm_actions[s.traj], s.tick, h, m);
-                            normalizer.to_model(&mut target);
+                            normalizer.to_model(&mut target, mobility_anchor(mc, obs));
                             let fts: Vec<FlowTarget> = s
                                 .flows
                                 .iter()

@@ -143,17 +143,19 @@ fn random_policy_ckpt(cumulative: &[usize]) -> PolicyCheckpoint {
 }
 
 fn random_policy_ckpt_seeded(seed: u64, cumulative: &[usize]) -> PolicyCheckpoint {
-    random_policy_ckpt_framed(seed, cumulative, MobilityFrame::Base)
+    random_policy_ckpt_framed(seed, cumulative, MobilityFrame::Base, 0.0)
 }
 
 fn random_policy_ckpt_framed(
     seed: u64,
     cumulative: &[usize],
     frame: MobilityFrame,
+    anchor_m: f32,
 ) -> PolicyCheckpoint {
     let cfg = PolicyConfig {
         cumulative_channels: cumulative.to_vec(),
         mobility_frame: frame,
+        mobility_anchor_m: anchor_m,
         ..small_config(proprio_dim())
     };
     let mut rng = ChaCha8Rng::seed_from_u64(seed + 1000);
@@ -166,7 +168,8 @@ fn random_policy_ckpt_framed(
         ..ActionNormalizer::identity(M)
     }
     .with_chunk_frame(frame.chunk_frame())
-    .with_cumulative(cumulative, 50, chunks.iter().map(Vec::as_slice));
+    .with_cumulative(cumulative, 50, chunks.iter().map(Vec::as_slice))
+    .with_anchor(cfg.anchor());
     PolicyCheckpoint::init(&cfg, normalizer, &mut ChaCha8Rng::seed_from_u64(seed)).unwrap()
 }
 
@@ -208,12 +211,14 @@ fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() 
         Prediction::Velocity,
         LossWeighting::Uniform,
         MobilityFrame::Base,
+        0.0,
     );
     train_and_check_against_the_mean_action(
         &[0, 1, 2],
         Prediction::Velocity,
         LossWeighting::Uniform,
         MobilityFrame::Base,
+        0.0,
     );
     // heads that predict the clean chunk, trained on the implied chunk's squared error
     train_and_check_against_the_mean_action(
@@ -221,6 +226,7 @@ fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() 
         Prediction::Sample,
         LossWeighting::Sample,
         MobilityFrame::Base,
+        0.0,
     );
     // base velocity commands modelled in the chunk-start frame
     train_and_check_against_the_mean_action(
@@ -228,6 +234,15 @@ fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() 
         Prediction::Velocity,
         LossWeighting::Uniform,
         MobilityFrame::Chunk,
+        0.0,
+    );
+    // base running sums relative to a straight path toward the apple
+    train_and_check_against_the_mean_action(
+        &[0, 1, 2],
+        Prediction::Velocity,
+        LossWeighting::Uniform,
+        MobilityFrame::Base,
+        0.3,
     );
 }
 
@@ -236,6 +251,7 @@ fn train_and_check_against_the_mean_action(
     prediction: Prediction,
     loss_weighting: LossWeighting,
     mobility_frame: MobilityFrame,
+    anchor_m: f32,
 ) {
     let demos: Vec<Trajectory> = (0..24).map(|s| synthetic_demo(100 + s, 60)).collect();
     let held_out: Vec<Trajectory> = (0..6).map(|s| synthetic_demo(900 + s, 60)).collect();
@@ -244,6 +260,7 @@ fn train_and_check_against_the_mean_action(
             cumulative_channels: cumulative.to_vec(),
             prediction,
             mobility_frame,
+            mobility_anchor_m: anchor_m,
             ..small_config(0)
         },
         loss_weighting,
@@ -338,7 +355,7 @@ fn train_and_check_against_the_mean_action(
         mse_policy < margin * mse_mean,
         "policy MSE {mse_policy:.4} should beat the mean-action baseline {mse_mean:.4}"
     );
-    eprintln!("cumulative {cumulative:?}, {mobility_frame:?} frame: held-out chunk MSE: policy {mse_policy:.4}, mean-action {mse_mean:.4}; loss {head:.3} -> {tail:.3}");
+    eprintln!("cumulative {cumulative:?}, {mobility_frame:?} frame, anchor {anchor_m} m: held-out chunk MSE: policy {mse_policy:.4}, mean-action {mse_mean:.4}; loss {head:.3} -> {tail:.3}");
 }
 
 #[test]
@@ -347,12 +364,22 @@ fn hard_prefix_is_bit_exact_and_weight_one_reproduces_the_reference() {
     for (cumulative, tol) in [(&[][..], 1e-5f32), (&[0, 1, 2, 3, 4, 5, 6, 7, 9][..], 1e-4)] {
         check_hard_prefix_and_weight_one(random_policy_with(1, cumulative), tol);
         // base velocities modelled in the chunk-start frame, alone and under running sums
-        let framed = random_policy_ckpt_framed(1, cumulative, MobilityFrame::Chunk);
+        let framed = random_policy_ckpt_framed(1, cumulative, MobilityFrame::Chunk, 0.0);
         check_hard_prefix_and_weight_one(
             CheckVlaPolicy::new(framed, PolicyRuntimeConfig::default()).unwrap(),
             tol,
         );
     }
+    // base running sums relative to a path toward the apple (the synthetic observation's
+    // anchor lies 0.2 m short of it)
+    let anchored = random_policy_ckpt_framed(1, &[0, 1, 2], MobilityFrame::Base, 0.2);
+    let obs = synthetic_demo(5, 1).observations.remove(0);
+    let a = checkvla_policy::encode::mobility_anchor(&anchored.config, &obs).unwrap();
+    assert!(a[0].hypot(a[1]) > 0.1, "the apple is the anchor: {a:?}");
+    check_hard_prefix_and_weight_one(
+        CheckVlaPolicy::new(anchored, PolicyRuntimeConfig::default()).unwrap(),
+        1e-4,
+    );
 }
 
 fn check_hard_prefix_and_weight_one(mut policy: CheckVlaPolicy, tol: f32) {
