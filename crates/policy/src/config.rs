@@ -98,24 +98,27 @@ pub struct PolicyConfig {
     /// serialised config when empty.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub near_field_scales_m: Vec<f32>,
-    /// Goal-anchored base running sums (needs `cumulative_channels` to hold the forward and
-    /// lateral channels 0 and 1). The flow model sees the base's forward and lateral running
-    /// sums minus a straight path toward an anchor: the entity most relevant to the subtask
-    /// prompt (relevance at least [`ANCHOR_MIN_RELEVANCE`], ties broken by distance to the
-    /// hand), moved this many metres back toward the base along the line of sight (no anchor
-    /// within this distance, or when no such entity is visible). The path reaches the anchor
-    /// at the chunk's last position, linearly in the position. Where a drive ends at a stance
-    /// a fixed distance before its target, the model's target is then nearly the same for
-    /// every target position, and the position itself enters exactly, by the normaliser,
-    /// instead of through what the network reads off the entity tokens. 0: off. Left out of
-    /// the serialised config when 0.
+    /// Goal-anchored base running sums (needs `cumulative_channels` to hold the base's
+    /// channels 0, 1 and 2, and `mobility_frame = "chunk"`, under which those sums are the
+    /// base's position and heading change in the chunk-start frame). The flow model sees them
+    /// minus a drive toward an anchor pose (`encode::mobility_anchor`): a stance this many
+    /// metres before the subtask's target entity (the named object, else the named fixture
+    /// part), facing the fixture that holds it; none while the gripper holds an object. The
+    /// path drives straight at the base's full speed and turns at its full rate, stopping at
+    /// the anchor, as the expert's drives do. Where a drive ends at such a stance, the model's
+    /// target is then nearly the same for every target position, and the position itself
+    /// enters exactly, by the normaliser, instead of through what the network reads off the
+    /// entity tokens. 0: off. Left out of the serialised config when 0.
     #[serde(skip_serializing_if = "is_zero_f32")]
     pub mobility_anchor_m: f32,
 }
 
-/// Least relevance to the subtask prompt of a mobility anchor's entity
+/// Least relevance to the subtask prompt of a mobility anchor's fixture part
 /// (`PolicyConfig::mobility_anchor_m`).
 pub const ANCHOR_MIN_RELEVANCE: f32 = 0.3;
+/// Least relevance to the subtask prompt of a mobility anchor's object: a whole pick-and-place
+/// sentence gives the object's one word about 0.2, distractor objects about 0.
+pub const ANCHOR_MIN_OBJECT_RELEVANCE: f32 = 0.1;
 /// Largest `PolicyConfig::mobility_anchor_m`.
 pub const MAX_MOBILITY_ANCHOR_M: f32 = 2.0;
 
@@ -350,12 +353,12 @@ impl PolicyConfig {
         }
         if self.mobility_anchor_m > 0.0
             && (self.action_dim != checkvla_obs::action::DIM
-                || !self.cumulative_channels.contains(&0)
-                || !self.cumulative_channels.contains(&1))
+                || self.mobility_frame != MobilityFrame::Chunk
+                || !(0..3).all(|c| self.cumulative_channels.contains(&c)))
         {
             return bad(
                 "mobility_anchor_m",
-                "needs the environment's action layout and cumulative_channels holding the forward and lateral channels 0 and 1 (e.g. cumulative_channels = [0, 1, 2])",
+                "needs the environment's action layout, the base's running sums (cumulative_channels holding 0, 1 and 2) and mobility_frame = \"chunk\", where those sums are where the base will be",
             );
         }
         Ok(())

@@ -5,6 +5,7 @@
 use checkvla_obs::{EntityKind, Observation, Seen};
 
 use crate::config::PolicyConfig;
+use crate::normalize::Anchor;
 use crate::text;
 use crate::PolicyError;
 
@@ -89,38 +90,90 @@ fn push_target_slots(out: &mut Vec<f32>, cfg: &PolicyConfig, obs: &Observation, 
     }
 }
 
-/// The anchor point of a chunk that starts at `obs` (`PolicyConfig::mobility_anchor_m`), in
-/// the base frame (x, y): None when the option is off; (0, 0) when no entity is relevant
-/// enough to the subtask prompt or the most relevant one is within the distance already.
-/// An object in the gripper is never the anchor (a carry drives to where it goes).
-pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<[f32; 2]> {
+/// The anchor pose of a chunk that starts at `obs` (`PolicyConfig::mobility_anchor_m`): a
+/// stance in the base frame, (x, y) and heading. None when the option is off.
+///
+/// The target is the visible object most relevant to the subtask prompt when its relevance is
+/// at least [`crate::config::ANCHOR_MIN_OBJECT_RELEVANCE`] (the object a pick drives to), else
+/// the fixture part most relevant to it with at least [`crate::config::ANCHOR_MIN_RELEVANCE`]
+/// (ties: nearest to the hand). The stance faces the fixture whose footprint holds the target
+/// (the largest such: the counter under an object, the sink itself), heading = its yaw + π,
+/// and stands `mobility_anchor_m` before the target along that heading, as the expert's pick
+/// and navigation stances do. (0, 0, 0), no anchor: while the gripper holds an object (the
+/// hashed prompt does not tell a place's destination from its source), when no entity is
+/// relevant enough, or when no fixture's footprint holds the target.
+pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> {
     let standoff = cfg.mobility_anchor_m;
     if standoff <= 0.0 {
         return None;
     }
+    if obs.entities.iter().any(|e| e.in_gripper) {
+        return Some([0.0; 3]);
+    }
     let sub_v = text::embed_cached(&obs.subtask, cfg.text_dim);
     let ee = obs.proprio.ee_in_base;
-    let best = obs
+    let best = |kind: EntityKind, min_rel: f32| {
+        obs.entities
+            .iter()
+            .filter(|e| e.kind == kind)
+            .map(|e| {
+                let rel = text::dot(&text::embed_cached(&e.category, cfg.text_dim), &sub_v);
+                let d2: f32 = (0..3).map(|k| (e.p_in_base[k] - ee[k]).powi(2)).sum();
+                (rel, d2, e)
+            })
+            .filter(|(rel, _, _)| *rel >= min_rel)
+            .min_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)))
+            .map(|(_, _, e)| e)
+    };
+    let target = best(
+        EntityKind::Object,
+        crate::config::ANCHOR_MIN_OBJECT_RELEVANCE,
+    )
+    .or_else(|| best(EntityKind::FixturePart, crate::config::ANCHOR_MIN_RELEVANCE));
+    let Some(target) = target else {
+        return Some([0.0; 3]);
+    };
+    let (tx, ty) = (target.p_in_base[0], target.p_in_base[1]);
+    let holder = obs
         .entities
         .iter()
-        .filter(|e| !e.in_gripper)
-        .map(|e| {
-            let rel = text::dot(&text::embed_cached(&e.category, cfg.text_dim), &sub_v);
-            let d2: f32 = (0..3).map(|k| (e.p_in_base[k] - ee[k]).powi(2)).sum();
-            (rel, d2, e)
+        .filter(|e| {
+            e.kind == EntityKind::FixturePart
+                && e.half_size[0].min(e.half_size[1]) >= ANCHOR_MIN_HOLDER_HALF_M
         })
-        .filter(|(rel, _, _)| *rel >= crate::config::ANCHOR_MIN_RELEVANCE)
-        .min_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)));
-    let Some((_, _, e)) = best else {
-        return Some([0.0, 0.0]);
+        .filter(|e| {
+            let (dx, dy) = (tx - e.p_in_base[0], ty - e.p_in_base[1]);
+            let (s, c) = e.yaw_in_base.sin_cos();
+            let (lx, ly) = (c * dx + s * dy, -s * dx + c * dy);
+            lx.abs() <= e.half_size[0] + ANCHOR_FOOTPRINT_MARGIN_M
+                && ly.abs() <= e.half_size[1] + ANCHOR_FOOTPRINT_MARGIN_M
+        })
+        .max_by(|a, b| {
+            (a.half_size[0] * a.half_size[1]).total_cmp(&(b.half_size[0] * b.half_size[1]))
+        });
+    let Some(holder) = holder else {
+        return Some([0.0; 3]);
     };
-    let (x, y) = (e.p_in_base[0], e.p_in_base[1]);
-    let d = x.hypot(y);
-    if !(d.is_finite() && d > standoff) {
-        return Some([0.0, 0.0]);
+    let heading = wrap_angle(holder.yaw_in_base + std::f32::consts::PI);
+    let (s, c) = heading.sin_cos();
+    let pose = [tx - standoff * c, ty - standoff * s, heading];
+    if pose.iter().all(|x| x.is_finite()) {
+        Some(pose)
+    } else {
+        Some([0.0; 3])
     }
-    let k = 1.0 - standoff / d;
-    Some([k * x, k * y])
+}
+
+/// Margin around a fixture's footprint within which it holds an anchor's target, m.
+const ANCHOR_FOOTPRINT_MARGIN_M: f32 = 0.02;
+/// Least half-width of a fixture that an anchor's stance faces, m: a station (counter, sink,
+/// stove, microwave), not a handle, knob or button, whose yaw turns with its door.
+const ANCHOR_MIN_HOLDER_HALF_M: f32 = 0.15;
+
+/// `a` wrapped into [−π, π).
+fn wrap_angle(a: f32) -> f32 {
+    use std::f32::consts::{PI, TAU};
+    (a + PI).rem_euclid(TAU) - PI
 }
 
 /// Encodes `obs`; errors on a proprio of the wrong length or non-finite values.
@@ -228,7 +281,7 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::TARGET_SLOT_DIM;
+    use crate::config::{MobilityFrame, TARGET_SLOT_DIM};
     use checkvla_obs::{Entity, Proprio};
 
     fn ent(kind: EntityKind, category: &str) -> Entity {
@@ -530,25 +583,35 @@ mod tests {
     }
 
     #[test]
-    fn the_mobility_anchor_is_the_named_entity_moved_back_along_the_line_of_sight() {
-        let at = |mut e: Entity, p: [f32; 3]| {
-            e.p_in_base = p;
-            e
+    fn the_mobility_anchor_is_a_stance_facing_the_fixture_that_holds_the_named_target() {
+        let at = |kind, category: &str, p: [f32; 2], yaw: f32, half: [f32; 2]| Entity {
+            p_in_base: [p[0], p[1], 0.9],
+            yaw_in_base: yaw,
+            half_size: [half[0], half[1], 0.02],
+            ..ent(kind, category)
         };
+        use std::f32::consts::{FRAC_PI_2, PI};
         let mut obs = Observation {
             entities: vec![
                 at(
-                    ent(EntityKind::FixturePart, "microwave button"),
-                    [1.0, 1.0, 0.9],
+                    EntityKind::FixturePart,
+                    "counter",
+                    [2.0, 0.0],
+                    PI,
+                    [0.3, 0.5],
                 ),
+                at(EntityKind::Object, "cup", [2.1, 0.2], 0.4, [0.04, 0.04]),
+                at(EntityKind::Object, "plate", [-1.0, 0.0], 0.0, [0.1, 0.1]),
                 at(
-                    ent(EntityKind::FixturePart, "drawer handle"),
-                    [3.0, 4.0, 0.5],
+                    EntityKind::FixturePart,
+                    "sink",
+                    [1.5, -1.0],
+                    FRAC_PI_2,
+                    [0.2, 0.3],
                 ),
-                at(ent(EntityKind::Object, "cup"), [0.3, -0.2, 0.9]),
             ],
-            instruction: "open the drawer".into(),
-            subtask: "open the drawer".into(),
+            instruction: "pick the cup from the counter and place it in the sink".into(),
+            subtask: "pick the cup from the counter and place it in the sink".into(),
             ..Default::default()
         };
         let off = PolicyConfig {
@@ -557,37 +620,55 @@ mod tests {
         };
         assert_eq!(mobility_anchor(&off, &obs), None);
         let cfg = PolicyConfig {
-            mobility_anchor_m: 1.0,
+            mobility_anchor_m: 0.6,
             ..off
         };
-        // the handle 5 m away, anchored 1 m short of it: 0.8 of the way
+        let close = |a: Anchor, b: Anchor| a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5);
+        // the named cup, on a counter whose front faces the base: stand 0.6 m before it
         let a = mobility_anchor(&cfg, &obs).unwrap();
-        assert!(
-            (a[0] - 2.4).abs() < 1e-5 && (a[1] - 3.2).abs() < 1e-5,
-            "{a:?}"
+        assert!(close(a, [1.5, 0.2, 0.0]), "{a:?}");
+        // a counter turned by a quarter: the stance turns with it
+        obs.entities[0] = at(
+            EntityKind::FixturePart,
+            "counter",
+            [0.0, 2.0],
+            -FRAC_PI_2,
+            [0.3, 0.5],
         );
-        // within the distance: no drive toward it
-        obs.entities[1].p_in_base = [0.6, 0.0, 0.5];
-        assert_eq!(mobility_anchor(&cfg, &obs), Some([0.0, 0.0]));
-        // nothing the subtask names is visible: no anchor
-        obs.subtask = "press the stove knob".into();
-        obs.entities.retain(|e| e.category != "microwave button");
-        assert_eq!(mobility_anchor(&cfg, &obs), Some([0.0, 0.0]));
-        // the object in the gripper is skipped for the place target
-        obs.subtask = "put the cup in the drawer".into();
-        obs.entities[0].p_in_base = [0.0, 3.0, 0.5];
-        obs.entities[1].in_gripper = true;
+        obs.entities[1].p_in_base = [0.1, 2.1, 0.9];
         let a = mobility_anchor(&cfg, &obs).unwrap();
-        assert!(a[0].abs() < 1e-5 && (a[1] - 2.0).abs() < 1e-5, "{a:?}");
-        // the anchor needs the forward and lateral running sums, and a sane distance
+        assert!(close(a, [0.1, 1.5, FRAC_PI_2]), "{a:?}");
+        // off every footprint: no anchor
+        obs.entities[1].p_in_base = [0.9, 2.1, 0.9];
+        assert_eq!(mobility_anchor(&cfg, &obs), Some([0.0; 3]));
+        // no anchor while the gripper holds an object
+        obs.entities[1].p_in_base = [0.1, 2.1, 0.9];
+        obs.entities[1].in_gripper = true;
+        assert_eq!(mobility_anchor(&cfg, &obs), Some([0.0; 3]));
+        // a named fixture part holds itself: the sink, whose front faces -y
+        obs.entities[1].in_gripper = false;
+        obs.subtask = "go to the sink".into();
+        let a = mobility_anchor(&cfg, &obs).unwrap();
+        assert!(close(a, [1.5, -0.4, -FRAC_PI_2]), "{a:?}");
+        // nothing the subtask names is visible: no anchor
+        obs.subtask = "press the microwave button".into();
+        assert_eq!(mobility_anchor(&cfg, &obs), Some([0.0; 3]));
+        // the anchor needs the base's running sums in the chunk frame, and a sane distance
         let with = |cumulative: Vec<usize>, m: f32| PolicyConfig {
             proprio_dim: 20,
             cumulative_channels: cumulative,
             mobility_anchor_m: m,
+            mobility_frame: MobilityFrame::Chunk,
             ..Default::default()
         };
         assert!(with(vec![0, 1, 2], 0.85).validate().is_ok());
+        let base_frame = PolicyConfig {
+            mobility_frame: MobilityFrame::Base,
+            ..with(vec![0, 1, 2], 0.85)
+        };
         for bad in [
+            base_frame,
+            with(vec![0, 1], 0.85),
             with(vec![], 0.85),
             with(vec![0, 2], 0.85),
             with(vec![0, 1], -1.0),

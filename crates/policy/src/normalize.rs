@@ -17,34 +17,44 @@
 //! both maps use the same θ_h and are exact inverses up to rounding. Applied before the
 //! running sums.
 //!
-//! Optionally (`anchor`), the forward and lateral running sums are modelled relative to a
-//! straight path toward an anchor point (x, y) in the base frame at the chunk's first position,
-//! which the caller computes from the observation (`encode::mobility_anchor`):
-//! z_h − α_h · x / (d · σ · s_h) with α_h = (h + 1) / H and d the metres a command of 1 drives
-//! the base per tick. The path reaches the anchor at the last position. Both maps take the same
+//! Optionally (`anchor`), the base's running sums are modelled relative to a drive toward an
+//! anchor pose (x, y, heading) in the chunk-start frame, which the caller computes from the
+//! observation (`encode::mobility_anchor`). With the chunk frame the forward and lateral sums
+//! are where the base will be in that frame, and the yaw sum is its heading change, so the
+//! anchor path is: z_h − α_h · x / (d · σ · s_h) with d the metres a command of 1 drives the
+//! base per tick and α_h = min(1, (h + 1) · d / |(x, y)|), a straight drive at the full command
+//! that stops at the anchor; the heading likewise, at the full yaw rate. Both maps take the same
 //! anchor and stay exact inverses.
 
 use serde::{Deserialize, Serialize};
 
+/// An anchor pose of the chunk-start frame: x, y (m), heading (rad).
+pub type Anchor = [f32; 3];
+
 /// Channels and scale of the goal-anchored running sums (see the module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MobilityAnchor {
-    /// forward and lateral velocity channels (both cumulative)
+    /// forward, lateral velocity and yaw-rate channels (all cumulative)
     pub vx: usize,
     pub vy: usize,
+    pub yaw: usize,
     /// metres the base drives per tick at a command of 1 (environment units)
     pub m_per_unit_tick: f32,
+    /// heading change per tick at a yaw command of 1, rad
+    pub rad_per_unit_tick: f32,
 }
 
 impl MobilityAnchor {
-    /// The action layout of `checkvla_obs::action`: channels 0 and 1 at `BASE_LIN_MPS` m/s
-    /// over ticks of `DT_S`.
+    /// The action layout of `checkvla_obs::action`: channels 0 and 1 at `BASE_LIN_MPS` m/s,
+    /// channel 2 at `BASE_YAW_RADPS`, over ticks of `DT_S`.
     pub fn base_velocity() -> MobilityAnchor {
-        use checkvla_obs::action::{BASE_LIN_MPS, DT_S};
+        use checkvla_obs::action::{BASE_LIN_MPS, BASE_YAW_RADPS, DT_S};
         MobilityAnchor {
             vx: 0,
             vy: 1,
+            yaw: 2,
             m_per_unit_tick: BASE_LIN_MPS * DT_S,
+            rad_per_unit_tick: BASE_YAW_RADPS * DT_S,
         }
     }
 }
@@ -88,7 +98,7 @@ pub struct ActionNormalizer {
     /// Base velocity commands modelled in the chunk-start frame (None: per-tick base frame).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chunk_frame: Option<ChunkFrame>,
-    /// Forward and lateral running sums modelled relative to a path toward an anchor (None: not).
+    /// Base running sums modelled relative to a drive toward an anchor pose (None: not).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub anchor: Option<MobilityAnchor>,
 }
@@ -130,29 +140,36 @@ impl ActionNormalizer {
         self
     }
 
-    /// Models the forward and lateral running sums relative to a path toward the anchor that
-    /// [`Self::to_model`] and [`Self::from_model`] are given (see the module docs); both channels
-    /// must be cumulative by then.
+    /// Models the base's running sums relative to a drive toward the anchor pose that
+    /// [`Self::to_model`] and [`Self::from_model`] are given (see the module docs); the three
+    /// channels must be cumulative by then.
     pub fn with_anchor(mut self, anchor: Option<MobilityAnchor>) -> ActionNormalizer {
         self.anchor = anchor;
         self
     }
 
     /// Adds `sign` × the anchor path to the model-space rows of `chunk` (from position 0).
-    fn shift_anchor(&self, chunk: &mut [f32], anchor: Option<[f32; 2]>, sign: f32) {
-        let (Some(spec), Some(xy)) = (self.anchor, anchor) else {
+    fn shift_anchor(&self, chunk: &mut [f32], anchor: Option<Anchor>, sign: f32) {
+        let (Some(spec), Some(pose)) = (self.anchor, anchor) else {
             return;
         };
         let m = self.mean.len();
         let horizon = self.cumulative_scale.len();
-        if horizon == 0 || xy == [0.0, 0.0] {
-            return;
-        }
+        let dist = pose[0].hypot(pose[1]);
+        let turn = pose[2].abs();
         for (h, row) in chunk.chunks_exact_mut(m).enumerate().take(horizon) {
-            let alpha = (h + 1) as f32 / horizon as f32;
             let s = self.cumulative_scale[h];
-            for (c, x) in [(spec.vx, xy[0]), (spec.vy, xy[1])] {
-                row[c] += sign * alpha * x / (spec.m_per_unit_tick * self.std[c] * s);
+            let ticks = (h + 1) as f32;
+            if dist > 0.0 {
+                let alpha = (ticks * spec.m_per_unit_tick / dist).min(1.0);
+                for (c, x) in [(spec.vx, pose[0]), (spec.vy, pose[1])] {
+                    row[c] += sign * alpha * x / (spec.m_per_unit_tick * self.std[c] * s);
+                }
+            }
+            if turn > 0.0 {
+                let beta = (ticks * spec.rad_per_unit_tick / turn).min(1.0);
+                let c = spec.yaw;
+                row[c] += sign * beta * pose[2] / (spec.rad_per_unit_tick * self.std[c] * s);
             }
         }
     }
@@ -227,9 +244,9 @@ impl ActionNormalizer {
     }
 
     /// Normalised chunk rows `(n ≤ H, M)` from chunk position 0 → the space the flow model
-    /// works in, in place. `anchor`: the anchor point of the chunk's observation, read only by
+    /// works in, in place. `anchor`: the anchor pose of the chunk's observation, read only by
     /// a normaliser with an anchor (None there: no anchor visible, the plain running sums).
-    pub fn to_model(&self, chunk: &mut [f32], anchor: Option<[f32; 2]>) {
+    pub fn to_model(&self, chunk: &mut [f32], anchor: Option<Anchor>) {
         self.rotate(chunk, 1.0);
         let m = self.mean.len();
         let rows = chunk.len() / m.max(1);
@@ -244,7 +261,7 @@ impl ActionNormalizer {
     }
 
     /// Inverse of [`Self::to_model`] with the same anchor, in place.
-    pub fn from_model(&self, chunk: &mut [f32], anchor: Option<[f32; 2]>) {
+    pub fn from_model(&self, chunk: &mut [f32], anchor: Option<Anchor>) {
         self.shift_anchor(chunk, anchor, 1.0);
         let m = self.mean.len();
         let rows = chunk.len() / m.max(1);
@@ -413,15 +430,17 @@ mod tests {
 
     #[test]
     fn an_anchor_makes_a_drive_to_it_zero_and_both_maps_stay_inverses() {
-        // M = 3 (forward, lateral, yaw), H = 10, 0.05 m per tick at a command of 1
+        // M = 3 (forward, lateral, yaw), H = 10, 0.05 m and 0.1 rad per tick at a command of 1
         let h = 10;
         let spec = MobilityAnchor {
             vx: 0,
             vy: 1,
+            yaw: 2,
             m_per_unit_tick: 0.05,
+            rad_per_unit_tick: 0.1,
         };
         let scaled = ActionNormalizer {
-            mean: vec![0.0, 0.0, 0.1],
+            mean: vec![0.0, 0.0, 0.0],
             std: vec![0.5, 0.25, 0.6],
             ..ActionNormalizer::identity(3)
         };
@@ -436,28 +455,42 @@ mod tests {
             .clone()
             .with_cumulative(&[0, 1, 2], h, chunks.iter().map(|c| &c[..]))
             .with_anchor(Some(spec));
-        // a constant drive of (0.4, -0.2) per unit command for H ticks reaches
-        // (0.4, -0.2) × 0.05 × H m: exactly the anchor's straight path
-        let anchor = [0.4 * 0.05 * h as f32, -0.2 * 0.05 * h as f32];
-        let mut x: Vec<f32> = (0..h).flat_map(|_| [0.4, -0.2, 0.3]).collect();
+        // a drive at the full command (0.6, -0.8) for 6 ticks, then standing, reaches
+        // (0.6, -0.8) × 0.05 × 6 m, and a full left turn for 3 ticks 0.3 rad: exactly the
+        // anchor's path
+        let anchor = [0.6 * 0.05 * 6.0, -0.8 * 0.05 * 6.0, 0.3];
+        let mut x: Vec<f32> = (0..h)
+            .flat_map(|k| {
+                let w = if k < 3 { 1.0 } else { 0.0 };
+                if k < 6 {
+                    [0.6, -0.8, w]
+                } else {
+                    [0.0, 0.0, w]
+                }
+            })
+            .collect();
         n.normalize(&mut x);
         let mut z = x.clone();
         n.to_model(&mut z, Some(anchor));
         for row in z.chunks(3) {
-            assert!(row[0].abs() < 1e-5 && row[1].abs() < 1e-5, "{row:?}");
+            assert!(row.iter().all(|v| v.abs() < 1e-5), "{row:?}");
         }
         // without an anchor (none visible) the same chunk keeps its plain running sums
         let mut plain = x.clone();
         n.to_model(&mut plain, None);
         assert!(plain[3 * (h - 1)] > 1.0, "{plain:?}");
         let mut zero = x.clone();
-        n.to_model(&mut zero, Some([0.0, 0.0]));
+        n.to_model(&mut zero, Some([0.0, 0.0, 0.0]));
         assert_eq!(zero, plain);
-        // the yaw channel is untouched by the anchor
-        assert_eq!(z[3 * (h - 1) + 2], plain[3 * (h - 1) + 2]);
+        // a heading alone moves only the yaw channel
+        let mut turn = x.clone();
+        n.to_model(&mut turn, Some([0.0, 0.0, 0.3]));
+        for (k, (a, b)) in turn.iter().zip(&plain).enumerate() {
+            assert_eq!(a == b, k % 3 != 2, "entry {k}: {a} vs {b}");
+        }
         // exact inverses for any chunk and anchor, on prefixes too
         let y = chunks[3].clone();
-        for a in [Some([1.3, -0.7]), Some([0.0, 2.0]), None] {
+        for a in [Some([1.3, -0.7, -2.5]), Some([0.0, 2.0, 0.0]), None] {
             let mut w = y.clone();
             n.to_model(&mut w, a);
             n.from_model(&mut w, a);
@@ -472,7 +505,7 @@ mod tests {
         }
         // a normaliser without an anchor ignores the one it is given
         let mut w = y.clone();
-        scaled.to_model(&mut w, Some([1.0, 1.0]));
+        scaled.to_model(&mut w, Some([1.0, 1.0, 1.0]));
         let mut v = y.clone();
         scaled.to_model(&mut v, None);
         assert_eq!(w, v);

@@ -84,6 +84,19 @@ fn synthetic_demo(seed: u64, t_len: usize) -> Trajectory {
     Trajectory::successful("synthetic", seed, seed, observations, actions)
 }
 
+/// `d` with a table under the apple at every tick (a fixture part whose front faces the base),
+/// so that `mobility_anchor_m` has a stance to anchor to.
+fn on_a_table(mut d: Trajectory) -> Trajectory {
+    for o in &mut d.observations {
+        let p = o.entities[0].p_in_base;
+        let mut table = Entity::head_object("table", [p[0] + 0.1, p[1], 0.7], [0.3, 0.6, 0.05]);
+        table.kind = checkvla_obs::EntityKind::FixturePart;
+        table.yaw_in_base = std::f32::consts::PI;
+        o.entities.push(table);
+    }
+    d
+}
+
 fn small_config(proprio_dim: usize) -> PolicyConfig {
     PolicyConfig {
         d_model: 32,
@@ -236,12 +249,13 @@ fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() 
         MobilityFrame::Chunk,
         0.0,
     );
-    // base running sums relative to a straight path toward the apple
+    // base running sums in the chunk frame, relative to a drive toward a stance before the
+    // apple on its table
     train_and_check_against_the_mean_action(
         &[0, 1, 2],
         Prediction::Velocity,
         LossWeighting::Uniform,
-        MobilityFrame::Base,
+        MobilityFrame::Chunk,
         0.3,
     );
 }
@@ -253,8 +267,16 @@ fn train_and_check_against_the_mean_action(
     mobility_frame: MobilityFrame,
     anchor_m: f32,
 ) {
-    let demos: Vec<Trajectory> = (0..24).map(|s| synthetic_demo(100 + s, 60)).collect();
-    let held_out: Vec<Trajectory> = (0..6).map(|s| synthetic_demo(900 + s, 60)).collect();
+    let demo = |seed| {
+        let d = synthetic_demo(seed, 60);
+        if anchor_m > 0.0 {
+            on_a_table(d)
+        } else {
+            d
+        }
+    };
+    let demos: Vec<Trajectory> = (100..124).map(demo).collect();
+    let held_out: Vec<Trajectory> = (900..906).map(demo).collect();
     let cfg = PolicyTrainConfig {
         model: PolicyConfig {
             cumulative_channels: cumulative.to_vec(),
@@ -371,19 +393,27 @@ fn hard_prefix_is_bit_exact_and_weight_one_reproduces_the_reference() {
         );
     }
     // base running sums relative to a path toward the apple (the synthetic observation's
-    // anchor lies 0.2 m short of it)
-    let anchored = random_policy_ckpt_framed(1, &[0, 1, 2], MobilityFrame::Base, 0.2);
-    let obs = synthetic_demo(5, 1).observations.remove(0);
+    // anchor stands 0.2 m before it, facing its table)
+    let anchored = random_policy_ckpt_framed(1, &[0, 1, 2], MobilityFrame::Chunk, 0.2);
+    let obs = on_a_table(synthetic_demo(5, 1)).observations.remove(0);
     let a = checkvla_policy::encode::mobility_anchor(&anchored.config, &obs).unwrap();
-    assert!(a[0].hypot(a[1]) > 0.1, "the apple is the anchor: {a:?}");
-    check_hard_prefix_and_weight_one(
+    assert!(
+        a[0].hypot(a[1]) > 0.1,
+        "a stance before the apple is the anchor: {a:?}"
+    );
+    check_hard_prefix_and_weight_one_at(
         CheckVlaPolicy::new(anchored, PolicyRuntimeConfig::default()).unwrap(),
         1e-4,
+        &obs,
     );
 }
 
-fn check_hard_prefix_and_weight_one(mut policy: CheckVlaPolicy, tol: f32) {
+fn check_hard_prefix_and_weight_one(policy: CheckVlaPolicy, tol: f32) {
     let obs = synthetic_demo(5, 1).observations.remove(0);
+    check_hard_prefix_and_weight_one_at(policy, tol, &obs);
+}
+
+fn check_hard_prefix_and_weight_one_at(mut policy: CheckVlaPolicy, tol: f32, obs: &Observation) {
     let bank = empty_bank(&policy);
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let reference: Vec<f32> = (0..40 * M).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
@@ -403,7 +433,7 @@ fn check_hard_prefix_and_weight_one(mut policy: CheckVlaPolicy, tol: f32) {
             .collect();
         let req = request(kind, reference.clone(), 40, 3, w);
         let chunk = policy
-            .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(4))
+            .commit(obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(4))
             .unwrap();
         for (i, (a, r)) in chunk.as_slice()[..3 * M].iter().zip(&reference).enumerate() {
             assert_eq!(a.to_bits(), r.to_bits(), "{kind:?} entry {i}");
@@ -419,7 +449,7 @@ fn check_hard_prefix_and_weight_one(mut policy: CheckVlaPolicy, tol: f32) {
         vec![1.0; 50 * M],
     );
     let chunk = policy
-        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(5))
+        .commit(obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(5))
         .unwrap();
     for (a, r) in chunk.as_slice().iter().zip(&full) {
         assert!(

@@ -1,0 +1,121 @@
+//! Diagnostic for `[policy.model] mobility_anchor_m`: how much of the base's motion over a
+//! chunk the anchor explains on expert demonstrations, before any training. The normaliser is
+//! fitted on the demonstrations as `train policy` fits it (per-channel mean and std, the chunk
+//! frame, running sums over the base's channels 0-2). For every window that starts at a chunk
+//! boundary (tick 0, H, 2H, ...) and has an anchor, the target the flow model learns at the
+//! chunk's last position, plain and anchored, converted to metres (forward, lateral: where the
+//! base ends in the chunk-start frame, less the mean command's drift) and radians (heading
+//! change): RMS and standard deviation over those windows.
+//!
+//! `cargo run --release --example anchor_residual -- DEMOS STANDOFF_M TASK...`
+use checkvla_policy::encode::mobility_anchor;
+use checkvla_policy::normalize::MobilityAnchor;
+use checkvla_policy::train::chunk_target;
+use checkvla_policy::{ActionNormalizer, MobilityFrame, PolicyConfig};
+
+/// RMS and standard deviation of `xs`.
+fn rms_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len().max(1) as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let rms = (xs.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    (rms, var.sqrt())
+}
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    anyhow::ensure!(
+        a.len() >= 4,
+        "usage: anchor_residual DEMOS STANDOFF_M TASK..."
+    );
+    let standoff: f32 = a[2].parse()?;
+    let cfg = PolicyConfig {
+        text_dim: 256,
+        cumulative_channels: vec![0, 1, 2],
+        mobility_frame: MobilityFrame::Chunk,
+        mobility_anchor_m: standoff,
+        proprio_dim: 64,
+        ..Default::default()
+    };
+    cfg.validate()?;
+    let (h, m) = (cfg.horizon, cfg.action_dim);
+    let last = h - 1;
+    let spec = MobilityAnchor::base_velocity();
+    println!(
+        "standoff {standoff} m; at the chunk's last position, boundary windows with an anchor: RMS / sd plain -> anchored"
+    );
+    println!("task | windows | anchored | forward (m) | lateral (m) | heading (rad)");
+    for task in &a[3..] {
+        let demos = checkvla::dataset::read_task(std::path::Path::new(&a[1]), task)?;
+        anyhow::ensure!(!demos.is_empty(), "{}: no demonstrations of {task}", a[1]);
+        let all: Vec<f32> = demos
+            .iter()
+            .flat_map(|d| d.actions.iter().flatten().copied())
+            .collect();
+        let fitted =
+            ActionNormalizer::fit(&all, m, 1e-3).with_chunk_frame(cfg.mobility_frame.chunk_frame());
+        let norm_actions: Vec<Vec<Vec<f32>>> = demos
+            .iter()
+            .map(|d| {
+                d.actions
+                    .iter()
+                    .map(|r| {
+                        let mut r = r.clone();
+                        fitted.normalize(&mut r);
+                        r
+                    })
+                    .collect()
+            })
+            .collect();
+        let windows = norm_actions.iter().flat_map(|na| {
+            (0..na.len())
+                .step_by(8)
+                .map(move |t| chunk_target(na, t, h, m))
+        });
+        let norm = fitted
+            .with_cumulative(&cfg.cumulative_channels, h, windows)
+            .with_anchor(cfg.anchor());
+        let units = [
+            spec.m_per_unit_tick,
+            spec.m_per_unit_tick,
+            spec.rad_per_unit_tick,
+        ];
+        let to_phys =
+            |c: usize, z: f32| (z * norm.cumulative_scale[last] * norm.std[c] * units[c]) as f64;
+        let (mut plain, mut anchored) = ([vec![], vec![], vec![]], [vec![], vec![], vec![]]);
+        let mut n_windows = 0usize;
+        for (d, na) in demos.iter().zip(&norm_actions) {
+            for t in (0..na.len()).step_by(h) {
+                n_windows += 1;
+                let anchor = mobility_anchor(&cfg, &d.observations[t]);
+                if anchor.is_none_or(|a| a == [0.0; 3]) {
+                    continue;
+                }
+                let target = chunk_target(na, t, h, m);
+                let (mut p, mut q) = (target.clone(), target);
+                norm.to_model(&mut p, None);
+                norm.to_model(&mut q, anchor);
+                for c in 0..3 {
+                    plain[c].push(to_phys(c, p[last * m + c]));
+                    anchored[c].push(to_phys(c, q[last * m + c]));
+                }
+            }
+        }
+        let f = |c: usize| {
+            if plain[c].is_empty() {
+                return "-".to_string();
+            }
+            let (pr, ps) = rms_std(&plain[c]);
+            let (ar, as_) = rms_std(&anchored[c]);
+            format!("{pr:.2} / {ps:.2} -> {ar:.2} / {as_:.2}")
+        };
+        println!(
+            "{task} | {n_windows} | {} | {} | {} | {}",
+            plain[0].len(),
+            f(0),
+            f(1),
+            f(2)
+        );
+    }
+    Ok(())
+}
