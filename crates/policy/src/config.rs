@@ -348,7 +348,7 @@ impl PolicyConfig {
         {
             return bad(
                 "mobility_anchor_m",
-                "a distance in [0, 2] m (e.g. 0.85; 0: off)",
+                "a distance in [0, 2] m (e.g. 0.7; 0: off)",
             );
         }
         if self.mobility_anchor_m > 0.0
