@@ -1,7 +1,7 @@
 //! Diagnostic for `[policy.model] mobility_anchor_m`: how much of the base's motion over a
 //! chunk the anchor explains on expert demonstrations, before any training. The normaliser is
-//! fitted on the demonstrations as `train policy` fits it (per-channel mean and std, the chunk
-//! frame, running sums over the base's channels 0-2). For every window that starts at a chunk
+//! fitted on the demonstrations by `train policy`'s own `fit_normalizer` (the chunk frame,
+//! running sums over the base's channels 0-2, the default std floor). For every window that starts at a chunk
 //! boundary (tick 0, H, 2H, ...) and has an anchor, the target the flow model learns at the
 //! chunk's last position, plain and anchored, converted to metres (forward, lateral: where the
 //! base ends in the chunk-start frame, less the mean command's drift) and radians (heading
@@ -10,8 +10,9 @@
 //! `cargo run --release --example anchor_residual -- DEMOS STANDOFF_M TASK...`
 use checkvla_policy::encode::mobility_anchor;
 use checkvla_policy::normalize::MobilityAnchor;
-use checkvla_policy::train::chunk_target;
-use checkvla_policy::{ActionNormalizer, MobilityFrame, PolicyConfig};
+use checkvla_policy::{
+    chunk_target, fit_normalizer, MobilityFrame, PolicyConfig, PolicyTrainConfig,
+};
 
 /// RMS and standard deviation of `xs`.
 fn rms_std(xs: &[f64]) -> (f64, f64) {
@@ -48,33 +49,16 @@ fn main() -> anyhow::Result<()> {
     for task in &a[3..] {
         let demos = checkvla::dataset::read_task(std::path::Path::new(&a[1]), task)?;
         anyhow::ensure!(!demos.is_empty(), "{}: no demonstrations of {task}", a[1]);
-        let all: Vec<f32> = demos
+        let lens: Vec<usize> = demos
             .iter()
-            .flat_map(|d| d.actions.iter().flatten().copied())
+            .map(|d| d.observations.len().min(d.actions.len()))
             .collect();
-        let fitted =
-            ActionNormalizer::fit(&all, m, 1e-3).with_chunk_frame(cfg.mobility_frame.chunk_frame());
-        let norm_actions: Vec<Vec<Vec<f32>>> = demos
-            .iter()
-            .map(|d| {
-                d.actions
-                    .iter()
-                    .map(|r| {
-                        let mut r = r.clone();
-                        fitted.normalize(&mut r);
-                        r
-                    })
-                    .collect()
-            })
-            .collect();
-        let windows = norm_actions.iter().flat_map(|na| {
-            (0..na.len())
-                .step_by(8)
-                .map(move |t| chunk_target(na, t, h, m))
-        });
-        let norm = fitted
-            .with_cumulative(&cfg.cumulative_channels, h, windows)
-            .with_anchor(cfg.anchor());
+        let (norm, norm_actions) = fit_normalizer(
+            &cfg,
+            PolicyTrainConfig::default().normalizer_min_std,
+            &demos,
+            &lens,
+        );
         let units = [
             spec.m_per_unit_tick,
             spec.m_per_unit_tick,

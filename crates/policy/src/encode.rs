@@ -60,26 +60,39 @@ fn push_fourier(out: &mut Vec<f32>, coords: &[f32], n: usize) {
     }
 }
 
+/// The visible entities of `kind` with their relevance to the subtask prompt `sub_v`, highest
+/// first (ties: nearest to the hand).
+fn ranked_by_relevance<'a>(
+    cfg: &PolicyConfig,
+    obs: &'a Observation,
+    kind: EntityKind,
+    sub_v: &[f32],
+) -> Vec<(f32, &'a checkvla_obs::Entity)> {
+    let ee = obs.proprio.ee_in_base;
+    let mut ranked: Vec<(f32, f32, &checkvla_obs::Entity)> = obs
+        .entities
+        .iter()
+        .filter(|e| e.kind == kind)
+        .map(|e| {
+            let rel = text::dot(&text::embed_cached(&e.category, cfg.text_dim), sub_v);
+            let d2: f32 = (0..3).map(|k| (e.p_in_base[k] - ee[k]).powi(2)).sum();
+            (rel, d2, e)
+        })
+        .collect();
+    ranked.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)));
+    ranked.into_iter().map(|(rel, _, e)| (rel, e)).collect()
+}
+
 /// Appends the target slots (`PolicyConfig::target_slots`) to `out`: the objects most
 /// relevant to the subtask prompt `sub_v`, then the fixture parts most relevant to it, each
 /// highest relevance first (ties: nearest to the hand).
 fn push_target_slots(out: &mut Vec<f32>, cfg: &PolicyConfig, obs: &Observation, sub_v: &[f32]) {
     let ee = obs.proprio.ee_in_base;
     for kind in [EntityKind::Object, EntityKind::FixturePart] {
-        let mut ranked: Vec<(f32, f32, &checkvla_obs::Entity)> = obs
-            .entities
-            .iter()
-            .filter(|e| e.kind == kind)
-            .map(|e| {
-                let rel = text::dot(&text::embed_cached(&e.category, cfg.text_dim), sub_v);
-                let d2: f32 = (0..3).map(|k| (e.p_in_base[k] - ee[k]).powi(2)).sum();
-                (rel, d2, e)
-            })
-            .collect();
-        ranked.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)));
+        let ranked = ranked_by_relevance(cfg, obs, kind, sub_v);
         for slot in 0..cfg.target_slots {
             match ranked.get(slot) {
-                Some(&(rel, _, e)) => {
+                Some(&(rel, e)) => {
                     out.extend((0..3).map(|k| e.p_in_base[k] - ee[k]));
                     out.extend_from_slice(&e.p_in_base);
                     out.push(rel);
@@ -111,19 +124,11 @@ pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> 
         return Some([0.0; 3]);
     }
     let sub_v = text::embed_cached(&obs.subtask, cfg.text_dim);
-    let ee = obs.proprio.ee_in_base;
     let best = |kind: EntityKind, min_rel: f32| {
-        obs.entities
-            .iter()
-            .filter(|e| e.kind == kind)
-            .map(|e| {
-                let rel = text::dot(&text::embed_cached(&e.category, cfg.text_dim), &sub_v);
-                let d2: f32 = (0..3).map(|k| (e.p_in_base[k] - ee[k]).powi(2)).sum();
-                (rel, d2, e)
-            })
-            .filter(|(rel, _, _)| *rel >= min_rel)
-            .min_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)))
-            .map(|(_, _, e)| e)
+        ranked_by_relevance(cfg, obs, kind, &sub_v)
+            .first()
+            .filter(|(rel, _)| *rel >= min_rel)
+            .map(|&(_, e)| e)
     };
     let target = best(
         EntityKind::Object,

@@ -61,7 +61,8 @@ pub use sampler::{
     integrate, FlowPath, Guidance, GuidanceMode, SamplerConfig, SamplerError, VelocityField,
 };
 pub use train::{
-    chunk_target, train_policy, train_policy_from, train_policy_resumable, SaveState, TrainProgress,
+    chunk_target, fit_normalizer, normalized_actions, train_policy, train_policy_from,
+    train_policy_resumable, SaveState, TrainProgress,
 };
 
 /// Everything this crate can fail with; none of it panics on bad input.

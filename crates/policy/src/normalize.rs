@@ -321,6 +321,27 @@ mod tests {
         assert_eq!(constant.std[0], 1e-3);
     }
 
+    /// `from_model` undoes `to_model` on the chunk `y` (M = 3) up to rounding, and its first
+    /// `head_rows` rows map like the same rows of the whole chunk.
+    fn assert_inverse_and_prefix_exact(
+        n: &ActionNormalizer,
+        y: &[f32],
+        anchor: Option<Anchor>,
+        head_rows: usize,
+    ) {
+        let mut w = y.to_vec();
+        n.to_model(&mut w, anchor);
+        n.from_model(&mut w, anchor);
+        for (a, b) in w.iter().zip(y) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+        let mut head = y[..head_rows * 3].to_vec();
+        n.to_model(&mut head, anchor);
+        let mut whole = y.to_vec();
+        n.to_model(&mut whole, anchor);
+        assert_eq!(head, whole[..head_rows * 3]);
+    }
+
     fn y_full_head(n: &ActionNormalizer, x: &[f32]) -> Vec<f32> {
         let mut y = x.to_vec();
         n.to_model(&mut y, None);
@@ -375,16 +396,7 @@ mod tests {
             let mut w = y.clone();
             norm.to_model(&mut w, None);
             assert!(w.iter().zip(&y).any(|(a, b)| (a - b).abs() > 1e-3));
-            norm.from_model(&mut w, None);
-            for (a, b) in w.iter().zip(&y) {
-                assert!((a - b).abs() < 1e-5, "{a} vs {b}");
-            }
-            // a prefix of rows maps like the same rows of the whole chunk
-            let mut head = y[..5 * 3].to_vec();
-            norm.to_model(&mut head, None);
-            let mut whole = y.clone();
-            norm.to_model(&mut whole, None);
-            assert_eq!(head, whole[..5 * 3]);
+            assert_inverse_and_prefix_exact(&norm, &y, None, 5);
         }
         // the default has no rotation at all
         let mut plain = y.clone();
@@ -491,17 +503,7 @@ mod tests {
         // exact inverses for any chunk and anchor, on prefixes too
         let y = chunks[3].clone();
         for a in [Some([1.3, -0.7, -2.5]), Some([0.0, 2.0, 0.0]), None] {
-            let mut w = y.clone();
-            n.to_model(&mut w, a);
-            n.from_model(&mut w, a);
-            for (p, q) in w.iter().zip(&y) {
-                assert!((p - q).abs() < 1e-5, "{p} vs {q}");
-            }
-            let mut head = y[..4 * 3].to_vec();
-            n.to_model(&mut head, a);
-            let mut whole = y.clone();
-            n.to_model(&mut whole, a);
-            assert_eq!(head, whole[..4 * 3]);
+            assert_inverse_and_prefix_exact(&n, &y, a, 4);
         }
         // a normaliser without an anchor ignores the one it is given
         let mut w = y.clone();

@@ -63,6 +63,61 @@ pub fn chunk_target(actions: &[Vec<f32>], t: usize, horizon: usize, action_dim: 
     out
 }
 
+/// The first `lens[i]` actions of each demonstration, normalised (mean and std only, so they
+/// stay valid once running-sum scales are fitted).
+pub fn normalized_actions(
+    normalizer: &ActionNormalizer,
+    demos: &[Trajectory],
+    lens: &[usize],
+) -> Vec<Vec<Vec<f32>>> {
+    demos
+        .iter()
+        .zip(lens)
+        .map(|(d, &n)| {
+            d.actions[..n]
+                .iter()
+                .map(|a| {
+                    let mut a = a.clone();
+                    normalizer.normalize(&mut a);
+                    a
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// The action normaliser a fresh training run fits on the first `lens[i]` actions of each
+/// demonstration: per-channel mean and std (floored at `min_std`), the model's chunk frame,
+/// running-sum scales from every 8th chunk window and the model's anchor; with the normalised
+/// actions.
+pub fn fit_normalizer(
+    mc: &PolicyConfig,
+    min_std: f32,
+    demos: &[Trajectory],
+    lens: &[usize],
+) -> (ActionNormalizer, Vec<Vec<Vec<f32>>>) {
+    let (h, m) = (mc.horizon, mc.action_dim);
+    let all: Vec<f32> = demos
+        .iter()
+        .zip(lens)
+        .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
+        .collect();
+    let mut normalizer =
+        ActionNormalizer::fit(&all, m, min_std).with_chunk_frame(mc.mobility_frame.chunk_frame());
+    let norm_actions = normalized_actions(&normalizer, demos, lens);
+    if !mc.cumulative_channels.is_empty() {
+        let windows = norm_actions.iter().flat_map(|na| {
+            (0..na.len())
+                .step_by(8)
+                .map(move |t| chunk_target(na, t, h, m))
+        });
+        normalizer = normalizer
+            .with_cumulative(&mc.cumulative_channels, h, windows)
+            .with_anchor(mc.anchor());
+    }
+    (normalizer, norm_actions)
+}
+
 /// The memory rules with `tokens_per_keyframe` set to the model's pooled tokens.
 pub fn bank_config(memory: &MemoryConfig, model: &PolicyConfig) -> MemoryConfig {
     MemoryConfig {
@@ -424,7 +479,7 @@ pub fn train_policy_resumable(
             }
         }
     }
-    let mut normalizer = match init {
+    let (normalizer, norm_actions) = match init {
         Some(i) => {
             if i.config != *mc {
                 return Err(PolicyError::Data(format!(
@@ -432,44 +487,11 @@ pub fn train_policy_resumable(
                     i.config, mc
                 )));
             }
-            i.normalizer.clone()
+            let na = normalized_actions(&i.normalizer, demos, &lens);
+            (i.normalizer.clone(), na)
         }
-        None => {
-            let all: Vec<f32> = demos
-                .iter()
-                .zip(&lens)
-                .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
-                .collect();
-            ActionNormalizer::fit(&all, m, cfg.normalizer_min_std)
-                .with_chunk_frame(mc.mobility_frame.chunk_frame())
-        }
+        None => fit_normalizer(mc, cfg.normalizer_min_std, demos, &lens),
     };
-    // normalisation reads mean and std only, so these stay valid once the scales are fitted
-    let norm_actions: Vec<Vec<Vec<f32>>> = demos
-        .iter()
-        .zip(&lens)
-        .map(|(d, &n)| {
-            d.actions[..n]
-                .iter()
-                .map(|a| {
-                    let mut a = a.clone();
-                    normalizer.normalize(&mut a);
-                    a
-                })
-                .collect()
-        })
-        .collect();
-    if init.is_none() && !mc.cumulative_channels.is_empty() {
-        // running-sum scales from every 8th chunk window of the normalised demos
-        let windows = norm_actions.iter().flat_map(|na| {
-            (0..na.len())
-                .step_by(8)
-                .map(move |t| chunk_target(na, t, h, m))
-        });
-        normalizer = normalizer
-            .with_cumulative(&mc.cumulative_channels, h, windows)
-            .with_anchor(mc.anchor());
-    }
 
     let mut ckpt = match init {
         Some(i) => {
