@@ -7,7 +7,10 @@
 //! base ends in the chunk-start frame, less the mean command's drift) and radians (heading
 //! change): RMS and standard deviation over those windows.
 //!
-//! `cargo run --release --example anchor_residual -- DEMOS STANDOFF_M TASK...`
+//! With `--place` (`mobility_anchor_place`), only the windows that start with an object in
+//! the gripper: the carries, anchored on the place clause's destination.
+//!
+//! `cargo run --release --example anchor_residual -- DEMOS STANDOFF_M [--place] TASK...`
 use checkvla_policy::encode::mobility_anchor;
 use checkvla_policy::normalize::MobilityAnchor;
 use checkvla_policy::{
@@ -27,14 +30,17 @@ fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
     anyhow::ensure!(
         a.len() >= 4,
-        "usage: anchor_residual DEMOS STANDOFF_M TASK..."
+        "usage: anchor_residual DEMOS STANDOFF_M [--place] TASK..."
     );
     let standoff: f32 = a[2].parse()?;
+    let place = a[3] == "--place";
+    let tasks = &a[if place { 4 } else { 3 }..];
     let cfg = PolicyConfig {
         text_dim: 256,
         cumulative_channels: vec![0, 1, 2],
         mobility_frame: MobilityFrame::Chunk,
         mobility_anchor_m: standoff,
+        mobility_anchor_place: place,
         proprio_dim: 64,
         ..Default::default()
     };
@@ -46,7 +52,7 @@ fn main() -> anyhow::Result<()> {
         "standoff {standoff} m; at the chunk's last position, boundary windows with an anchor: RMS / sd plain -> anchored"
     );
     println!("task | windows | anchored | forward (m) | lateral (m) | heading (rad)");
-    for task in &a[3..] {
+    for task in tasks {
         let demos = checkvla::dataset::read_task(std::path::Path::new(&a[1]), task)?;
         anyhow::ensure!(!demos.is_empty(), "{}: no demonstrations of {task}", a[1]);
         let lens: Vec<usize> = demos
@@ -70,8 +76,12 @@ fn main() -> anyhow::Result<()> {
         let mut n_windows = 0usize;
         for (d, na) in demos.iter().zip(&norm_actions) {
             for t in (0..na.len()).step_by(h) {
+                let obs = &d.observations[t];
+                if place && !obs.entities.iter().any(|e| e.in_gripper) {
+                    continue;
+                }
                 n_windows += 1;
-                let anchor = mobility_anchor(&cfg, &d.observations[t]);
+                let anchor = mobility_anchor(&cfg, obs);
                 if anchor.is_none_or(|a| a == [0.0; 3]) {
                     continue;
                 }

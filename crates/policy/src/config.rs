@@ -111,6 +111,14 @@ pub struct PolicyConfig {
     /// entity tokens. 0: off. Left out of the serialised config when 0.
     #[serde(skip_serializing_if = "is_zero_f32")]
     pub mobility_anchor_m: f32,
+    /// With `mobility_anchor_m`, an anchor also while the gripper holds an object: a stance
+    /// the same distance before the fixture part that the prompt's place clause names (the
+    /// words after its last "place it": "in the sink", "on the counter"), facing the fixture
+    /// that holds it, so the carry of a pick-and-place drives toward its destination as the
+    /// pick's drive does toward the object. Off: no anchor while holding. Left out of the
+    /// serialised config when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub mobility_anchor_place: bool,
 }
 
 /// Least relevance to the subtask prompt of a mobility anchor's fixture part
@@ -232,6 +240,7 @@ impl Default for PolicyConfig {
             target_slots: 0,
             near_field_scales_m: Vec::new(),
             mobility_anchor_m: 0.0,
+            mobility_anchor_place: false,
         }
     }
 }
@@ -359,6 +368,12 @@ impl PolicyConfig {
             return bad(
                 "mobility_anchor_m",
                 "needs the environment's action layout, the base's running sums (cumulative_channels holding 0, 1 and 2) and mobility_frame = \"chunk\", where those sums are where the base will be",
+            );
+        }
+        if self.mobility_anchor_place && self.mobility_anchor_m <= 0.0 {
+            return bad(
+                "mobility_anchor_place",
+                "needs mobility_anchor_m > 0 (e.g. 0.7), the stance distance it anchors the carry with",
             );
         }
         Ok(())

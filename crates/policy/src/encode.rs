@@ -112,29 +112,59 @@ fn push_target_slots(out: &mut Vec<f32>, cfg: &PolicyConfig, obs: &Observation, 
 /// (ties: nearest to the hand). The stance faces the fixture whose footprint holds the target
 /// (the largest such: the counter under an object, the sink itself), heading = its yaw + π,
 /// and stands `mobility_anchor_m` before the target along that heading, as the expert's pick
-/// and navigation stances do. (0, 0, 0), no anchor: while the gripper holds an object (the
-/// hashed prompt does not tell a place's destination from its source), when no entity is
+/// and navigation stances do. While the gripper holds an object the target is, with
+/// `mobility_anchor_place`, the fixture part most relevant to the prompt's place clause
+/// ([`place_clause`]: the whole hashed sentence scores a place's source, "counter", above its
+/// destination); without it there is no anchor then, nor when the destination is one of several
+/// fixture parts of its category more than [`ANCHOR_PLACE_SAME_SPOT_M`] apart (counters).
+/// (0, 0, 0), no anchor: when no entity is
 /// relevant enough, or when no fixture's footprint holds the target.
 pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> {
     let standoff = cfg.mobility_anchor_m;
     if standoff <= 0.0 {
         return None;
     }
-    if obs.entities.iter().any(|e| e.in_gripper) {
-        return Some([0.0; 3]);
-    }
-    let sub_v = text::embed_cached(&obs.subtask, cfg.text_dim);
-    let best = |kind: EntityKind, min_rel: f32| {
-        ranked_by_relevance(cfg, obs, kind, &sub_v)
+    let best = |prompt: &str, kind: EntityKind, min_rel: f32| {
+        let v = text::embed_cached(prompt, cfg.text_dim);
+        ranked_by_relevance(cfg, obs, kind, &v)
             .first()
             .filter(|(rel, _)| *rel >= min_rel)
             .map(|&(_, e)| e)
     };
-    let target = best(
-        EntityKind::Object,
-        crate::config::ANCHOR_MIN_OBJECT_RELEVANCE,
-    )
-    .or_else(|| best(EntityKind::FixturePart, crate::config::ANCHOR_MIN_RELEVANCE));
+    let target = if obs.entities.iter().any(|e| e.in_gripper) {
+        let clause = place_clause(&obs.subtask).filter(|_| cfg.mobility_anchor_place);
+        clause
+            .and_then(|c| {
+                best(
+                    c,
+                    EntityKind::FixturePart,
+                    crate::config::ANCHOR_MIN_RELEVANCE,
+                )
+            })
+            .filter(|t| {
+                // a destination the clause does not single out (one of several counters): no
+                // anchor, rather than a stance before the wrong one
+                !obs.entities.iter().any(|e| {
+                    e.kind == EntityKind::FixturePart
+                        && e.category == t.category
+                        && (e.p_in_base[0] - t.p_in_base[0]).hypot(e.p_in_base[1] - t.p_in_base[1])
+                            > ANCHOR_PLACE_SAME_SPOT_M
+                })
+            })
+    } else {
+        best(
+            &obs.subtask,
+            EntityKind::Object,
+            crate::config::ANCHOR_MIN_OBJECT_RELEVANCE,
+        )
+        .or_else(|| {
+            best(
+                &obs.subtask,
+                EntityKind::FixturePart,
+                crate::config::ANCHOR_MIN_RELEVANCE,
+            )
+        })
+    };
     let Some(target) = target else {
         return Some([0.0; 3]);
     };
@@ -169,6 +199,17 @@ pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> 
     }
 }
 
+/// The place clause of a pick-and-place prompt: the words after its last "place it" ("in the
+/// sink" of "pick the cup from the counter and place it in the sink"); None without one.
+pub fn place_clause(prompt: &str) -> Option<&str> {
+    let (_, clause) = prompt.rsplit_once("place it ")?;
+    let clause = clause.trim();
+    (!clause.is_empty()).then_some(clause)
+}
+
+/// Farthest apart (in the plane) two visible fixture parts of a place destination's category
+/// may be for the place clause to single out one destination (a stack of drawers), m.
+const ANCHOR_PLACE_SAME_SPOT_M: f32 = 0.3;
 /// Margin around a fixture's footprint within which it holds an anchor's target, m.
 const ANCHOR_FOOTPRINT_MARGIN_M: f32 = 0.02;
 /// Least half-width of a fixture that an anchor's stance faces, m: a station (counter, sink,
@@ -650,6 +691,48 @@ mod tests {
         obs.entities[1].p_in_base = [0.1, 2.1, 0.9];
         obs.entities[1].in_gripper = true;
         assert_eq!(mobility_anchor(&cfg, &obs), Some([0.0; 3]));
+        // with mobility_anchor_place: the destination the place clause names, the sink,
+        // whose front faces -y, even though the whole sentence names the counter more
+        let place = PolicyConfig {
+            mobility_anchor_place: true,
+            ..cfg.clone()
+        };
+        let a = mobility_anchor(&place, &obs).unwrap();
+        assert!(close(a, [1.5, -0.4, -FRAC_PI_2]), "{a:?}");
+        obs.subtask = "pick the cup from the sink and place it on the counter".into();
+        let a = mobility_anchor(&place, &obs).unwrap();
+        assert!(close(a, [0.0, 1.4, FRAC_PI_2]), "{a:?}");
+        // one of two counters: the clause does not say which, no anchor
+        let mut two = obs.clone();
+        two.entities.push(at(
+            EntityKind::FixturePart,
+            "counter",
+            [-1.5, 2.0],
+            -FRAC_PI_2,
+            [0.3, 0.5],
+        ));
+        assert_eq!(mobility_anchor(&place, &two), Some([0.0; 3]));
+        // holding, with no place clause: no anchor
+        obs.subtask = "open the microwave door".into();
+        assert_eq!(mobility_anchor(&place, &obs), Some([0.0; 3]));
+        assert_eq!(
+            place_clause("pick the cup from the counter and place it in the sink"),
+            Some("in the sink")
+        );
+        assert_eq!(place_clause("go to the sink"), None);
+        assert_eq!(place_clause("place it "), None);
+        let err = PolicyConfig {
+            proprio_dim: 20,
+            mobility_anchor_place: true,
+            ..Default::default()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("mobility_anchor_place") && err.contains("mobility_anchor_m"),
+            "{err}"
+        );
         // a named fixture part holds itself: the sink, whose front faces -y
         obs.entities[1].in_gripper = false;
         obs.subtask = "go to the sink".into();

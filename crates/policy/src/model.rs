@@ -1217,6 +1217,7 @@ pub(crate) mod tests {
             range_scan_rays: 0,
             mobility_frame: Default::default(),
             mobility_anchor_m: 0.0,
+            mobility_anchor_place: false,
             position_frequencies: 0,
             hide_odometry: false,
             target_slots: 0,
