@@ -65,6 +65,11 @@ pub struct ControlConfig {
     pub lambda_replan: ChannelRates,
     /// λ for regular transitions and periodic replans (e = 0, w0 = 1).
     pub lambda_regular: ChannelRates,
+    /// Regular-transition guidance: at a chunk boundary the next chunk is guided toward the
+    /// last executed action held over the chunk (w0 = 1, `lambda_regular`), the paper's
+    /// "+ regular-transition guidance". false: the boundary commits an unguided chunk, the
+    /// paper's plain open-loop backbone.
+    pub regular_transition_guidance: bool,
     /// Entry-scale floor w_min of w0(e) = w_min + (1 − w_min) exp(−β e).
     pub w_min: f32,
     /// Exceedance sensitivity β.
@@ -94,6 +99,7 @@ impl Default for ControlConfig {
                 mobility: 0.10,
                 manipulation: 0.15,
             },
+            regular_transition_guidance: true,
             w_min: 0.0,
             beta: 1.38,
             rewrite_rule: RewriteRule::GuidedSuffix,

@@ -661,7 +661,9 @@ where
         let t = st.tick;
         let mut req = self.base_request(st, kind);
         match (&st.last_action, kind) {
-            (Some(last), RequestKind::RegularTransition) => {
+            (Some(last), RequestKind::RegularTransition)
+                if self.cfg.regular_transition_guidance =>
+            {
                 // Hold-last reference: the last executed action repeated over H, w0 = 1,
                 // regular decay from h = 0, so a_new,0 is pulled onto the last command.
                 let h = self.cfg.chunk_len;

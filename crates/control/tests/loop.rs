@@ -364,6 +364,44 @@ fn open_loop_makes_exactly_ceil_t_over_h_policy_calls() {
 }
 
 #[test]
+fn regular_transitions_hold_the_last_action_unless_their_guidance_is_off() {
+    let run = |guided: bool| {
+        run_with(
+            ExecutionMode::OpenLoop,
+            ControlConfig {
+                regular_transition_guidance: guided,
+                ..ControlConfig::default()
+            },
+            endless(),
+            ScriptedMonitor::new([10, 60], 1.0),
+            3,
+            137,
+        )
+    };
+    let on = run(true);
+    for (i, r) in on.policy.requests.iter().enumerate().skip(1) {
+        assert_eq!(r.kind, RequestKind::RegularTransition);
+        assert_eq!(r.reference_len, H);
+        // the reference is the last executed action, held over the chunk, with w0 = 1
+        let last = &actions(&on.record)[i * H - 1];
+        for h in [0, H / 2, H - 1] {
+            assert_eq!(
+                &r.reference[h * last.len()..(h + 1) * last.len()],
+                &last[..]
+            );
+        }
+        assert!(r.weights[..last.len()].iter().all(|&w| w == 1.0));
+    }
+    let off = run(false);
+    assert_eq!(off.record.policy_calls, on.record.policy_calls);
+    for r in &off.policy.requests[1..] {
+        assert_eq!(r.kind, RequestKind::RegularTransition);
+        assert_eq!((r.reference_len, r.prefix_len), (0, 0));
+        assert!(r.weights.iter().all(|&w| w == 0.0));
+    }
+}
+
+#[test]
 fn shadow_mode_never_changes_executed_actions_compared_with_open_loop() {
     for seed in [1u64, 2, 3] {
         let open = run_with(

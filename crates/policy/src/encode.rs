@@ -112,13 +112,16 @@ fn push_target_slots(out: &mut Vec<f32>, cfg: &PolicyConfig, obs: &Observation, 
 /// (ties: nearest to the hand). The stance faces the fixture whose footprint holds the target
 /// (the largest such: the counter under an object, the sink itself), heading = its yaw + π,
 /// and stands `mobility_anchor_m` before the target along that heading, as the expert's pick
-/// and navigation stances do. While the gripper holds an object the target is, with
-/// `mobility_anchor_place`, the fixture part most relevant to the prompt's place clause
-/// ([`place_clause`]: the whole hashed sentence scores a place's source, "counter", above its
-/// destination); without it there is no anchor then, nor when the destination is one of several
-/// fixture parts of its category more than [`ANCHOR_PLACE_SAME_SPOT_M`] apart (counters).
-/// (0, 0, 0), no anchor: when no entity is
-/// relevant enough, or when no fixture's footprint holds the target.
+/// and navigation stances do.
+///
+/// While the gripper holds an object, the target is, with `mobility_anchor_place`, the fixture
+/// part most relevant to the prompt's place clause ([`place_clause`]; the whole hashed sentence
+/// scores a place's source, "counter", above its destination). Without the option there is no
+/// anchor then.
+///
+/// (0, 0, 0), no anchor: when no entity is relevant enough, when no fixture's footprint holds
+/// the target, or when a place's destination is one of several visible fixture parts of its
+/// category more than [`ANCHOR_PLACE_SAME_SPOT_M`] apart (one counter of several).
 pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> {
     let standoff = cfg.mobility_anchor_m;
     if standoff <= 0.0 {
