@@ -134,6 +134,7 @@ fn toy_result(unit: &PairedSpec, mode: ExecutionMode, r: &EpisodeRecord) -> Epis
         subgoals: 0,
         grasps: None,
         lifted: None,
+        object_at_end: None,
     }
 }
 

@@ -61,8 +61,14 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
         if r.task != "close-drawer" {
             let (g, l) = (r.grasps.unwrap(), r.lifted.unwrap());
             assert!(!l || g > 0, "{r:?}");
+            // and where the object ended: a region, the gripper or neither
+            assert!(
+                r.object_at_end.as_deref().is_some_and(|w| !w.is_empty()),
+                "{r:?}"
+            );
         } else {
             assert!(r.grasps.is_none() && r.lifted.is_none(), "{r:?}");
+            assert!(r.object_at_end.is_none(), "{r:?}");
         }
     }
     let pick = &a.tasks[1].1;

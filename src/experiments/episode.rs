@@ -73,6 +73,11 @@ pub struct EpisodeResult {
     /// where its grasp began (None as for `grasps`)
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lifted: Option<bool>,
+    /// where the task object was when the episode ended: a region's name (`counter_1_top`,
+    /// `sink_basin`, ...), `"held"`, `"floor"` or `"elsewhere"`
+    /// ([`crate::kitchen::env::KitchenEnv::object_whereabouts`]; None as for `grasps`)
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object_at_end: Option<String>,
 }
 
 impl EpisodeResult {
@@ -140,6 +145,10 @@ impl EpisodeResult {
                     .iter()
                     .any(|(_, e)| matches!(e, KitchenEvent::Lifted { .. }))
             }),
+            object_at_end: env
+                .env
+                .as_ref()
+                .and_then(|e| e.task.object.as_deref().map(|o| e.object_whereabouts(o))),
         }
     }
 }

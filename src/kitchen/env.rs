@@ -1262,6 +1262,38 @@ impl KitchenEnv {
     }
 }
 
+/// An object whose centre is below this height (metres) and in no region lies on the floor:
+/// every fixture surface stands higher (the lowest, the bottom drawer's floor, above a plinth
+/// of at least 0.34 m).
+pub const FLOOR_WHEREABOUTS_M: f64 = 0.25;
+
+impl KitchenEnv {
+    /// Where `object` is now: `"held"` while the gripper holds it, else the first region of
+    /// the kitchen (in the spec's order) that contains it with the task predicates' margin,
+    /// else `"floor"` (its centre below [`FLOOR_WHEREABOUTS_M`]) or `"elsewhere"` (on a
+    /// surface that is no region, outside a region's walls, in mid-air).
+    pub fn object_whereabouts(&self, object: &str) -> String {
+        if self.object_grasped(object) {
+            return "held".into();
+        }
+        let p = self.object_pos(object);
+        self.world
+            .spec
+            .regions()
+            .find(|r| self.in_region(&r.name, p, super::tasks::REGION_MARGIN_M))
+            .map_or_else(
+                || {
+                    if p[2] < FLOOR_WHEREABOUTS_M {
+                        "floor".into()
+                    } else {
+                        "elsewhere".into()
+                    }
+                },
+                |r| r.name.clone(),
+            )
+    }
+}
+
 impl WorldView for KitchenEnv {
     fn object_pos(&self, object: &str) -> [f64; 3] {
         self.world

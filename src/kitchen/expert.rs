@@ -3158,18 +3158,26 @@ mod tests {
         let mut ex = Expert::new(ExpertConfig::default());
         let obj = env.task.object.clone().unwrap();
         let start_z = env.object_pos(&obj)[2];
+        // the object starts on a counter and ends in the task's region; in between it is held
+        let start = env.object_whereabouts(&obj);
+        assert!(start.starts_with("counter"), "{start}");
         let mut events = Vec::new();
         let mut z_at_lift = None;
+        let mut while_lifted = None;
         while env.status == Status::Running {
             let a = ex.act(&env);
             for e in env.step(&a).unwrap() {
                 if matches!(e, KitchenEvent::Lifted { .. }) {
                     z_at_lift = Some(env.object_pos(&obj)[2]);
+                    while_lifted = Some(env.object_whereabouts(&obj));
                 }
                 events.push((env.tick, e));
             }
         }
         assert_eq!(env.status, Status::Success);
+        assert_eq!(while_lifted.as_deref(), Some("held"));
+        let region = env.task.subgoals[0].region.clone().unwrap();
+        assert_eq!(env.object_whereabouts(&obj), region);
         let first =
             |f: &dyn Fn(&KitchenEvent) -> bool| events.iter().find(|(_, e)| f(e)).map(|(t, _)| *t);
         let grasped = first(&|e| matches!(e, KitchenEvent::Grasped { object } if *object == obj));

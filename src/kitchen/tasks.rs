@@ -425,6 +425,10 @@ pub enum Predicate {
         region: String,
         margin_m: f64,
         gripper_far_m: f64,
+        /// further regions that count as well: "on the counter" is any counter of the kitchen
+        /// (the expert places on `region`, the first)
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        also_regions: Vec<String>,
     },
     /// normalised articulation ≥ at_least (or ≤ at_most)
     Articulation {
@@ -448,12 +452,16 @@ impl Predicate {
                 region,
                 margin_m,
                 gripper_far_m,
+                also_regions,
             } => {
                 let p = w.object_pos(object);
                 let e = w.ee_pos();
                 let far =
                     (0..3).map(|i| (p[i] - e[i]).powi(2)).sum::<f64>().sqrt() > *gripper_far_m;
-                w.in_region(region, p, *margin_m) && far && !w.grasped(object)
+                let inside = std::iter::once(region)
+                    .chain(also_regions)
+                    .any(|r| w.in_region(r, p, *margin_m));
+                inside && far && !w.grasped(object)
             }
             Predicate::Articulation {
                 name,
@@ -565,6 +573,21 @@ pub fn region_for(spec: &KitchenSpec, place: Place) -> anyhow::Result<String> {
         })
 }
 
+/// For a place on the counter, every counter region of `spec` other than `first` (the one
+/// [`region_for`] gives): "place it on the counter" does not say which, so any counter
+/// counts. Empty for other places.
+pub fn other_counters(spec: &KitchenSpec, place: Place, first: &str) -> Vec<String> {
+    if place != Place::Counter {
+        return Vec::new();
+    }
+    spec.regions()
+        .filter(|r| {
+            r.kind == place.region_kind() && r.name.starts_with("counter") && r.name != first
+        })
+        .map(|r| r.name.clone())
+        .collect()
+}
+
 pub fn station_for(spec: &KitchenSpec, place: Place) -> anyhow::Result<&super::layout::Station> {
     let kind = place.station_kind();
     spec.stations
@@ -596,6 +619,7 @@ impl TaskDef {
                     (
                         Predicate::ObjectInRegion {
                             object,
+                            also_regions: other_counters(spec, to, &region),
                             region: region.clone(),
                             margin_m: REGION_MARGIN_M,
                             gripper_far_m: GRIPPER_FAR_M,
@@ -862,7 +886,70 @@ mod tests {
             region: "sink_basin".into(),
             margin_m: 0.005,
             gripper_far_m: 0.1,
+            also_regions: Vec::new(),
         }
+    }
+
+    #[test]
+    fn on_the_counter_is_any_counter_of_the_kitchen() {
+        // bound in kitchens with one and with two counters: the predicate names the first as
+        // its region and the others as also counting; other places name one region only
+        let t = task("pick-sink-to-counter").unwrap();
+        let mut seen = [false; 2];
+        for seed in 0..40u64 {
+            let spec = crate::kitchen::layout::generate_spec(seed);
+            let counters: Vec<String> = spec
+                .regions()
+                .filter(|r| r.kind == Place::Counter.region_kind() && r.name.starts_with("counter"))
+                .map(|r| r.name.clone())
+                .collect();
+            let Ok(b) = t.bind(&spec, Some(("cup_0", ObjectCategory::Cup))) else {
+                continue;
+            };
+            let Predicate::ObjectInRegion {
+                region,
+                also_regions,
+                ..
+            } = &b.subgoals[0].predicate
+            else {
+                panic!("{:?}", b.subgoals[0].predicate)
+            };
+            let mut all = vec![region.clone()];
+            all.extend(also_regions.iter().cloned());
+            assert_eq!(all, counters, "kitchen {seed}");
+            assert_eq!(b.subgoals[0].region.as_ref(), Some(region));
+            seen[counters.len().min(2) - 1] = true;
+        }
+        assert_eq!(
+            seen,
+            [true, true],
+            "kitchens with one and with two counters"
+        );
+        let spec = crate::kitchen::layout::generate_spec(3);
+        let b = task("pick-counter-to-sink")
+            .unwrap()
+            .bind(&spec, Some(("cup_0", ObjectCategory::Cup)))
+            .unwrap();
+        assert!(matches!(
+            &b.subgoals[0].predicate,
+            Predicate::ObjectInRegion { also_regions, .. } if also_regions.is_empty()
+        ));
+        // the predicate holds in a second counter as in the first
+        let mut w = world();
+        w.regions
+            .insert("counter_0_top".into(), ([3.0, 0.0, 0.9], [0.3, 0.3, 0.1]));
+        w.regions
+            .insert("counter_1_top".into(), ([1.0, 0.0, 0.9], [0.3, 0.3, 0.1]));
+        let on_counter = Predicate::ObjectInRegion {
+            object: "cup".into(),
+            region: "counter_0_top".into(),
+            margin_m: 0.005,
+            gripper_far_m: 0.1,
+            also_regions: vec!["counter_1_top".into()],
+        };
+        assert!(on_counter.holds(&w));
+        w.objects.insert("cup".into(), [2.0, 0.0, 0.9]);
+        assert!(!on_counter.holds(&w));
     }
 
     #[test]
