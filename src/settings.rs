@@ -32,6 +32,14 @@ pub struct PolicySampling {
     /// scale of each draw's initial noise (`PolicyRuntimeConfig::noise_scale`; 1: the flow
     /// model's own distribution)
     pub noise_scale: f32,
+    /// width (odd, ticks) of a centred moving average over the executed chunk's base
+    /// commands, from the executing prefix on (`checkvla_policy::smooth_mobility`); 1: none,
+    /// as in the paper. Measured in README "Policy sampling".
+    pub mobility_smoothing_ticks: usize,
+    /// mix the guidance on the running sums of the rate channels, where the commands take the
+    /// robot, instead of on each position's command (`PolicyRuntimeConfig::
+    /// guidance_on_positions`); false: the paper's mix. Measured in README "Policy sampling".
+    pub guidance_on_positions: bool,
 }
 
 impl Default for PolicySampling {
@@ -39,6 +47,8 @@ impl Default for PolicySampling {
         PolicySampling {
             consensus_samples: 8,
             noise_scale: 1.0,
+            mobility_smoothing_ticks: 1,
+            guidance_on_positions: false,
         }
     }
 }
@@ -52,6 +62,13 @@ impl PolicySampling {
                 self.noise_scale
             );
         }
+        if self.mobility_smoothing_ticks % 2 == 0 || self.mobility_smoothing_ticks > 49 {
+            anyhow::bail!(
+                "policy.mobility_smoothing_ticks = {} is not a smoothing width: use an odd \
+                 number of ticks from 1 (no smoothing) to 49",
+                self.mobility_smoothing_ticks
+            );
+        }
         Ok(())
     }
 
@@ -61,6 +78,8 @@ impl PolicySampling {
             detector_samples: 0,
             consensus_samples: self.consensus_samples.max(1),
             noise_scale: self.noise_scale,
+            mobility_smoothing_ticks: self.mobility_smoothing_ticks,
+            guidance_on_positions: self.guidance_on_positions,
             ..Default::default()
         }
     }

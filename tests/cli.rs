@@ -22,6 +22,10 @@ fn bad_input_is_one_named_error_and_status_1() {
             &["config", "--set", "policy.noise_scale=-1"],
             &["policy.noise_scale"],
         ),
+        (
+            &["config", "--set", "policy.mobility_smoothing_ticks=4"],
+            &["policy.mobility_smoothing_ticks", "odd"],
+        ),
     ] {
         let out = checkvla().args(args).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);

@@ -52,8 +52,8 @@ pub use encode::{encode_observation, ObsInputs};
 pub use model::{BankTokens, FlowTarget, ModelActs, PolicyModel};
 pub use normalize::ActionNormalizer;
 pub use policy::{
-    medoid, CheckVlaPolicy, ChunkRequest, PolicyRuntimeConfig, PolicyScores, PolicyWeights,
-    SampledChunk,
+    medoid, smooth_mobility, CheckVlaPolicy, ChunkRequest, PolicyRuntimeConfig, PolicyScores,
+    PolicyWeights, SampledChunk,
 };
 pub use probe::{probe_labels, FeatureProbe, ProbeConfig, ProbeSequence};
 pub use resume::TrainState;

@@ -44,6 +44,17 @@ pub struct PolicyRuntimeConfig {
     /// Scale of the main draws' initial noise (1: the flow model's own distribution; below 1
     /// pulls the draws toward the flow's mean path). The detectors' extra draws always use 1.
     pub noise_scale: f32,
+    /// Width (odd, in ticks) of a centred moving average over the executed chunk's mobility
+    /// commands ([`smooth_mobility`]); 1: none, as in the paper. It acts after guidance and
+    /// the medoid, on the rows from the executing prefix on, so the hard prefix stays bit
+    /// for bit; the detectors' extra draws are not smoothed.
+    pub mobility_smoothing_ticks: usize,
+    /// Mix guidance velocities on the running sums of the rate channels (where the commands
+    /// take the robot by each position) instead of on each position's command
+    /// ([`crate::sampler::Guidance::summed_channels`]); false: the paper's mix as it is.
+    /// Channels the flow model already sees as sums (`cumulative_channels`) and the gripper's
+    /// opening target are mixed as they are either way.
+    pub guidance_on_positions: bool,
 }
 
 impl Default for PolicyRuntimeConfig {
@@ -55,6 +66,33 @@ impl Default for PolicyRuntimeConfig {
             max_bank_tokens: 256,
             consensus_samples: 1,
             noise_scale: 1.0,
+            mobility_smoothing_ticks: 1,
+            guidance_on_positions: false,
+        }
+    }
+}
+
+/// A centred moving average of width `width` (odd; 1 or 0 leaves the chunk as it is) over the
+/// mobility channels of an `(H, M)` chunk in environment units, for rows `from..H`. Each
+/// smoothed row averages the original rows within `width / 2` of it that exist (the
+/// executing prefix included, so the first free row joins it smoothly; the window is cut at
+/// the chunk's end). The other channels and the rows before `from` are untouched.
+///
+/// Why: with `cumulative_channels` the flow model draws the base's running sums, and each
+/// executed command is the difference of two sampled sums. The sums' small errors, largest
+/// where one 5-tick action patch meets the next, come out as tick-to-tick command jumps
+/// several times the expert's, which jolt the base and shake a held object loose.
+pub fn smooth_mobility(chunk: &mut [f32], h: usize, m: usize, width: usize, from: usize) {
+    let r = width / 2;
+    if r == 0 || m < checkvla_obs::action::MOBILITY.end {
+        return;
+    }
+    let original = chunk.to_vec();
+    for row in from.min(h)..h {
+        let (lo, hi) = (row.saturating_sub(r), (row + r).min(h - 1));
+        for c in checkvla_obs::action::MOBILITY {
+            let sum: f32 = (lo..=hi).map(|j| original[j * m + c]).sum();
+            chunk[row * m + c] = sum / (hi - lo + 1) as f32;
         }
     }
 }
@@ -351,12 +389,23 @@ impl CheckVlaPolicy {
         self.normalizer.normalize(&mut reference);
         // the remaining reference's rows: running sums from the chunk's first position
         self.normalizer.to_model(&mut reference, anchor);
+        // the rate channels the flow model does not already see as running sums (every channel
+        // but the gripper's opening target)
+        let summed: Vec<usize> = if self.runtime.guidance_on_positions {
+            (0..m)
+                .filter(|c| *c != checkvla_obs::action::GRIPPER)
+                .filter(|c| !self.normalizer.cumulative.contains(c))
+                .collect()
+        } else {
+            Vec::new()
+        };
         let guidance = Guidance {
             reference: &reference,
             reference_len: req.reference_len,
             prefix_len: req.prefix_len,
             weights: req.weights,
             mode: req.mode,
+            summed_channels: &summed,
         };
         let sampler = SamplerConfig {
             flow_steps: req.flow_steps,
@@ -442,6 +491,14 @@ impl CheckVlaPolicy {
             let best = medoid(&normalised, h, m);
             candidates.swap_remove(best)
         };
+        let mut y = y;
+        smooth_mobility(
+            &mut y,
+            h,
+            m,
+            self.runtime.mobility_smoothing_ticks,
+            prefix / m.max(1),
+        );
         if y.iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFiniteOutput);
         }

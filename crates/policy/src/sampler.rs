@@ -44,6 +44,13 @@ pub struct Guidance<'a> {
     /// weights W `(H, M)`; entries on rows ≥ reference_len are ignored (treated as 0)
     pub weights: &'a [f32],
     pub mode: GuidanceMode,
+    /// channels whose velocity mix acts on their running sums over the chunk (where the
+    /// commands have taken the robot by each row) instead of on each row's command; empty:
+    /// the paper's mix on every channel as it is. For rate commands the plain mix leaves the
+    /// pull's accumulated offset in every later position; on the sums the pull fades and the
+    /// chunk returns to where its own plan goes ([`VelocityMix`](GuidanceMode::VelocityMix)
+    /// only; rows where W = 1 from the chunk's first row on still equal the reference bit for bit)
+    pub summed_channels: &'a [usize],
 }
 
 impl Guidance<'_> {
@@ -55,6 +62,7 @@ impl Guidance<'_> {
             prefix_len: 0,
             weights: &[],
             mode: GuidanceMode::VelocityMix,
+            summed_channels: &[],
         }
     }
 }
@@ -203,7 +211,7 @@ pub fn integrate_batch(
             field.velocities(&y_refs, u, &mut v_refs);
         }
         for (b, (y, v)) in ys.iter_mut().zip(vs.iter_mut()).enumerate() {
-            guided_step(y, v, k, steps, guidance, a_ref);
+            guided_step(y, v, k, steps, action_dim, guidance, a_ref);
             y[..prefix].copy_from_slice(&a_ref[..prefix]);
             if let Some(p) = paths.as_deref_mut() {
                 p[b].velocities.push(v.clone());
@@ -220,6 +228,7 @@ fn guided_step(
     v: &mut [f32],
     k: usize,
     steps: usize,
+    action_dim: usize,
     guidance: &Guidance<'_>,
     a_ref: &[f32],
 ) {
@@ -233,7 +242,16 @@ fn guided_step(
             // Written this way, c = 1 on the last step gives exactly A_ref where W = 1.
             // 1 − u = (steps − k) Δu exactly, so c = 1 / (steps − k): 1 on the last step.
             let c = 1.0 / (steps - k) as f32;
+            let summed_channels: &[usize] = if with_ref > 0 && action_dim > 0 {
+                guidance.summed_channels
+            } else {
+                &[]
+            };
+            let summed = |i: usize| summed_channels.contains(&(i % action_dim.max(1)));
             for i in 0..with_ref {
+                if summed(i) {
+                    continue;
+                }
                 let w = guidance.weights[i];
                 if w == 0.0 {
                     y[i] += du * v[i];
@@ -254,7 +272,44 @@ fn guided_step(
                 y[i] = next;
             }
             for i in with_ref..n {
-                y[i] += du * v[i];
+                if !summed(i) {
+                    y[i] += du * v[i];
+                }
+            }
+            // the same mix on the running sums of the summed channels, then back to rows
+            let rows = n / action_dim.max(1);
+            let ref_rows = with_ref / action_dim.max(1);
+            for &ch in summed_channels.iter().filter(|&&ch| ch < action_dim) {
+                let (mut sy, mut sv, mut sa, mut prev) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+                // W = 1 on every row so far at the last step: the sums are the reference's,
+                // and the rows are taken from it directly (bit for bit)
+                let mut exact_run = true;
+                for h in 0..rows {
+                    let i = h * action_dim + ch;
+                    sy += y[i];
+                    sv += v[i];
+                    let free = sy + du * sv;
+                    let (next, exact) = if h < ref_rows {
+                        sa += a_ref[i];
+                        let w = guidance.weights[i];
+                        let toward = if c >= 1.0 { sa } else { sy + c * (sa - sy) };
+                        let next = if w == 0.0 {
+                            free
+                        } else if w == 1.0 {
+                            toward
+                        } else {
+                            (1.0 - w) * free + w * toward
+                        };
+                        (next, w == 1.0 && c >= 1.0)
+                    } else {
+                        (free, false)
+                    };
+                    exact_run &= exact;
+                    let row = if exact_run { a_ref[i] } else { next - prev };
+                    v[i] = (row - y[i]) / du;
+                    y[i] = row;
+                    prev = next;
+                }
             }
         }
         GuidanceMode::RtcInpainting { beta_clip } => {
@@ -327,6 +382,7 @@ mod tests {
             prefix_len: d_lat,
             weights: &w,
             mode: GuidanceMode::VelocityMix,
+            summed_channels: &[],
         };
         // a field that pulls everything elsewhere
         let mut f = |_y: &[f32], _u: f32, v: &mut [f32]| v.fill(3.0);
@@ -381,6 +437,7 @@ mod tests {
             prefix_len: 0,
             weights: &w,
             mode: GuidanceMode::VelocityMix,
+            summed_channels: &[],
         };
         let mut f = |_y: &[f32], u: f32, v: &mut [f32]| v.fill(10.0 * (u - 0.3));
         for seed in 0..5 {
@@ -399,6 +456,81 @@ mod tests {
     }
 
     #[test]
+    fn a_mix_on_running_sums_fades_back_to_the_plan_and_keeps_the_exact_cases() {
+        // an exact field toward a plan A that commands 0.2 per row; the reference holds the
+        // last executed command 0.8 over the chunk with W = exp(-0.15 h), a regular transition
+        let (h, m) = (50, 2);
+        let plan = vec![0.2f32; h * m];
+        let reference = vec![0.8f32; h * m];
+        let w: Vec<f32> = (0..h * m).map(|i| (-0.15 * (i / m) as f32).exp()).collect();
+        let sum_to =
+            |y: &[f32], ch: usize, rows: usize| -> f32 { (0..rows).map(|r| y[r * m + ch]).sum() };
+        let run = |summed: &[usize], w: &[f32], prefix_len: usize, seed: u64| {
+            let g = Guidance {
+                reference: &reference,
+                reference_len: h,
+                prefix_len,
+                weights: w,
+                mode: GuidanceMode::VelocityMix,
+                summed_channels: summed,
+            };
+            integrate(
+                &mut point_target(plan.clone()),
+                &noise(h * m, seed),
+                h,
+                m,
+                &g,
+                &SamplerConfig::default(),
+                None,
+            )
+            .unwrap()
+        };
+        // channel 1 summed, channel 0 mixed as it is
+        let y = run(&[1], &w, 0, 1);
+        // both start at the held command
+        assert!(
+            (y[0] - 0.8).abs() < 1e-5 && (y[1] - 0.8).abs() < 1e-5,
+            "{:?}",
+            &y[..2]
+        );
+        // the plain mix keeps the pull's whole offset (about sum W (0.8 - 0.2) = 4.3 rows'
+        // worth) in the chunk's end point; the mix on sums returns to the plan's end point
+        let plan_end = 0.2 * h as f32;
+        let plain_off = sum_to(&y, 0, h) - plan_end;
+        let summed_off = sum_to(&y, 1, h) - plan_end;
+        assert!(plain_off > 3.5, "plain {plain_off}");
+        assert!(summed_off.abs() < 0.05, "summed {summed_off}");
+        // and the sums follow the held command first: the offset peaks early, then fades
+        let mid = sum_to(&y, 1, 5) - 0.2 * 5.0;
+        assert!(mid > 1.0, "{mid}");
+        // W = 1 everywhere still reproduces the reference bit for bit, the hard prefix is exact,
+        // and without a reference the summed channels change nothing
+        let ones = vec![1.0f32; h * m];
+        assert_eq!(run(&[0, 1], &ones, 0, 2), reference);
+        let y = run(&[0, 1], &w, 3, 3);
+        for i in 0..3 * m {
+            assert_eq!(y[i].to_bits(), reference[i].to_bits());
+        }
+        let free = |summed: &[usize]| {
+            let g = Guidance {
+                summed_channels: summed,
+                ..Guidance::none()
+            };
+            integrate(
+                &mut point_target(plan.clone()),
+                &noise(h * m, 4),
+                h,
+                m,
+                &g,
+                &SamplerConfig::default(),
+                None,
+            )
+            .unwrap()
+        };
+        assert_eq!(free(&[0, 1]), free(&[]));
+    }
+
+    #[test]
     fn weight_zero_beyond_the_reference_leaves_the_policy_free() {
         let (h, m) = (10, 2);
         let reference = vec![0.5f32; 4 * m];
@@ -409,6 +541,7 @@ mod tests {
             prefix_len: 0,
             weights: &w,
             mode: GuidanceMode::VelocityMix,
+            summed_channels: &[],
         };
         let target = vec![-0.7f32; h * m];
         let mut f = point_target(target);
@@ -440,6 +573,7 @@ mod tests {
                 prefix_len: 0,
                 weights: &w,
                 mode: GuidanceMode::VelocityMix,
+                summed_channels: &[],
             };
             let mut f = point_target(target.clone());
             let y = integrate(
@@ -473,6 +607,7 @@ mod tests {
             prefix_len: 2,
             weights: &w,
             mode: GuidanceMode::RtcInpainting { beta_clip: 5.0 },
+            summed_channels: &[],
         };
         let mut f = point_target(vec![-1.0; h]);
         let free = integrate(
@@ -524,6 +659,7 @@ mod tests {
             prefix_len: 2,
             weights: &[0.0; 4],
             mode: GuidanceMode::VelocityMix,
+            summed_channels: &[],
         };
         assert!(matches!(
             integrate(&mut f, &[0.0; 4], 2, 2, &g, &cfg, None),
@@ -578,6 +714,7 @@ mod tests {
                 prefix_len: 2,
                 weights: &w,
                 mode,
+                summed_channels: &[],
             };
             let cfg = SamplerConfig::default();
             let mut batch = Counting { f: field, calls: 0 };

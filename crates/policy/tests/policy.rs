@@ -943,6 +943,93 @@ fn noise_scale_zero_gives_one_deterministic_chunk_and_one_is_the_default() {
     assert_ne!(h, chunk(&mut zero, 4));
 }
 
+#[test]
+fn mobility_smoothing_averages_the_free_base_rows_and_leaves_the_rest_alone() {
+    // the function itself: a one-tick spike on a base channel is spread over the window, the
+    // arm channels and the rows before `from` are untouched, width 1 is the identity
+    let (h, m) = (12, M);
+    let mut chunk = vec![0.0f32; h * m];
+    chunk[6 * m] = 1.0; // forward command spike at row 6
+    chunk[6 * m + 3] = 1.0; // arm channel spike at the same row
+    chunk[m + 1] = 0.5; // lateral command in the prefix rows
+    let mut same = chunk.clone();
+    checkvla_policy::smooth_mobility(&mut same, h, m, 1, 0);
+    assert_eq!(same, chunk);
+    let mut s = chunk.clone();
+    checkvla_policy::smooth_mobility(&mut s, h, m, 5, 3);
+    for row in 4..=8 {
+        assert!((s[row * m] - 0.2).abs() < 1e-6, "row {row}: {}", s[row * m]);
+    }
+    assert_eq!(s[3 * m], 0.0);
+    assert_eq!(s[9 * m], 0.0);
+    assert_eq!(s[6 * m + 3], 1.0, "arm channels are not smoothed");
+    assert_eq!(&s[..3 * m], &chunk[..3 * m], "rows before `from` stay");
+    // the first free row averages over the prefix rows too: row 3 sees row 1's 0.5
+    assert!((s[3 * m + 1] - 0.1).abs() < 1e-6, "{}", s[3 * m + 1]);
+    // the total displacement over rows the window does not reach past is kept
+    let total = |c: &[f32]| (0..h).map(|r| c[r * m]).sum::<f32>();
+    assert!((total(&s) - total(&chunk)).abs() < 1e-6);
+
+    // in the policy: the executing prefix stays bit for bit, the base commands change less
+    // from tick to tick than without smoothing, the other channels are the same chunk
+    let ckpt = random_policy_ckpt(&[]);
+    let obs = synthetic_demo(6, 1).observations.remove(0);
+    let rt = |w: usize| PolicyRuntimeConfig {
+        detector_samples: 0,
+        consensus_samples: 2,
+        mobility_smoothing_ticks: w,
+        ..Default::default()
+    };
+    let mut plain = CheckVlaPolicy::new(ckpt.clone(), rt(1)).unwrap();
+    let mut smooth = CheckVlaPolicy::new(ckpt, rt(7)).unwrap();
+    let bank = empty_bank(&plain);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let reference: Vec<f32> = (0..40 * M).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+    let w: Vec<f32> = (0..50 * M)
+        .map(|i| if i / M < 40 { 0.5 } else { 0.0 })
+        .collect();
+    let req = request(
+        RequestKind::Rewrite {
+            rule: RewriteRule::GuidedSuffix,
+        },
+        reference.clone(),
+        40,
+        3,
+        w,
+    );
+    let a = plain
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(4))
+        .unwrap();
+    let b = smooth
+        .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(4))
+        .unwrap();
+    let (a, b) = (a.as_slice(), b.as_slice());
+    for (x, r) in b[..3 * M].iter().zip(&reference) {
+        assert_eq!(x.to_bits(), r.to_bits());
+    }
+    let jitter = |c: &[f32]| -> f32 {
+        (4..50)
+            .map(|row| {
+                (0..3)
+                    .map(|ch| (c[row * M + ch] - c[(row - 1) * M + ch]).abs())
+                    .sum::<f32>()
+            })
+            .sum()
+    };
+    assert!(
+        jitter(b) < 0.5 * jitter(a),
+        "{} vs {}",
+        jitter(b),
+        jitter(a)
+    );
+    for row in 0..50 {
+        assert_eq!(
+            &a[row * M + 3..(row + 1) * M],
+            &b[row * M + 3..(row + 1) * M]
+        );
+    }
+}
+
 /// Sideways spread of the apple in [`entity_only_demo`], m: ±5 cm, the scale a reach must
 /// resolve.
 const APPLE_Y_SPREAD_M: f32 = 0.1;
