@@ -81,7 +81,8 @@ impl Default for PolicyRuntimeConfig {
 /// Why: with `cumulative_channels` the flow model draws the base's running sums, and each
 /// executed command is the difference of two sampled sums. The sums' small errors, largest
 /// where one 5-tick action patch meets the next, come out as tick-to-tick command jumps
-/// several times the expert's, which jolt the base and shake a held object loose.
+/// several times the expert's. Smoothing them was measured not to raise success (README
+/// "Policy sampling").
 pub fn smooth_mobility(chunk: &mut [f32], h: usize, m: usize, width: usize, from: usize) {
     let r = width / 2;
     if r == 0 || m < checkvla_obs::action::MOBILITY.end {
