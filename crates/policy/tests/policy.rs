@@ -824,6 +824,25 @@ fn a_boundary_sample_rate_outside_zero_one_is_refused_naming_the_key() {
     }
 }
 
+/// A guided-suffix rewrite request: 40 random reference rows with W = 0.5, a hard prefix of 3.
+fn guided_rewrite_request() -> (Vec<f32>, SampleRequest) {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let reference: Vec<f32> = (0..40 * M).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+    let w: Vec<f32> = (0..50 * M)
+        .map(|i| if i / M < 40 { 0.5 } else { 0.0 })
+        .collect();
+    let req = request(
+        RequestKind::Rewrite {
+            rule: RewriteRule::GuidedSuffix,
+        },
+        reference.clone(),
+        40,
+        3,
+        w,
+    );
+    (reference, req)
+}
+
 #[test]
 fn consensus_executes_the_medoid_of_its_draws_and_keeps_the_hard_prefix() {
     let cfg = small_config(proprio_dim());
@@ -882,20 +901,7 @@ fn consensus_executes_the_medoid_of_its_draws_and_keeps_the_hard_prefix() {
         .unwrap();
     assert_eq!(a, b);
     // guided consensus keeps the executing prefix bit for bit
-    let mut rng = ChaCha8Rng::seed_from_u64(9);
-    let reference: Vec<f32> = (0..40 * M).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
-    let w: Vec<f32> = (0..50 * M)
-        .map(|i| if i / M < 40 { 0.5 } else { 0.0 })
-        .collect();
-    let req = request(
-        RequestKind::Rewrite {
-            rule: RewriteRule::GuidedSuffix,
-        },
-        reference.clone(),
-        40,
-        3,
-        w,
-    );
+    let (reference, req) = guided_rewrite_request();
     let chunk = consensus
         .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(4))
         .unwrap();
@@ -983,20 +989,7 @@ fn mobility_smoothing_averages_the_free_base_rows_and_leaves_the_rest_alone() {
     let mut plain = CheckVlaPolicy::new(ckpt.clone(), rt(1)).unwrap();
     let mut smooth = CheckVlaPolicy::new(ckpt, rt(7)).unwrap();
     let bank = empty_bank(&plain);
-    let mut rng = ChaCha8Rng::seed_from_u64(9);
-    let reference: Vec<f32> = (0..40 * M).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
-    let w: Vec<f32> = (0..50 * M)
-        .map(|i| if i / M < 40 { 0.5 } else { 0.0 })
-        .collect();
-    let req = request(
-        RequestKind::Rewrite {
-            rule: RewriteRule::GuidedSuffix,
-        },
-        reference.clone(),
-        40,
-        3,
-        w,
-    );
+    let (reference, req) = guided_rewrite_request();
     let a = plain
         .commit(&obs, &bank, &req, &mut ChaCha8Rng::seed_from_u64(4))
         .unwrap();
