@@ -36,7 +36,7 @@ fn main() -> anyhow::Result<()> {
         .filter(|s| s.contains('='))
         .cloned()
         .collect();
-    let settings: checkvla::settings::Settings = checkvla::config::resolve(None, &sets)?;
+    let settings = checkvla::settings::Settings::load(None, &sets)?;
     let models = Models::load(
         &AssetPaths::new(assets.as_ref()),
         ExecutionMode::OpenLoop,

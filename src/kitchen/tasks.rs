@@ -559,10 +559,7 @@ fn articulation_for(
 /// The region of `place` in `spec` (the first one of its kind; drawers: the top drawer).
 pub fn region_for(spec: &KitchenSpec, place: Place) -> anyhow::Result<String> {
     spec.regions()
-        .find(|r| {
-            r.kind == place.region_kind()
-                && (place != Place::Counter || r.name.starts_with("counter"))
-        })
+        .find(|r| serves_place(r, place))
         .map(|r| r.name.clone())
         .ok_or_else(|| {
             anyhow::anyhow!(
@@ -581,11 +578,15 @@ pub fn other_counters(spec: &KitchenSpec, place: Place, first: &str) -> Vec<Stri
         return Vec::new();
     }
     spec.regions()
-        .filter(|r| {
-            r.kind == place.region_kind() && r.name.starts_with("counter") && r.name != first
-        })
+        .filter(|r| serves_place(r, place) && r.name != first)
         .map(|r| r.name.clone())
         .collect()
+}
+
+/// Is `r` a region of `place`: its kind, and for the counter a counter station's top (not the
+/// drawer stack's or the dining counter's, which share the region kind)?
+fn serves_place(r: &super::layout::Region, place: Place) -> bool {
+    r.kind == place.region_kind() && (place != Place::Counter || r.name.starts_with("counter"))
 }
 
 pub fn station_for(spec: &KitchenSpec, place: Place) -> anyhow::Result<&super::layout::Station> {

@@ -478,7 +478,7 @@ impl CheckVlaPolicy {
             }
             y[..prefix].copy_from_slice(&req.reference[..prefix]);
         }
-        let y = if k == 1 {
+        let mut y = if k == 1 {
             candidates.pop().expect("one candidate")
         } else {
             let normalised: Vec<Vec<f32>> = candidates
@@ -492,7 +492,6 @@ impl CheckVlaPolicy {
             let best = medoid(&normalised, h, m);
             candidates.swap_remove(best)
         };
-        let mut y = y;
         smooth_mobility(
             &mut y,
             h,
