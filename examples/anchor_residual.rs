@@ -11,20 +11,13 @@
 //! the gripper: the carries, anchored on the place clause's destination.
 //!
 //! `cargo run --release --example anchor_residual -- DEMOS STANDOFF_M [--place] TASK...`
+mod common;
+
 use checkvla_policy::encode::mobility_anchor;
 use checkvla_policy::normalize::MobilityAnchor;
 use checkvla_policy::{
     chunk_target, fit_normalizer, MobilityFrame, PolicyConfig, PolicyTrainConfig,
 };
-
-/// RMS and standard deviation of `xs`.
-fn rms_std(xs: &[f64]) -> (f64, f64) {
-    let n = xs.len().max(1) as f64;
-    let mean = xs.iter().sum::<f64>() / n;
-    let rms = (xs.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
-    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
-    (rms, var.sqrt())
-}
 
 fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
@@ -99,8 +92,8 @@ fn main() -> anyhow::Result<()> {
             if plain[c].is_empty() {
                 return "-".to_string();
             }
-            let (pr, ps) = rms_std(&plain[c]);
-            let (ar, as_) = rms_std(&anchored[c]);
+            let (pr, ps) = common::rms_std(&plain[c]);
+            let (ar, as_) = common::rms_std(&anchored[c]);
             format!("{pr:.2} / {ps:.2} -> {ar:.2} / {as_:.2}")
         };
         println!(

@@ -1,5 +1,5 @@
 //! What the diagnostic examples share: the `TASK KITCHEN SEED` arguments and the open-loop
-//! policy call. Each example uses only some of it.
+//! policy call, and a summary statistic. Each example uses only some of it.
 #![allow(dead_code)]
 use std::sync::Arc;
 
@@ -50,4 +50,13 @@ pub fn open_loop_chunk(
             rng,
         )?
         .actions)
+}
+
+/// RMS and standard deviation of `xs`.
+pub fn rms_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len().max(1) as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let rms = (xs.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    (rms, var.sqrt())
 }

@@ -61,6 +61,7 @@ fn representation_matches(config: &PolicyConfig, n: &ActionNormalizer) -> bool {
         && n.cumulative_scale.iter().all(|s| s.is_finite() && *s > 0.0)
         && n.chunk_frame == config.mobility_frame.chunk_frame()
         && n.anchor == config.anchor()
+        && n.hand == config.hand_anchor()
 }
 
 impl PolicyCheckpoint {
@@ -79,7 +80,7 @@ impl PolicyCheckpoint {
         if !representation_matches(config, &normalizer) {
             return Err(PolicyError::InvalidConfig {
                 field: "normalizer",
-                why: "its cumulative channels (and one scale per chunk position), chunk frame and anchor must match the model's cumulative_channels, mobility_frame and mobility_anchor_m",
+                why: "its cumulative channels (and one scale per chunk position), chunk frame and anchors must match the model's cumulative_channels, mobility_frame, mobility_anchor_m and hand_anchor_reach_m",
             });
         }
         let mut store = ParamStore::new();
@@ -154,15 +155,17 @@ impl PolicyCheckpoint {
         }
         if !representation_matches(&sc.config, &sc.normalizer) {
             return Err(side(format!(
-                "the normaliser's cumulative channels {:?} ({} scales), chunk frame {:?} and anchor {:?} do not match the model's cumulative_channels {:?} (H = {}), mobility_frame {:?} and mobility_anchor_m {}",
+                "the normaliser's cumulative channels {:?} ({} scales), chunk frame {:?}, anchor {:?} and hand anchor {:?} do not match the model's cumulative_channels {:?} (H = {}), mobility_frame {:?}, mobility_anchor_m {} and hand_anchor_reach_m {}",
                 sc.normalizer.cumulative,
                 sc.normalizer.cumulative_scale.len(),
                 sc.normalizer.chunk_frame,
                 sc.normalizer.anchor,
+                sc.normalizer.hand,
                 sc.config.cumulative_channels,
                 sc.config.horizon,
                 sc.config.mobility_frame,
-                sc.config.mobility_anchor_m
+                sc.config.mobility_anchor_m,
+                sc.config.hand_anchor_reach_m
             )));
         }
         if !sc.feature_mean.is_empty() && sc.feature_mean.len() != sc.config.feature_len() {

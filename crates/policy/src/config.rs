@@ -119,6 +119,20 @@ pub struct PolicyConfig {
     /// serialised config when off.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub mobility_anchor_place: bool,
+    /// Reach-anchored end-effector steps: while the gripper holds nothing, the base stands
+    /// still and the subtask's object (the visible object most relevant to the prompt, as for
+    /// `mobility_anchor_m`) stands within this horizontal distance of the base centre and
+    /// roughly ahead of it, the flow model sees the hand's step commands (channels 3-5, per
+    /// tick) minus a reach toward the object: each tick a step of at most the hand's full step
+    /// straight toward where the object then stands in the base frame, the base moved by the
+    /// chunk's own base commands (`encode::hand_anchor`, `normalize::HandAnchor`). With exact
+    /// stances every demonstration's reach ends at nearly the same spot of the base frame, so
+    /// the network never learns to follow an object that stands elsewhere; anchored, the
+    /// object's position enters exactly, through the normaliser. The three channels must stay
+    /// per tick (not in `cumulative_channels`). 0: off. Left out of the serialised config
+    /// when 0.
+    #[serde(skip_serializing_if = "is_zero_f32")]
+    pub hand_anchor_reach_m: f32,
 }
 
 /// Least relevance to the subtask prompt of a mobility anchor's fixture part
@@ -129,6 +143,8 @@ pub const ANCHOR_MIN_RELEVANCE: f32 = 0.3;
 pub const ANCHOR_MIN_OBJECT_RELEVANCE: f32 = 0.1;
 /// Largest `PolicyConfig::mobility_anchor_m`.
 pub const MAX_MOBILITY_ANCHOR_M: f32 = 2.0;
+/// Largest `PolicyConfig::hand_anchor_reach_m`.
+pub const MAX_HAND_ANCHOR_REACH_M: f32 = 2.0;
 
 /// Most near-field scales a policy may have (`PolicyConfig::near_field_scales_m`).
 pub const MAX_NEAR_FIELD_SCALES: usize = 8;
@@ -241,6 +257,7 @@ impl Default for PolicyConfig {
             near_field_scales_m: Vec::new(),
             mobility_anchor_m: 0.0,
             mobility_anchor_place: false,
+            hand_anchor_reach_m: 0.0,
         }
     }
 }
@@ -267,6 +284,10 @@ impl PolicyConfig {
     /// The normaliser's goal anchor for this configuration (`mobility_anchor_m`).
     pub fn anchor(&self) -> Option<crate::normalize::MobilityAnchor> {
         (self.mobility_anchor_m > 0.0).then(crate::normalize::MobilityAnchor::base_velocity)
+    }
+    /// The normaliser's hand anchor for this configuration (`hand_anchor_reach_m`).
+    pub fn hand_anchor(&self) -> Option<crate::normalize::HandAnchor> {
+        (self.hand_anchor_reach_m > 0.0).then(crate::normalize::HandAnchor::end_effector)
     }
     /// Length of the pooled feature F_t: pooled_tokens × d_model.
     pub fn feature_len(&self) -> usize {
@@ -368,6 +389,26 @@ impl PolicyConfig {
             return bad(
                 "mobility_anchor_m",
                 "needs the environment's action layout, the base's running sums (cumulative_channels holding 0, 1 and 2) and mobility_frame = \"chunk\", where those sums are where the base will be",
+            );
+        }
+        if !(self.hand_anchor_reach_m.is_finite()
+            && (0.0..=MAX_HAND_ANCHOR_REACH_M).contains(&self.hand_anchor_reach_m))
+        {
+            return bad(
+                "hand_anchor_reach_m",
+                "a distance in [0, 2] m from the base centre (e.g. 0.9; 0: off)",
+            );
+        }
+        if self.hand_anchor_reach_m > 0.0
+            && (self.action_dim != checkvla_obs::action::DIM
+                || crate::normalize::HandAnchor::end_effector()
+                    .channels
+                    .iter()
+                    .any(|c| self.cumulative_channels.contains(c)))
+        {
+            return bad(
+                "hand_anchor_reach_m",
+                "needs the environment's action layout with the end effector's step channels 3, 4 and 5 per tick (not in cumulative_channels)",
             );
         }
         if self.mobility_anchor_place && self.mobility_anchor_m <= 0.0 {

@@ -5,7 +5,7 @@
 use checkvla_obs::{EntityKind, Observation, Seen};
 
 use crate::config::PolicyConfig;
-use crate::normalize::Anchor;
+use crate::normalize::{Anchor, ChunkAnchor, HandTarget};
 use crate::text;
 use crate::PolicyError;
 
@@ -199,6 +199,59 @@ pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> 
         Some(pose)
     } else {
         Some([0.0; 3])
+    }
+}
+
+/// The hand target of a chunk that starts at `obs` (`PolicyConfig::hand_anchor_reach_m`): where
+/// the subtask's object and the end effector stand in the base frame. None when the option is
+/// off or there is no anchor.
+///
+/// The object is the visible object most relevant to the subtask prompt, with a relevance of
+/// at least [`crate::config::ANCHOR_MIN_OBJECT_RELEVANCE`] (the object a pick reaches for).
+/// No anchor: while the gripper holds an object, while the base drives faster than
+/// [`HAND_ANCHOR_MAX_BASE_SPEED_MPS`] (the chunk will move the object in the base frame), when
+/// no object is relevant enough, or when the object stands farther than `hand_anchor_reach_m`
+/// from the base centre or more than [`HAND_ANCHOR_MAX_BEARING_RAD`] off the base's heading (in
+/// the plane: the base has yet to drive or turn to it).
+pub fn hand_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<HandTarget> {
+    let reach = cfg.hand_anchor_reach_m;
+    if reach <= 0.0 {
+        return None;
+    }
+    let v = obs.proprio.base_vel;
+    if obs.entities.iter().any(|e| e.in_gripper)
+        || v[0].hypot(v[1]) > HAND_ANCHOR_MAX_BASE_SPEED_MPS
+    {
+        return None;
+    }
+    let v = text::embed_cached(&obs.subtask, cfg.text_dim);
+    let target = ranked_by_relevance(cfg, obs, EntityKind::Object, &v)
+        .first()
+        .filter(|(rel, _)| *rel >= crate::config::ANCHOR_MIN_OBJECT_RELEVANCE)
+        .map(|&(_, e)| e.p_in_base)
+        .filter(|p| {
+            p[0].hypot(p[1]) <= reach && p[1].atan2(p[0]).abs() <= HAND_ANCHOR_MAX_BEARING_RAD
+        });
+    let t = HandTarget {
+        object: target?,
+        hand: obs.proprio.ee_in_base,
+    };
+    (t.object.iter().chain(&t.hand).all(|x| x.is_finite())).then_some(t)
+}
+
+/// Fastest planar base speed at which a chunk's start gets a hand anchor, m/s: the expert's
+/// base stands still at its pick stance (a drive runs at up to 0.5 m/s).
+pub const HAND_ANCHOR_MAX_BASE_SPEED_MPS: f32 = 0.1;
+
+/// Largest bearing of the object from the base's heading at which a chunk's start gets a hand
+/// anchor, rad (about 57°; the expert's pick stances face the object).
+pub const HAND_ANCHOR_MAX_BEARING_RAD: f32 = 1.0;
+
+/// Every anchor of a chunk that starts at `obs`: [`mobility_anchor`] and [`hand_anchor`].
+pub fn chunk_anchor(cfg: &PolicyConfig, obs: &Observation) -> ChunkAnchor {
+    ChunkAnchor {
+        base: mobility_anchor(cfg, obs),
+        hand: hand_anchor(cfg, obs),
     }
 }
 
@@ -768,6 +821,86 @@ mod tests {
         ] {
             let err = bad.validate().unwrap_err().to_string();
             assert!(err.contains("mobility_anchor_m"), "{err}");
+        }
+    }
+    #[test]
+    fn the_hand_anchor_is_the_named_object_and_the_hand_once_the_base_stands_within_reach() {
+        let obj = |category: &str, p: [f32; 3]| Entity {
+            p_in_base: p,
+            ..ent(EntityKind::Object, category)
+        };
+        let mut obs = Observation {
+            entities: vec![
+                obj("plate", [0.5, -0.2, 0.9]),
+                obj("cup", [0.65, 0.1, 0.95]),
+                Entity {
+                    p_in_base: [0.7, 0.0, 0.85],
+                    ..ent(EntityKind::FixturePart, "counter")
+                },
+            ],
+            subtask: "pick the cup from the counter and place it in the sink".into(),
+            ..Default::default()
+        };
+        obs.proprio.ee_in_base = [0.3, 0.0, 1.1];
+        let off = PolicyConfig {
+            text_dim: 256,
+            ..Default::default()
+        };
+        assert_eq!(hand_anchor(&off, &obs), None);
+        assert_eq!(chunk_anchor(&off, &obs), ChunkAnchor::default());
+        let cfg = PolicyConfig {
+            hand_anchor_reach_m: 0.9,
+            ..off
+        };
+        // the named cup, not the nearer plate, and the hand
+        let t = hand_anchor(&cfg, &obs).unwrap();
+        assert_eq!(
+            t,
+            HandTarget {
+                object: [0.65, 0.1, 0.95],
+                hand: [0.3, 0.0, 1.1]
+            }
+        );
+        assert_eq!(chunk_anchor(&cfg, &obs).hand, Some(t));
+        assert_eq!(chunk_anchor(&cfg, &obs).base, None);
+        // the cup beyond the reach from the base centre (the base still has to drive): none
+        obs.entities[1].p_in_base = [0.8, 0.5, 0.95];
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        // within reach but beside or behind the base (it has to turn first): none
+        obs.entities[1].p_in_base = [0.3, 0.6, 0.95];
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        obs.entities[1].p_in_base = [-0.5, 0.1, 0.95];
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        obs.entities[1].p_in_base = [0.65, 0.1, 0.95];
+        // while the base still drives: none
+        obs.proprio.base_vel = [0.3, 0.0, 0.0];
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        obs.proprio.base_vel = [0.05, -0.05, 0.8];
+        assert_eq!(hand_anchor(&cfg, &obs), Some(t));
+        // while anything is held: none
+        obs.entities[1].in_gripper = true;
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        obs.entities[1].in_gripper = false;
+        // a prompt that names no visible object: none
+        obs.subtask = "open the drawer".into();
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        // the reach needs per-tick end-effector steps and a sane distance
+        let with = |cumulative: Vec<usize>, r: f32| PolicyConfig {
+            proprio_dim: 20,
+            cumulative_channels: cumulative,
+            hand_anchor_reach_m: r,
+            ..Default::default()
+        };
+        assert!(with(vec![0, 1, 2], 0.9).validate().is_ok());
+        for bad in [
+            with(vec![0, 1, 2, 3], 0.9),
+            with(vec![5], 0.9),
+            with(vec![], -0.1),
+            with(vec![], 2.5),
+            with(vec![], f32::NAN),
+        ] {
+            let err = bad.validate().unwrap_err().to_string();
+            assert!(err.contains("hand_anchor_reach_m"), "{err}");
         }
     }
 }

@@ -1218,6 +1218,7 @@ pub(crate) mod tests {
             mobility_frame: Default::default(),
             mobility_anchor_m: 0.0,
             mobility_anchor_place: false,
+            hand_anchor_reach_m: 0.0,
             position_frequencies: 0,
             hide_odometry: false,
             target_slots: 0,

@@ -25,6 +25,19 @@
 //! base per tick and α_h = min(1, (h + 1) · d / |(x, y)|), a straight drive at the full command
 //! that stops at the anchor; the heading likewise, at the full yaw rate. Both maps take the same
 //! anchor and stay exact inverses.
+//!
+//! Optionally (`hand`), the end effector's per-tick step commands are modelled relative to a
+//! reach toward the subtask's object, whose base-frame position and the end effector's at the
+//! chunk's start the caller takes from the observation (`encode::hand_anchor`): the command at
+//! position h less the anchor path's, a step of at most d (the metres a command of 1 moves the
+//! hand per tick) straight toward where the object stands in the base frame at that tick. The
+//! chunk's own base commands move the base (integrated as `checkvla_obs::nominal_step` does),
+//! so a base that sidesteps to line up with the object leaves a straight reach. Where a reach
+//! ends at the object, the model's target is then nearly the same wherever the object stands,
+//! and the object's position enters exactly. The hand's channels stay per tick (not
+//! cumulative) and are converted from the per-tick base-frame commands of the base's channels,
+//! before `to_model` touches those and after `from_model` has restored them, so both maps take
+//! the same target and stay exact inverses up to rounding.
 
 use serde::{Deserialize, Serialize};
 
@@ -56,6 +69,90 @@ impl MobilityAnchor {
             m_per_unit_tick: BASE_LIN_MPS * DT_S,
             rad_per_unit_tick: BASE_YAW_RADPS * DT_S,
         }
+    }
+}
+
+/// A hand anchor's target at a chunk's start, base frame, m: the object the reach is for and
+/// the end effector.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct HandTarget {
+    pub object: [f32; 3],
+    pub hand: [f32; 3],
+}
+
+/// What a chunk's model space is anchored on, computed from the chunk's observation
+/// (`encode::chunk_anchor`): the base's anchor pose and the hand's target, each read only by a
+/// normaliser with that anchor (None there: nothing of that kind visible, or the option off).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ChunkAnchor {
+    pub base: Option<Anchor>,
+    pub hand: Option<HandTarget>,
+}
+
+impl From<Option<Anchor>> for ChunkAnchor {
+    fn from(base: Option<Anchor>) -> ChunkAnchor {
+        ChunkAnchor { base, hand: None }
+    }
+}
+
+/// Channels and scales of the hand-anchored step commands (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HandAnchor {
+    /// end-effector step channels along base x, y, z (per tick, not cumulative)
+    pub channels: [usize; 3],
+    /// metres the hand moves per tick at a command of 1 (environment units)
+    pub m_per_unit_tick: f32,
+    /// the base's velocity channels and scales, whose commands move the object in the base
+    /// frame while the hand reaches
+    pub base: MobilityAnchor,
+}
+
+impl HandAnchor {
+    /// The action layout of `checkvla_obs::action`: channels 3, 4, 5 at `EE_STEP_M` m per tick,
+    /// the base's as in [`MobilityAnchor::base_velocity`].
+    pub fn end_effector() -> HandAnchor {
+        HandAnchor {
+            channels: [3, 4, 5],
+            m_per_unit_tick: checkvla_obs::action::EE_STEP_M,
+            base: MobilityAnchor::base_velocity(),
+        }
+    }
+
+    /// The anchor path's hand command (environment units) at each chunk position, given the
+    /// chunk's base commands there (environment units: forward, lateral, yaw rate): a step at
+    /// the hand's full speed toward where the object stands in the base frame at that tick,
+    /// stopping on it. The base moves by its commands as `checkvla_obs::nominal_step` integrates
+    /// them, turning the object about the base centre; the hand is carried along with the base.
+    pub fn path_commands(&self, target: HandTarget, base_cmds: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        let d = self.m_per_unit_tick as f64;
+        let (lin, rot) = (
+            self.base.m_per_unit_tick as f64,
+            self.base.rad_per_unit_tick as f64,
+        );
+        let o = target.object.map(|v| v as f64);
+        let mut e = target.hand.map(|v| v as f64);
+        let (mut px, mut py, mut th) = (0.0f64, 0.0f64, 0.0f64);
+        base_cmds
+            .iter()
+            .map(|b| {
+                // the object in the base frame of this tick
+                let (s, c) = th.sin_cos();
+                let (dx, dy) = (o[0] - px, o[1] - py);
+                let obj = [c * dx + s * dy, -s * dx + c * dy, o[2]];
+                let r = [obj[0] - e[0], obj[1] - e[1], obj[2] - e[2]];
+                let dist = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+                let k = if dist > d { d / dist } else { 1.0 };
+                let step = r.map(|v| v * k);
+                for i in 0..3 {
+                    e[i] += step[i];
+                }
+                let (vx, vy) = (b[0] as f64 * lin, b[1] as f64 * lin);
+                px += c * vx - s * vy;
+                py += s * vx + c * vy;
+                th += b[2] as f64 * rot;
+                step.map(|v| (v / d) as f32)
+            })
+            .collect()
     }
 }
 
@@ -101,6 +198,9 @@ pub struct ActionNormalizer {
     /// Base running sums modelled relative to a drive toward an anchor pose (None: not).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub anchor: Option<MobilityAnchor>,
+    /// End-effector steps modelled relative to a reach toward a hand target (None: not).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hand: Option<HandAnchor>,
 }
 
 impl ActionNormalizer {
@@ -130,6 +230,7 @@ impl ActionNormalizer {
             cumulative_scale: Vec::new(),
             chunk_frame: None,
             anchor: None,
+            hand: None,
         }
     }
 
@@ -146,6 +247,34 @@ impl ActionNormalizer {
     pub fn with_anchor(mut self, anchor: Option<MobilityAnchor>) -> ActionNormalizer {
         self.anchor = anchor;
         self
+    }
+
+    /// Models the end effector's steps relative to a reach toward the hand target that
+    /// [`Self::to_model`] and [`Self::from_model`] are given (see the module docs); the three
+    /// channels must not be cumulative.
+    pub fn with_hand_anchor(mut self, hand: Option<HandAnchor>) -> ActionNormalizer {
+        self.hand = hand;
+        self
+    }
+
+    /// Adds `sign` × the hand anchor path's commands to the normalised per-tick rows of
+    /// `chunk` (base channels in the base frame of each tick, as the environment takes them).
+    fn shift_hand(&self, chunk: &mut [f32], target: Option<HandTarget>, sign: f32) {
+        let (Some(spec), Some(t)) = (self.hand, target) else {
+            return;
+        };
+        let m = self.mean.len();
+        let b = spec.base;
+        let raw = |row: &[f32], c: usize| row[c] * self.std[c] + self.mean[c];
+        let base: Vec<[f32; 3]> = chunk
+            .chunks_exact(m)
+            .map(|row| [raw(row, b.vx), raw(row, b.vy), raw(row, b.yaw)])
+            .collect();
+        for (row, cmd) in chunk.chunks_exact_mut(m).zip(spec.path_commands(t, &base)) {
+            for (&c, v) in spec.channels.iter().zip(cmd) {
+                row[c] += sign * v / self.std[c];
+            }
+        }
     }
 
     /// Adds `sign` × the anchor path to the model-space rows of `chunk` (from position 0).
@@ -240,13 +369,16 @@ impl ActionNormalizer {
             cumulative_scale: Vec::new(),
             chunk_frame: None,
             anchor: None,
+            hand: None,
         }
     }
 
     /// Normalised chunk rows `(n ≤ H, M)` from chunk position 0 → the space the flow model
-    /// works in, in place. `anchor`: the anchor pose of the chunk's observation, read only by
-    /// a normaliser with an anchor (None there: no anchor visible, the plain running sums).
-    pub fn to_model(&self, chunk: &mut [f32], anchor: Option<Anchor>) {
+    /// works in, in place. `anchor`: the anchors of the chunk's observation (an anchor pose
+    /// alone converts too), each read only by a normaliser with that anchor.
+    pub fn to_model(&self, chunk: &mut [f32], anchor: impl Into<ChunkAnchor>) {
+        let ChunkAnchor { base: anchor, hand } = anchor.into();
+        self.shift_hand(chunk, hand, -1.0);
         self.rotate(chunk, 1.0);
         let m = self.mean.len();
         let rows = chunk.len() / m.max(1);
@@ -261,7 +393,8 @@ impl ActionNormalizer {
     }
 
     /// Inverse of [`Self::to_model`] with the same anchor, in place.
-    pub fn from_model(&self, chunk: &mut [f32], anchor: Option<Anchor>) {
+    pub fn from_model(&self, chunk: &mut [f32], anchor: impl Into<ChunkAnchor>) {
+        let ChunkAnchor { base: anchor, hand } = anchor.into();
         self.shift_anchor(chunk, anchor, 1.0);
         let m = self.mean.len();
         let rows = chunk.len() / m.max(1);
@@ -274,6 +407,7 @@ impl ActionNormalizer {
             }
         }
         self.rotate(chunk, -1.0);
+        self.shift_hand(chunk, hand, 1.0);
     }
 
     pub fn action_dim(&self) -> usize {
@@ -511,5 +645,126 @@ mod tests {
         let mut v = y.clone();
         scaled.to_model(&mut v, None);
         assert_eq!(w, v);
+    }
+    #[test]
+    fn a_hand_anchor_makes_a_straight_reach_to_its_object_zero_and_both_maps_stay_inverses() {
+        // M = 10 (the environment's layout), H = 12, 0.04 m per tick at a command of 1
+        let (h, m) = (12, 10);
+        let spec = HandAnchor::end_effector();
+        assert_eq!(spec.channels, [3, 4, 5]);
+        let scaled = ActionNormalizer {
+            mean: vec![0.0, 0.0, 0.0, 0.1, -0.05, 0.02, 0.0, 0.0, 0.3, 0.0],
+            std: vec![0.5, 0.5, 0.4, 0.3, 0.35, 0.25, 0.2, 0.2, 0.9, 0.1],
+            ..ActionNormalizer::identity(m)
+        };
+        let n = scaled.clone().with_hand_anchor(Some(spec));
+        // the base stands still; a reach of 0.3 m at the full step along (0.6, 0.8, 0) for
+        // 7.5 ticks, then still, with the gripper closing at the end: the anchor's path
+        let d = spec.m_per_unit_tick;
+        let target = HandTarget {
+            object: [0.4 + 0.6 * 0.3, 0.1 + 0.8 * 0.3, 0.9],
+            hand: [0.4, 0.1, 0.9],
+        };
+        let mut x = vec![0.0f32; h * m];
+        let mut left = 0.3f32;
+        for k in 0..h {
+            let step = left.min(d);
+            left -= step;
+            x[k * m + 3] = 0.6 * step / d;
+            x[k * m + 4] = 0.8 * step / d;
+            x[k * m + 8] = if k > 8 { -1.0 } else { 1.0 };
+        }
+        n.normalize(&mut x);
+        let mut z = x.clone();
+        let anchor = ChunkAnchor {
+            base: None,
+            hand: Some(target),
+        };
+        n.to_model(&mut z, anchor);
+        let mut zero = vec![0.0f32; m];
+        n.normalize(&mut zero);
+        for (k, row) in z.chunks(m).enumerate() {
+            for c in 3..6 {
+                assert!(
+                    (row[c] - zero[c]).abs() < 1e-5,
+                    "position {k}, channel {c}: {row:?}"
+                );
+            }
+            // every other channel as it was
+            for c in (0..m).filter(|c| !(3..6).contains(c)) {
+                assert_eq!(row[c], x[k * m + c]);
+            }
+        }
+        // no target: the plain steps
+        let mut w = x.clone();
+        n.to_model(&mut w, ChunkAnchor::default());
+        assert_eq!(w, x);
+        // a base that drives and turns: the path still ends on the object, where it then
+        // stands in the base frame
+        let base: Vec<[f32; 3]> = (0..30)
+            .map(|k| if k < 10 { [0.4, -0.3, 0.3] } else { [0.0; 3] })
+            .collect();
+        let far = HandTarget {
+            object: [1.2, 0.5, 0.8],
+            hand: [0.3, 0.0, 1.0],
+        };
+        let path = spec.path_commands(far, &base);
+        let b = spec.base;
+        let (mut px, mut py, mut th) = (0.0f64, 0.0f64, 0.0f64);
+        for c in &base {
+            let (vx, vy) = (
+                (c[0] * b.m_per_unit_tick) as f64,
+                (c[1] * b.m_per_unit_tick) as f64,
+            );
+            px += th.cos() * vx - th.sin() * vy;
+            py += th.sin() * vx + th.cos() * vy;
+            th += (c[2] * b.rad_per_unit_tick) as f64;
+        }
+        let (dx, dy) = (far.object[0] as f64 - px, far.object[1] as f64 - py);
+        let end = [
+            th.cos() * dx + th.sin() * dy,
+            -th.sin() * dx + th.cos() * dy,
+            far.object[2] as f64,
+        ];
+        for i in 0..3 {
+            let reached = far.hand[i] as f64 + path.iter().map(|c| (c[i] * d) as f64).sum::<f64>();
+            assert!(
+                (reached - end[i]).abs() < 1e-4,
+                "axis {i}: {reached} vs {}",
+                end[i]
+            );
+        }
+        assert!(path
+            .iter()
+            .all(|c| c.iter().map(|v| v * v).sum::<f32>() <= 1.0 + 1e-5));
+        // exact inverses, on prefixes too, with base motion in the chunk; a normaliser
+        // without the hand anchor ignores the target it is given
+        let y: Vec<f32> = (0..h * m)
+            .map(|i| ((i * 7) % 11) as f32 * 0.2 - 1.0)
+            .collect();
+        for object in [[0.6, -0.5, 0.1], [0.35, 0.1, 0.85], [1.0, 1.0, 1.0]] {
+            let a = ChunkAnchor {
+                base: None,
+                hand: Some(HandTarget {
+                    object,
+                    hand: [0.35, 0.05, 0.9],
+                }),
+            };
+            let mut w = y.clone();
+            n.to_model(&mut w, a);
+            assert_ne!(w, y);
+            n.from_model(&mut w, a);
+            for (p, q) in w.iter().zip(&y) {
+                assert!((p - q).abs() < 1e-5, "{p} vs {q}");
+            }
+            let mut head = y[..4 * m].to_vec();
+            n.to_model(&mut head, a);
+            let mut whole = y.clone();
+            n.to_model(&mut whole, a);
+            assert_eq!(head, whole[..4 * m]);
+            let mut plain = y.clone();
+            scaled.to_model(&mut plain, a);
+            assert_eq!(plain, y);
+        }
     }
 }

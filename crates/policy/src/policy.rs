@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::PolicyCheckpoint;
 use crate::detectors::{flow_path_variance, mc_action_entropy, sampling_disagreement};
-use crate::encode::{encode_observation, mobility_anchor};
+use crate::encode::{chunk_anchor, encode_observation};
 use crate::model::{BankTokens, ExpertActs, ModelActs, PolicyModel, PrefixActs};
 use crate::normalize::ActionNormalizer;
 use crate::sampler::{
@@ -377,7 +377,7 @@ impl CheckVlaPolicy {
         let cfg = &self.model.cfg;
         let (h, m) = (cfg.horizon, cfg.action_dim);
         let inputs = encode_observation(cfg, obs)?;
-        let anchor = mobility_anchor(cfg, obs);
+        let anchor = chunk_anchor(cfg, obs);
         let p = self.store.params();
         self.model
             .prefix_forward(&p, &mut self.acts.prefix, &inputs, bank)?;

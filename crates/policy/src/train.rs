@@ -19,7 +19,7 @@ use rayon::prelude::*;
 
 use crate::checkpoint::PolicyCheckpoint;
 use crate::config::{PolicyConfig, PolicyTrainConfig, TimeSampling};
-use crate::encode::{encode_observation, mobility_anchor};
+use crate::encode::{chunk_anchor, encode_observation};
 use crate::model::{BankTokens, FlowTarget, ModelActs, PolicyModel};
 use crate::normalize::ActionNormalizer;
 use crate::resume::TrainState;
@@ -88,7 +88,7 @@ pub fn normalized_actions(
 
 /// The action normaliser a fresh training run fits on the first `lens[i]` actions of each
 /// demonstration: per-channel mean and std (floored at `min_std`), the model's chunk frame,
-/// running-sum scales from every 8th chunk window and the model's anchor; with the normalised
+/// running-sum scales from every 8th chunk window and the model's anchors; with the normalised
 /// actions.
 pub fn fit_normalizer(
     mc: &PolicyConfig,
@@ -115,6 +115,7 @@ pub fn fit_normalizer(
             .with_cumulative(&mc.cumulative_channels, h, windows)
             .with_anchor(mc.anchor());
     }
+    let normalizer = normalizer.with_hand_anchor(mc.hand_anchor());
     (normalizer, norm_actions)
 }
 
@@ -691,7 +692,7 @@ pub fn train_policy_resumable(
                             let obs = &d.observations[s.tick];
                             let inputs = encode_observation(mc, obs)?;
                             let mut target = chunk_target(&norm_actions[s.traj], s.tick, h, m);
-                            normalizer.to_model(&mut target, mobility_anchor(mc, obs));
+                            normalizer.to_model(&mut target, chunk_anchor(mc, obs));
                             let fts: Vec<FlowTarget> = s
                                 .flows
                                 .iter()

@@ -406,6 +406,25 @@ fn hard_prefix_is_bit_exact_and_weight_one_reproduces_the_reference() {
         1e-4,
         &obs,
     );
+    // the hand's steps relative to a reach toward the apple, with the base's running sums
+    // anchored too
+    let mut reaching = random_policy_ckpt_framed(1, &[0, 1, 2], MobilityFrame::Chunk, 0.2);
+    reaching.config.hand_anchor_reach_m = 2.0;
+    reaching.normalizer = reaching
+        .normalizer
+        .clone()
+        .with_hand_anchor(reaching.config.hand_anchor());
+    let mut still = obs.clone();
+    still.proprio.base_vel = [0.0; 3];
+    still.entities[0].p_in_base = [0.6, 0.1, 0.9];
+    let t = checkvla_policy::encode::hand_anchor(&reaching.config, &still)
+        .expect("the apple is within reach");
+    assert_eq!(t.object, still.entities[0].p_in_base);
+    check_hard_prefix_and_weight_one_at(
+        CheckVlaPolicy::new(reaching, PolicyRuntimeConfig::default()).unwrap(),
+        1e-4,
+        &still,
+    );
 }
 
 fn check_hard_prefix_and_weight_one(policy: CheckVlaPolicy, tol: f32) {
@@ -577,6 +596,40 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
         .to_string();
     assert!(msg.contains("cumulative"), "{msg}");
     assert!(PolicyCheckpoint::from_bytes(&w, &sidecar, "test").is_ok());
+    // a model with a hand anchor whose normaliser has none: refused at init and at load
+    let reaching = PolicyConfig {
+        hand_anchor_reach_m: 0.9,
+        ..cfg.clone()
+    };
+    let msg = PolicyCheckpoint::init(
+        &reaching,
+        ActionNormalizer::identity(M),
+        &mut ChaCha8Rng::seed_from_u64(3),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(msg.contains("hand_anchor_reach_m"), "{msg}");
+    let with_hand = PolicyCheckpoint::init(
+        &reaching,
+        ActionNormalizer::identity(M).with_hand_anchor(reaching.hand_anchor()),
+        &mut ChaCha8Rng::seed_from_u64(3),
+    )
+    .unwrap();
+    let (w, sidecar) = with_hand.to_bytes();
+    assert!(PolicyCheckpoint::from_bytes(&w, &sidecar, "test").is_ok());
+    let edited = sidecar.replacen(
+        "\"hand_anchor_reach_m\": 0.9",
+        "\"hand_anchor_reach_m\": 0.0",
+        1,
+    );
+    assert_ne!(edited, sidecar);
+    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("hand anchor") && msg.contains("hand_anchor_reach_m"),
+        "{msg}"
+    );
 }
 
 #[test]

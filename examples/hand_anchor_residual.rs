@@ -1,0 +1,109 @@
+//! Diagnostic for `[policy.model] hand_anchor_reach_m`: how much of the hand's reach the anchor
+//! explains on expert demonstrations, before any training. For every window that starts at a
+//! chunk boundary (tick 0, H, 2H, ...) with a hand target (`encode::hand_anchor`) and in which
+//! the expert commands the gripper closed, it takes the end effector's displacement from the
+//! window's start to that first close command (the sum of the commanded steps, metres, base
+//! frame), plain and less the anchor path's displacement by then (the path given the window's
+//! own base commands): RMS and standard deviation over those windows, per axis. Plain, a
+//! reach's end moves with where the object stands relative to the hand; anchored, what is left
+//! is the grasp's offset from the object's centre. `VERBOSE=1` prints every window.
+//!
+//! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M TASK...`
+mod common;
+
+use checkvla_obs::action::{EE_STEP_M, GRIPPER};
+use checkvla_policy::encode::hand_anchor;
+use checkvla_policy::normalize::HandAnchor;
+use checkvla_policy::PolicyConfig;
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    anyhow::ensure!(
+        a.len() >= 4,
+        "usage: hand_anchor_residual DEMOS REACH_M TASK..."
+    );
+    let reach: f32 = a[2].parse()?;
+    let cfg = PolicyConfig {
+        text_dim: 256,
+        hand_anchor_reach_m: reach,
+        proprio_dim: 64,
+        ..Default::default()
+    };
+    cfg.validate()?;
+    let h = cfg.horizon;
+    let verbose = std::env::var_os("VERBOSE").is_some();
+    let spec = HandAnchor::end_effector();
+    println!(
+        "reach {reach} m; the hand's displacement from a boundary window's start to its first close command: RMS / sd (m) plain -> anchored"
+    );
+    println!("task | boundary windows | with a target | closing | x | y | z");
+    for task in &a[3..] {
+        let demos = checkvla::dataset::read_task(std::path::Path::new(&a[1]), task)?;
+        anyhow::ensure!(!demos.is_empty(), "{}: no demonstrations of {task}", a[1]);
+        let (mut plain, mut anchored) = ([vec![], vec![], vec![]], [vec![], vec![], vec![]]);
+        let (mut windows, mut targeted) = (0usize, 0usize);
+        for d in &demos {
+            let n = d.observations.len().min(d.actions.len());
+            for t in (0..n).step_by(h) {
+                windows += 1;
+                let Some(target) = hand_anchor(&cfg, &d.observations[t]) else {
+                    continue;
+                };
+                targeted += 1;
+                let end = (t + h).min(n);
+                // a close that began before the window is not this window's reach
+                let Some(close) = (t..end)
+                    .find(|&j| d.actions[j][GRIPPER] < 0.0)
+                    .filter(|&j| j > t)
+                else {
+                    continue;
+                };
+                let base: Vec<[f32; 3]> = (t..close)
+                    .map(|j| [d.actions[j][0], d.actions[j][1], d.actions[j][2]])
+                    .collect();
+                let path = spec.path_commands(target, &base);
+                let offset: Vec<f32> = (0..3).map(|i| target.object[i] - target.hand[i]).collect();
+                if verbose {
+                    let moved: Vec<f32> = (0..3)
+                        .map(|i| (t..close).map(|j| d.actions[j][3 + i] * EE_STEP_M).sum())
+                        .collect();
+                    let drive: Vec<f32> = (0..3)
+                        .map(|i| base.iter().map(|b| b[i]).sum::<f32>())
+                        .collect();
+                    let anchor: Vec<f32> = (0..3)
+                        .map(|i| path.iter().map(|c| c[i] * EE_STEP_M).sum())
+                        .collect();
+                    println!(
+                        "  kitchen {} tick {t} close +{}: object - hand {offset:.3?} moved {moved:.3?} anchor {anchor:.3?}, base commands summed {drive:.2?}",
+                        d.kitchen_seed,
+                        close - t
+                    );
+                }
+                for i in 0..3 {
+                    let moved: f64 = (t..close)
+                        .map(|j| (d.actions[j][3 + i] * EE_STEP_M) as f64)
+                        .sum();
+                    let along: f64 = path.iter().map(|c| (c[i] * EE_STEP_M) as f64).sum();
+                    plain[i].push(moved);
+                    anchored[i].push(moved - along);
+                }
+            }
+        }
+        let f = |i: usize| {
+            if plain[i].is_empty() {
+                return "-".to_string();
+            }
+            let (pr, ps) = common::rms_std(&plain[i]);
+            let (ar, as_) = common::rms_std(&anchored[i]);
+            format!("{pr:.3} / {ps:.3} -> {ar:.3} / {as_:.3}")
+        };
+        println!(
+            "{task} | {windows} | {targeted} | {} | {} | {} | {}",
+            plain[0].len(),
+            f(0),
+            f(1),
+            f(2)
+        );
+    }
+    Ok(())
+}
