@@ -218,14 +218,14 @@ pub fn hand_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<HandTarget> 
     if reach <= 0.0 {
         return None;
     }
-    let v = obs.proprio.base_vel;
+    let vel = obs.proprio.base_vel;
     if obs.entities.iter().any(|e| e.in_gripper)
-        || v[0].hypot(v[1]) > HAND_ANCHOR_MAX_BASE_SPEED_MPS
+        || vel[0].hypot(vel[1]) > HAND_ANCHOR_MAX_BASE_SPEED_MPS
     {
         return None;
     }
-    let v = text::embed_cached(&obs.subtask, cfg.text_dim);
-    let target = ranked_by_relevance(cfg, obs, EntityKind::Object, &v)
+    let sub_v = text::embed_cached(&obs.subtask, cfg.text_dim);
+    let target = ranked_by_relevance(cfg, obs, EntityKind::Object, &sub_v)
         .first()
         .filter(|(rel, _)| *rel >= crate::config::ANCHOR_MIN_OBJECT_RELEVANCE)
         .map(|&(_, e)| e.p_in_base)
@@ -236,7 +236,11 @@ pub fn hand_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<HandTarget> 
         object: target?,
         hand: obs.proprio.ee_in_base,
     };
-    (t.object.iter().chain(&t.hand).all(|x| x.is_finite())).then_some(t)
+    t.object
+        .iter()
+        .chain(&t.hand)
+        .all(|x| x.is_finite())
+        .then_some(t)
 }
 
 /// Fastest planar base speed at which a chunk's start gets a hand anchor, m/s: the expert's
@@ -823,6 +827,7 @@ mod tests {
             assert!(err.contains("mobility_anchor_m"), "{err}");
         }
     }
+
     #[test]
     fn the_hand_anchor_is_the_named_object_and_the_hand_once_the_base_stands_within_reach() {
         let obj = |category: &str, p: [f32; 3]| Entity {
