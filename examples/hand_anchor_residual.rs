@@ -62,30 +62,32 @@ fn main() -> anyhow::Result<()> {
                     .map(|j| [d.actions[j][0], d.actions[j][1], d.actions[j][2]])
                     .collect();
                 let path = spec.path_commands(target, &base);
-                let offset: Vec<f32> = (0..3).map(|i| target.object[i] - target.hand[i]).collect();
+                // the hand's commanded displacement to the close, and the anchor path's
+                let moved: Vec<f64> = (0..3)
+                    .map(|i| {
+                        (t..close)
+                            .map(|j| (d.actions[j][3 + i] * EE_STEP_M) as f64)
+                            .sum()
+                    })
+                    .collect();
+                let along: Vec<f64> = (0..3)
+                    .map(|i| path.iter().map(|c| (c[i] * EE_STEP_M) as f64).sum())
+                    .collect();
                 if verbose {
-                    let moved: Vec<f32> = (0..3)
-                        .map(|i| (t..close).map(|j| d.actions[j][3 + i] * EE_STEP_M).sum())
-                        .collect();
+                    let offset: Vec<f32> =
+                        (0..3).map(|i| target.object[i] - target.hand[i]).collect();
                     let drive: Vec<f32> = (0..3)
                         .map(|i| base.iter().map(|b| b[i]).sum::<f32>())
                         .collect();
-                    let anchor: Vec<f32> = (0..3)
-                        .map(|i| path.iter().map(|c| c[i] * EE_STEP_M).sum())
-                        .collect();
                     println!(
-                        "  kitchen {} tick {t} close +{}: object - hand {offset:.3?} moved {moved:.3?} anchor {anchor:.3?}, base commands summed {drive:.2?}",
+                        "  kitchen {} tick {t} close +{}: object - hand {offset:.3?} moved {moved:.3?} anchor {along:.3?}, base commands summed {drive:.2?}",
                         d.kitchen_seed,
                         close - t
                     );
                 }
                 for i in 0..3 {
-                    let moved: f64 = (t..close)
-                        .map(|j| (d.actions[j][3 + i] * EE_STEP_M) as f64)
-                        .sum();
-                    let along: f64 = path.iter().map(|c| (c[i] * EE_STEP_M) as f64).sum();
-                    plain[i].push(moved);
-                    anchored[i].push(moved - along);
+                    plain[i].push(moved[i]);
+                    anchored[i].push(moved[i] - along[i]);
                 }
             }
         }

@@ -103,6 +103,22 @@ fn push_target_slots(out: &mut Vec<f32>, cfg: &PolicyConfig, obs: &Observation, 
     }
 }
 
+/// The visible entity of `kind` most relevant to `prompt` (ties: nearest to the hand), if its
+/// relevance is at least `min_rel`: the target of the mobility and hand anchors.
+fn most_relevant<'a>(
+    cfg: &PolicyConfig,
+    obs: &'a Observation,
+    prompt: &str,
+    kind: EntityKind,
+    min_rel: f32,
+) -> Option<&'a checkvla_obs::Entity> {
+    let v = text::embed_cached(prompt, cfg.text_dim);
+    ranked_by_relevance(cfg, obs, kind, &v)
+        .first()
+        .filter(|(rel, _)| *rel >= min_rel)
+        .map(|&(_, e)| e)
+}
+
 /// The anchor pose of a chunk that starts at `obs` (`PolicyConfig::mobility_anchor_m`): a
 /// stance in the base frame, (x, y) and heading. None when the option is off.
 ///
@@ -127,13 +143,7 @@ pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> 
     if standoff <= 0.0 {
         return None;
     }
-    let best = |prompt: &str, kind: EntityKind, min_rel: f32| {
-        let v = text::embed_cached(prompt, cfg.text_dim);
-        ranked_by_relevance(cfg, obs, kind, &v)
-            .first()
-            .filter(|(rel, _)| *rel >= min_rel)
-            .map(|&(_, e)| e)
-    };
+    let best = |prompt: &str, kind, min_rel| most_relevant(cfg, obs, prompt, kind, min_rel);
     let target = if obs.entities.iter().any(|e| e.in_gripper) {
         let clause = place_clause(&obs.subtask).filter(|_| cfg.mobility_anchor_place);
         clause
@@ -224,14 +234,15 @@ pub fn hand_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<HandTarget> 
     {
         return None;
     }
-    let sub_v = text::embed_cached(&obs.subtask, cfg.text_dim);
-    let target = ranked_by_relevance(cfg, obs, EntityKind::Object, &sub_v)
-        .first()
-        .filter(|(rel, _)| *rel >= crate::config::ANCHOR_MIN_OBJECT_RELEVANCE)
-        .map(|&(_, e)| e.p_in_base)
-        .filter(|p| {
-            p[0].hypot(p[1]) <= reach && p[1].atan2(p[0]).abs() <= HAND_ANCHOR_MAX_BEARING_RAD
-        });
+    let target = most_relevant(
+        cfg,
+        obs,
+        &obs.subtask,
+        EntityKind::Object,
+        crate::config::ANCHOR_MIN_OBJECT_RELEVANCE,
+    )
+    .map(|e| e.p_in_base)
+    .filter(|p| p[0].hypot(p[1]) <= reach && p[1].atan2(p[0]).abs() <= HAND_ANCHOR_MAX_BEARING_RAD);
     let t = HandTarget {
         object: target?,
         hand: obs.proprio.ee_in_base,
