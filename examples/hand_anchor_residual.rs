@@ -6,9 +6,11 @@
 //! frame), plain and less the anchor path's displacement by then (the path given the window's
 //! own base commands): RMS and standard deviation over those windows, per axis. Plain, a
 //! reach's end moves with where the object stands relative to the hand; anchored, what is left
-//! is the grasp's offset from the object's centre. `VERBOSE=1` prints every window.
+//! is the grasp's offset from the object's centre. `VERBOSE=1` prints every window. With
+//! `--parts CATEGORY,...` (`hand_anchor_parts`), subtasks without an object anchor on the
+//! fixture part of those categories that the prompt names.
 //!
-//! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M TASK...`
+//! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M [--parts C,...] TASK...`
 mod common;
 
 use checkvla_obs::action::{EE_STEP_M, GRIPPER};
@@ -20,12 +22,26 @@ fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
     anyhow::ensure!(
         a.len() >= 4,
-        "usage: hand_anchor_residual DEMOS REACH_M TASK..."
+        "usage: hand_anchor_residual DEMOS REACH_M [--parts CATEGORY,...] TASK..."
     );
     let reach: f32 = a[2].parse()?;
+    let (parts, tasks): (Vec<String>, _) = match a[3].as_str() {
+        "--parts" => {
+            anyhow::ensure!(
+                a.len() >= 6,
+                "--parts takes a comma-separated category list"
+            );
+            (
+                a[4].split(',').map(|c| c.trim().to_string()).collect(),
+                &a[5..],
+            )
+        }
+        _ => (Vec::new(), &a[3..]),
+    };
     let cfg = PolicyConfig {
         text_dim: 256,
         hand_anchor_reach_m: reach,
+        hand_anchor_parts: parts,
         proprio_dim: 64,
         ..Default::default()
     };
@@ -37,7 +53,7 @@ fn main() -> anyhow::Result<()> {
         "reach {reach} m; the hand's displacement from a boundary window's start to its first close command: RMS / sd (m) plain -> anchored"
     );
     println!("task | boundary windows | with a target | closing | x | y | z");
-    for task in &a[3..] {
+    for task in tasks {
         let demos = checkvla::dataset::read_task(std::path::Path::new(&a[1]), task)?;
         anyhow::ensure!(!demos.is_empty(), "{}: no demonstrations of {task}", a[1]);
         let (mut plain, mut anchored) = ([vec![], vec![], vec![]], [vec![], vec![], vec![]]);

@@ -133,6 +133,14 @@ pub struct PolicyConfig {
     /// when 0.
     #[serde(skip_serializing_if = "is_zero_f32")]
     pub hand_anchor_reach_m: f32,
+    /// With `hand_anchor_reach_m`, a subtask with no object relevant enough anchors the reach
+    /// on the visible fixture part of one of these categories that is most relevant to the
+    /// prompt (relevance at least [`ANCHOR_MIN_RELEVANCE`]; categories as the environment
+    /// names them, e.g. "cabinet door handle", "microwave door handle", "drawer handle",
+    /// "stove knob", "microwave button"), with the same gates. Empty (the default): such
+    /// subtasks get no hand anchor. Left out of the serialised config when empty.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub hand_anchor_parts: Vec<String>,
 }
 
 /// Least relevance to the subtask prompt of a mobility anchor's fixture part
@@ -258,6 +266,7 @@ impl Default for PolicyConfig {
             mobility_anchor_m: 0.0,
             mobility_anchor_place: false,
             hand_anchor_reach_m: 0.0,
+            hand_anchor_parts: Vec::new(),
         }
     }
 }
@@ -409,6 +418,22 @@ impl PolicyConfig {
             return bad(
                 "hand_anchor_reach_m",
                 "needs the environment's action layout with the end effector's step channels 3, 4 and 5 per tick (not in cumulative_channels)",
+            );
+        }
+        if !self.hand_anchor_parts.is_empty() && self.hand_anchor_reach_m <= 0.0 {
+            return bad(
+                "hand_anchor_parts",
+                "needs hand_anchor_reach_m > 0 (e.g. 0.9), the reach within which it anchors the hand",
+            );
+        }
+        if self
+            .hand_anchor_parts
+            .iter()
+            .any(|c| c.trim().is_empty() || c.trim() != c)
+        {
+            return bad(
+                "hand_anchor_parts",
+                "fixture-part categories as the environment names them, without blanks around them (e.g. [\"cabinet door handle\", \"microwave door handle\"])",
             );
         }
         if self.mobility_anchor_place && self.mobility_anchor_m <= 0.0 {

@@ -119,6 +119,26 @@ fn most_relevant<'a>(
         .map(|&(_, e)| e)
 }
 
+/// The visible fixture part of a `PolicyConfig::hand_anchor_parts` category most relevant to
+/// `prompt` (ties: nearest to the hand), if its relevance is at least
+/// [`crate::config::ANCHOR_MIN_RELEVANCE`]: the hand anchor's target of a subtask without an
+/// object.
+fn most_relevant_part<'a>(
+    cfg: &PolicyConfig,
+    obs: &'a Observation,
+    prompt: &str,
+) -> Option<&'a checkvla_obs::Entity> {
+    if cfg.hand_anchor_parts.is_empty() {
+        return None;
+    }
+    let v = text::embed_cached(prompt, cfg.text_dim);
+    ranked_by_relevance(cfg, obs, EntityKind::FixturePart, &v)
+        .into_iter()
+        .find(|(_, e)| cfg.hand_anchor_parts.contains(&e.category))
+        .filter(|(rel, _)| *rel >= crate::config::ANCHOR_MIN_RELEVANCE)
+        .map(|(_, e)| e)
+}
+
 /// The anchor pose of a chunk that starts at `obs` (`PolicyConfig::mobility_anchor_m`): a
 /// stance in the base frame, (x, y) and heading. None when the option is off.
 ///
@@ -217,7 +237,9 @@ pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> 
 /// off or there is no anchor.
 ///
 /// The object is the visible object most relevant to the subtask prompt, with a relevance of
-/// at least [`crate::config::ANCHOR_MIN_OBJECT_RELEVANCE`] (the object a pick reaches for).
+/// at least [`crate::config::ANCHOR_MIN_OBJECT_RELEVANCE`] (the object a pick reaches for);
+/// without one, the fixture part of a `hand_anchor_parts` category most relevant to it
+/// ([`most_relevant_part`]: the handle of the door a prompt opens).
 /// No anchor: while the gripper holds an object, while the base drives faster than
 /// [`HAND_ANCHOR_MAX_BASE_SPEED_MPS`] (the chunk will move the object in the base frame), when
 /// no object is relevant enough, or when the object stands farther than `hand_anchor_reach_m`
@@ -241,6 +263,7 @@ pub fn hand_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<HandTarget> 
         EntityKind::Object,
         crate::config::ANCHOR_MIN_OBJECT_RELEVANCE,
     )
+    .or_else(|| most_relevant_part(cfg, obs, &obs.subtask))
     .map(|e| e.p_in_base)
     .filter(|p| p[0].hypot(p[1]) <= reach && p[1].atan2(p[0]).abs() <= HAND_ANCHOR_MAX_BEARING_RAD);
     let t = HandTarget {
@@ -917,6 +940,88 @@ mod tests {
         ] {
             let err = bad.validate().unwrap_err().to_string();
             assert!(err.contains("hand_anchor_reach_m"), "{err}");
+        }
+    }
+    #[test]
+    fn a_subtask_without_an_object_anchors_the_hand_on_a_listed_part_the_prompt_names() {
+        let part = |category: &str, p: [f32; 3]| Entity {
+            p_in_base: p,
+            ..ent(EntityKind::FixturePart, category)
+        };
+        let mut obs = Observation {
+            entities: vec![
+                Entity {
+                    p_in_base: [0.6, 0.0, 1.5],
+                    half_size: [0.3, 0.2, 0.2],
+                    ..ent(EntityKind::FixturePart, "cabinet")
+                },
+                part("drawer handle", [0.5, 0.05, 0.7]),
+                part("cabinet door handle", [0.62, -0.18, 1.48]),
+                part("stove knob", [0.55, 0.3, 0.9]),
+                Entity {
+                    p_in_base: [0.5, 0.3, 0.9],
+                    ..ent(EntityKind::Object, "cup")
+                },
+            ],
+            subtask: "open the cabinet door".into(),
+            ..Default::default()
+        };
+        obs.proprio.ee_in_base = [0.36, 0.0, 1.02];
+        let objects_only = PolicyConfig {
+            text_dim: 256,
+            proprio_dim: 20,
+            hand_anchor_reach_m: 0.9,
+            ..Default::default()
+        };
+        assert_eq!(hand_anchor(&objects_only, &obs), None);
+        let cfg = PolicyConfig {
+            hand_anchor_parts: vec!["cabinet door handle".into(), "drawer handle".into()],
+            ..objects_only.clone()
+        };
+        // the handle of the door the prompt names, not the drawer's nearer one
+        let door = HandTarget {
+            object: [0.62, -0.18, 1.48],
+            hand: [0.36, 0.0, 1.02],
+        };
+        assert_eq!(hand_anchor(&cfg, &obs), Some(door));
+        assert_eq!(chunk_anchor(&cfg, &obs).hand, Some(door));
+        // a category off the list is never a target, however relevant
+        obs.subtask = "turn on the stove knob".into();
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        // a relevant object comes first
+        obs.subtask = "pick the cup from the counter and place it in the cabinet".into();
+        assert_eq!(
+            hand_anchor(&cfg, &obs).map(|t| t.object),
+            Some([0.5, 0.3, 0.9])
+        );
+        // the same gates: beyond reach, off the heading, while driving or holding
+        obs.subtask = "open the cabinet door".into();
+        obs.entities[2].p_in_base = [0.2, 0.8, 1.48];
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        obs.entities[2].p_in_base = [0.62, -0.18, 1.48];
+        obs.proprio.base_vel = [0.3, 0.0, 0.0];
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        obs.proprio.base_vel = [0.0; 3];
+        obs.entities[4].in_gripper = true;
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        // the list needs the reach and names without blanks
+        assert!(cfg.validate().is_ok());
+        for bad in [
+            PolicyConfig {
+                hand_anchor_reach_m: 0.0,
+                ..cfg.clone()
+            },
+            PolicyConfig {
+                hand_anchor_parts: vec![" stove knob".into()],
+                ..cfg.clone()
+            },
+            PolicyConfig {
+                hand_anchor_parts: vec![String::new()],
+                ..cfg.clone()
+            },
+        ] {
+            let err = bad.validate().unwrap_err().to_string();
+            assert!(err.contains("hand_anchor_parts"), "{err}");
         }
     }
 }
