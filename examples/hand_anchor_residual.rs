@@ -8,7 +8,9 @@
 //! reach's end moves with where the object stands relative to the hand; anchored, what is left
 //! is the grasp's offset from the object's centre. `VERBOSE=1` prints every window. With
 //! `--parts CATEGORY,...` (`hand_anchor_parts`), subtasks without an object anchor on the
-//! fixture part of those categories that the prompt names.
+//! fixture part of those categories that the prompt names. A second line per task gives the
+//! RMS of the per-tick residual (command less the path's step) up to the close, for the open
+//! path and the feedback path (`hand_anchor_feedback`).
 //!
 //! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M [--parts C,...] TASK...`
 mod common;
@@ -57,6 +59,8 @@ fn main() -> anyhow::Result<()> {
         let demos = checkvla::dataset::read_task(std::path::Path::new(&a[1]), task)?;
         anyhow::ensure!(!demos.is_empty(), "{}: no demonstrations of {task}", a[1]);
         let (mut plain, mut anchored) = ([vec![], vec![], vec![]], [vec![], vec![], vec![]]);
+        // per-tick residuals up to the close (m per tick), open and feedback path
+        let (mut open_res, mut fb_res) = ([vec![], vec![], vec![]], [vec![], vec![], vec![]]);
         let (mut windows, mut targeted) = (0usize, 0usize);
         for d in &demos {
             let n = d.observations.len().min(d.actions.len());
@@ -78,6 +82,19 @@ fn main() -> anyhow::Result<()> {
                     .map(|j| [d.actions[j][0], d.actions[j][1], d.actions[j][2]])
                     .collect();
                 let path = spec.path_commands(target, &base);
+                for (res, feedback) in [(&mut open_res, false), (&mut fb_res, true)] {
+                    HandAnchor::end_effector_with_feedback(feedback).walk(
+                        target,
+                        &base,
+                        |k, step| {
+                            let cmd = [3, 4, 5].map(|c| d.actions[t + k][c]);
+                            for i in 0..3 {
+                                res[i].push(((cmd[i] - step[i]) * EE_STEP_M) as f64);
+                            }
+                            cmd
+                        },
+                    );
+                }
                 // the hand's commanded displacement to the close, and the anchor path's
                 let moved: Vec<f64> = (0..3)
                     .map(|i| {
@@ -121,6 +138,20 @@ fn main() -> anyhow::Result<()> {
             f(0),
             f(1),
             f(2)
+        );
+        let g = |i: usize| {
+            if open_res[i].is_empty() {
+                return "-".to_string();
+            }
+            let (or, _) = common::rms_std(&open_res[i]);
+            let (fr, _) = common::rms_std(&fb_res[i]);
+            format!("{or:.4} -> {fr:.4}")
+        };
+        println!(
+            "  per-tick residual RMS to the close (m per tick), open -> feedback path: {} | {} | {}",
+            g(0),
+            g(1),
+            g(2)
         );
     }
     Ok(())

@@ -141,6 +141,14 @@ pub struct PolicyConfig {
     /// subtasks get no hand anchor. Left out of the serialised config when empty.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub hand_anchor_parts: Vec<String>,
+    /// With `hand_anchor_reach_m`, the feedback form of the anchor path
+    /// (`normalize::HandAnchor::feedback`): each tick's step heads for the object from where
+    /// the chunk's own hand commands so far have put the hand, so the model's per-tick residual
+    /// says where the reach ends, not how it got there, and a lagging start (a guided prefix)
+    /// no longer leaves the hand short. Off: the open path. Left out of the serialised config
+    /// when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub hand_anchor_feedback: bool,
 }
 
 /// Least relevance to the subtask prompt of a mobility anchor's fixture part
@@ -267,6 +275,7 @@ impl Default for PolicyConfig {
             mobility_anchor_place: false,
             hand_anchor_reach_m: 0.0,
             hand_anchor_parts: Vec::new(),
+            hand_anchor_feedback: false,
         }
     }
 }
@@ -296,7 +305,9 @@ impl PolicyConfig {
     }
     /// The normaliser's hand anchor for this configuration (`hand_anchor_reach_m`).
     pub fn hand_anchor(&self) -> Option<crate::normalize::HandAnchor> {
-        (self.hand_anchor_reach_m > 0.0).then(crate::normalize::HandAnchor::end_effector)
+        (self.hand_anchor_reach_m > 0.0).then(|| {
+            crate::normalize::HandAnchor::end_effector_with_feedback(self.hand_anchor_feedback)
+        })
     }
     /// Length of the pooled feature F_t: pooled_tokens × d_model.
     pub fn feature_len(&self) -> usize {
@@ -418,6 +429,12 @@ impl PolicyConfig {
             return bad(
                 "hand_anchor_reach_m",
                 "needs the environment's action layout with the end effector's step channels 3, 4 and 5 per tick (not in cumulative_channels)",
+            );
+        }
+        if self.hand_anchor_feedback && self.hand_anchor_reach_m <= 0.0 {
+            return bad(
+                "hand_anchor_feedback",
+                "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path it closes",
             );
         }
         if !self.hand_anchor_parts.is_empty() && self.hand_anchor_reach_m <= 0.0 {

@@ -1220,6 +1220,7 @@ pub(crate) mod tests {
             mobility_anchor_place: false,
             hand_anchor_reach_m: 0.0,
             hand_anchor_parts: Vec::new(),
+            hand_anchor_feedback: false,
             position_frequencies: 0,
             hide_odometry: false,
             target_slots: 0,

@@ -105,6 +105,13 @@ pub struct HandAnchor {
     /// the base's velocity channels and scales, whose commands move the object in the base
     /// frame while the hand reaches
     pub base: MobilityAnchor,
+    /// feedback path: each tick's step heads for the object from where the chunk's own hand
+    /// commands so far (clamped to [−1, 1], as the environment does) have put the hand, not
+    /// from where the path's earlier steps would have; so a reach whose early steps lag or
+    /// lead (a guided prefix, a slow start) still closes on the object. Off: the open path.
+    /// Absent from checkpoints written before the option: off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub feedback: bool,
 }
 
 impl HandAnchor {
@@ -115,6 +122,15 @@ impl HandAnchor {
             channels: [3, 4, 5],
             m_per_unit_tick: checkvla_obs::action::EE_STEP_M,
             base: MobilityAnchor::base_velocity(),
+            feedback: false,
+        }
+    }
+
+    /// [`Self::end_effector`] with the feedback path on or off.
+    pub fn end_effector_with_feedback(feedback: bool) -> HandAnchor {
+        HandAnchor {
+            feedback,
+            ..HandAnchor::end_effector()
         }
     }
 
@@ -124,6 +140,25 @@ impl HandAnchor {
     /// stopping on it. The base moves by its commands as `checkvla_obs::nominal_step` integrates
     /// them, turning the object about the base centre; the hand is carried along with the base.
     pub fn path_commands(&self, target: HandTarget, base_cmds: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        let mut out = Vec::with_capacity(base_cmds.len());
+        self.walk(target, base_cmds, |_, step| {
+            out.push(step);
+            step
+        });
+        out
+    }
+
+    /// Walks the anchor path over the chunk's positions: at each position h, `hand(h, step)`
+    /// gets the path's step (environment units) and returns the hand command the chunk has
+    /// there, which the feedback path (`feedback`) moves the hand by; the open path moves it
+    /// by its own step. Calls `hand` once per position, in order, so a caller may produce the
+    /// command from the step (the inverse map) or read it (the forward map).
+    pub fn walk(
+        &self,
+        target: HandTarget,
+        base_cmds: &[[f32; 3]],
+        mut hand: impl FnMut(usize, [f32; 3]) -> [f32; 3],
+    ) {
         let d = self.m_per_unit_tick as f64;
         let (lin, rot) = (
             self.base.m_per_unit_tick as f64,
@@ -132,27 +167,28 @@ impl HandAnchor {
         let o = target.object.map(|v| v as f64);
         let mut e = target.hand.map(|v| v as f64);
         let (mut px, mut py, mut th) = (0.0f64, 0.0f64, 0.0f64);
-        base_cmds
-            .iter()
-            .map(|b| {
-                // the object in the base frame of this tick
-                let (s, c) = th.sin_cos();
-                let (dx, dy) = (o[0] - px, o[1] - py);
-                let obj = [c * dx + s * dy, -s * dx + c * dy, o[2]];
-                let r = [obj[0] - e[0], obj[1] - e[1], obj[2] - e[2]];
-                let dist = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-                let k = if dist > d { d / dist } else { 1.0 };
-                let step = r.map(|v| v * k);
-                for i in 0..3 {
-                    e[i] += step[i];
-                }
-                let (vx, vy) = (b[0] as f64 * lin, b[1] as f64 * lin);
-                px += c * vx - s * vy;
-                py += s * vx + c * vy;
-                th += b[2] as f64 * rot;
-                step.map(|v| (v / d) as f32)
-            })
-            .collect()
+        for (h, b) in base_cmds.iter().enumerate() {
+            // the object in the base frame of this tick
+            let (s, c) = th.sin_cos();
+            let (dx, dy) = (o[0] - px, o[1] - py);
+            let obj = [c * dx + s * dy, -s * dx + c * dy, o[2]];
+            let r = [obj[0] - e[0], obj[1] - e[1], obj[2] - e[2]];
+            let dist = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+            let k = if dist > d { d / dist } else { 1.0 };
+            let step = r.map(|v| v * k);
+            let cmd = hand(h, step.map(|v| (v / d) as f32));
+            for i in 0..3 {
+                e[i] += if self.feedback {
+                    cmd[i].clamp(-1.0, 1.0) as f64 * d
+                } else {
+                    step[i]
+                };
+            }
+            let (vx, vy) = (b[0] as f64 * lin, b[1] as f64 * lin);
+            px += c * vx - s * vy;
+            py += s * vx + c * vy;
+            th += b[2] as f64 * rot;
+        }
     }
 }
 
@@ -270,11 +306,22 @@ impl ActionNormalizer {
             .chunks_exact(m)
             .map(|row| [raw(row, b.vx), raw(row, b.vy), raw(row, b.yaw)])
             .collect();
-        for (row, cmd) in chunk.chunks_exact_mut(m).zip(spec.path_commands(t, &base)) {
-            for (&c, v) in spec.channels.iter().zip(cmd) {
+        let mut rows: Vec<&mut [f32]> = chunk.chunks_exact_mut(m).collect();
+        spec.walk(t, &base, |h, step| {
+            let row = &mut *rows[h];
+            // the hand command at h: read before the forward map shifts it, after the inverse
+            let mut cmd = [0.0f32; 3];
+            for (i, (&c, v)) in spec.channels.iter().zip(step).enumerate() {
+                if sign < 0.0 {
+                    cmd[i] = raw(row, c);
+                }
                 row[c] += sign * v / self.std[c];
+                if sign > 0.0 {
+                    cmd[i] = raw(row, c);
+                }
             }
-        }
+            cmd
+        });
     }
 
     /// Adds `sign` × the anchor path to the model-space rows of `chunk` (from position 0).
@@ -766,5 +813,87 @@ mod tests {
             scaled.to_model(&mut plain, a);
             assert_eq!(plain, y);
         }
+    }
+
+    #[test]
+    fn the_feedback_path_closes_a_lagging_reach_on_its_object_and_both_maps_stay_inverses() {
+        let (h, m) = (30, 10);
+        let scaled = ActionNormalizer {
+            mean: vec![0.0, 0.0, 0.0, 0.1, -0.05, 0.02, 0.0, 0.0, 0.3, 0.0],
+            std: vec![0.5, 0.5, 0.4, 0.3, 0.35, 0.25, 0.2, 0.2, 0.9, 0.1],
+            ..ActionNormalizer::identity(m)
+        };
+        let target = HandTarget {
+            object: [0.7, -0.2, 0.85],
+            hand: [0.35, 0.05, 1.0],
+        };
+        let anchor = ChunkAnchor {
+            base: None,
+            hand: Some(target),
+        };
+        // a chunk whose residual is zero everywhere but for the first six positions, where a
+        // guided prefix holds the hand still (its model-space value is the still command less
+        // the path's step): where does the hand end?
+        let ends = |feedback: bool| -> [f32; 3] {
+            let spec = HandAnchor::end_effector_with_feedback(feedback);
+            let n = scaled.clone().with_hand_anchor(Some(spec));
+            let mut still = vec![0.0f32; h * m];
+            n.normalize(&mut still);
+            n.to_model(&mut still, anchor);
+            // (0 − mean) / std: the model value of a zero residual
+            let mut z = vec![0.0f32; h * m];
+            n.normalize(&mut z);
+            let zero_residual = z.clone();
+            for k in 0..h {
+                for c in 3..6 {
+                    z[k * m + c] = if k < 6 {
+                        still[k * m + c]
+                    } else {
+                        zero_residual[k * m + c]
+                    };
+                }
+            }
+            n.from_model(&mut z, anchor);
+            n.denormalize(&mut z);
+            let d = spec.m_per_unit_tick;
+            let mut e = target.hand;
+            for row in z.chunks(m) {
+                for i in 0..3 {
+                    e[i] += row[3 + i] * d;
+                }
+            }
+            e
+        };
+        let gap = |e: [f32; 3]| {
+            (0..3)
+                .map(|i| (e[i] - target.object[i]).powi(2))
+                .sum::<f32>()
+                .sqrt()
+        };
+        // the open path's later steps assume the early ones were taken: the hand ends short by
+        // the six skipped steps; the feedback path heads for the object from where it is
+        assert!(gap(ends(true)) < 1e-4, "{:?}", ends(true));
+        assert!(gap(ends(false)) > 0.1, "{:?}", ends(false));
+        // exact inverses with base motion, on prefixes too; the open path is unchanged by the
+        // field's existence (its default is off)
+        let spec = HandAnchor::end_effector_with_feedback(true);
+        assert_ne!(spec, HandAnchor::end_effector());
+        let n = scaled.clone().with_hand_anchor(Some(spec));
+        let y: Vec<f32> = (0..h * m)
+            .map(|i| ((i * 7) % 11) as f32 * 0.2 - 1.0)
+            .collect();
+        for rows in [h, 7, 1] {
+            let mut w = y[..rows * m].to_vec();
+            n.to_model(&mut w, anchor);
+            assert_ne!(w, y[..rows * m].to_vec());
+            n.from_model(&mut w, anchor);
+            for (a, b) in w.iter().zip(&y[..rows * m]) {
+                assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+            }
+        }
+        let json = serde_json::to_string(&HandAnchor::end_effector()).unwrap();
+        assert!(!json.contains("feedback"), "{json}");
+        let back: HandAnchor = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, HandAnchor::end_effector());
     }
 }

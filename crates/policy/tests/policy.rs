@@ -420,8 +420,20 @@ fn hard_prefix_is_bit_exact_and_weight_one_reproduces_the_reference() {
     let t = checkvla_policy::encode::hand_anchor(&reaching.config, &still)
         .expect("the apple is within reach");
     assert_eq!(t.object, still.entities[0].p_in_base);
+    let mut closing = reaching.clone();
     check_hard_prefix_and_weight_one_at(
         CheckVlaPolicy::new(reaching, PolicyRuntimeConfig::default()).unwrap(),
+        1e-4,
+        &still,
+    );
+    // the same with the feedback path
+    closing.config.hand_anchor_feedback = true;
+    closing.normalizer = closing
+        .normalizer
+        .clone()
+        .with_hand_anchor(closing.config.hand_anchor());
+    check_hard_prefix_and_weight_one_at(
+        CheckVlaPolicy::new(closing, PolicyRuntimeConfig::default()).unwrap(),
         1e-4,
         &still,
     );
@@ -630,6 +642,29 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
         msg.contains("hand anchor") && msg.contains("hand_anchor_reach_m"),
         "{msg}"
     );
+    // an open-path normaliser under a model that asks for the feedback path: refused too
+    let feedback = PolicyConfig {
+        hand_anchor_feedback: true,
+        ..reaching.clone()
+    };
+    let msg = PolicyCheckpoint::init(
+        &feedback,
+        ActionNormalizer::identity(M).with_hand_anchor(reaching.hand_anchor()),
+        &mut ChaCha8Rng::seed_from_u64(3),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(msg.contains("hand_anchor_feedback"), "{msg}");
+    let edited = sidecar.replacen(
+        "\"hand_anchor_reach_m\": 0.9",
+        "\"hand_anchor_reach_m\": 0.9,\n    \"hand_anchor_feedback\": true",
+        1,
+    );
+    assert_ne!(edited, sidecar);
+    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("hand_anchor_feedback"), "{msg}");
 }
 
 #[test]
