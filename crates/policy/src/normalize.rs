@@ -37,7 +37,10 @@
 //! and the object's position enters exactly. The hand's channels stay per tick (not
 //! cumulative) and are converted from the per-tick base-frame commands of the base's channels,
 //! before `to_model` touches those and after `from_model` has restored them, so both maps take
-//! the same target and stay exact inverses up to rounding.
+//! the same target and stay exact inverses up to rounding. With `HandAnchor::feedback` each
+//! tick's step heads for the object from where the chunk's own hand commands so far have put
+//! the hand, rather than from where the path's own steps would have: the forward map reads
+//! those commands, the inverse map produces them tick by tick, so the two stay inverses.
 
 use serde::{Deserialize, Serialize};
 
@@ -139,6 +142,8 @@ impl HandAnchor {
     /// the hand's full speed toward where the object stands in the base frame at that tick,
     /// stopping on it. The base moves by its commands as `checkvla_obs::nominal_step` integrates
     /// them, turning the object about the base centre; the hand is carried along with the base.
+    /// These are the commands of a hand that follows the path, which the feedback path
+    /// ([`Self::walk`]) then gives too.
     pub fn path_commands(&self, target: HandTarget, base_cmds: &[[f32; 3]]) -> Vec<[f32; 3]> {
         let mut out = Vec::with_capacity(base_cmds.len());
         self.walk(target, base_cmds, |_, step| {
