@@ -1023,5 +1023,20 @@ mod tests {
             let err = bad.validate().unwrap_err().to_string();
             assert!(err.contains("hand_anchor_parts"), "{err}");
         }
+        // the feedback path needs the reach too
+        let feedback = PolicyConfig {
+            hand_anchor_feedback: true,
+            ..cfg.clone()
+        };
+        assert!(feedback.validate().is_ok());
+        let err = PolicyConfig {
+            hand_anchor_reach_m: 0.0,
+            hand_anchor_parts: Vec::new(),
+            ..feedback
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("hand_anchor_feedback"), "{err}");
     }
 }
