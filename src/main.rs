@@ -737,6 +737,8 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
             let p: pipeline::Preset = checkvla::config::resolve(Some(&preset_path), &[])?;
+            p.check()
+                .with_context(|| format!("preset {}", preset_path.display()))?;
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
             let out = AssetPaths::new(&out);
             let seed = parse_seed(&seed)?;

@@ -39,6 +39,60 @@ fn bad_input_is_one_named_error_and_status_1() {
 }
 
 #[test]
+fn a_preset_naming_a_fixture_part_the_environment_lacks_is_refused_by_name() {
+    let smoke = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/presets/smoke.toml"
+    ))
+    .unwrap();
+    let dir = std::env::temp_dir().join(format!("checkvla-cli-parts-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for (parts, refused) in [
+        ("[\"cabinet handle\"]", true),
+        ("[\"cabinet door handle\"]", false),
+    ] {
+        let preset = dir.join("parts.toml");
+        std::fs::write(
+            &preset,
+            smoke.replacen(
+                "[policy.model]\n",
+                &format!(
+                    "[policy.model]\nhand_anchor_reach_m = 0.9\nhand_anchor_parts = {parts}\n"
+                ),
+                1,
+            ),
+        )
+        .unwrap();
+        let out = checkvla()
+            .args(["train", "policy", "--preset"])
+            .arg(&preset)
+            .args(["--data"])
+            .arg(dir.join("no-demos"))
+            .args(["--out"])
+            .arg(dir.join("out"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(!err.contains("panicked"), "{err}");
+        if refused {
+            for n in [
+                "hand_anchor_parts",
+                "`cabinet handle`",
+                "cabinet door handle",
+            ] {
+                assert!(err.contains(n), "should name {n}: {err}");
+            }
+        } else {
+            // a known part passes the check; the missing demonstrations are what stops it
+            assert!(!err.contains("hand_anchor_parts"), "{err}");
+            assert!(err.contains("checkvla collect"), "{err}");
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn a_closed_stdout_ends_the_process_without_a_panic() {
     let mut child = checkvla()
         .arg("config")

@@ -131,6 +131,20 @@ impl Preset {
         self.continued(self.handover.steps, self.handover.lr)
     }
 
+    /// Checks what only the environment can: every `[policy.model] hand_anchor_parts` entry is
+    /// a fixture-part category the observation uses (a misspelt one would never anchor).
+    pub fn check(&self) -> Result<()> {
+        use crate::kitchen::env::part_category::ALL;
+        for c in &self.policy.model.hand_anchor_parts {
+            if !ALL.contains(&c.as_str()) {
+                anyhow::bail!(
+                    "[policy.model] hand_anchor_parts: no fixture part is called `{c}`; the environment's handles, knobs and buttons are {ALL:?}"
+                );
+            }
+        }
+        Ok(())
+    }
+
     pub fn task_defs(&self) -> Result<Vec<crate::kitchen::tasks::TaskDef>> {
         if self.tasks.is_empty() {
             Ok(training_tasks())

@@ -61,6 +61,24 @@ pub enum KitchenEvent {
 /// Height gain over the grasp point that counts a held object as lifted, m.
 pub const LIFT_M: f64 = 0.05;
 
+/// The categories the observation gives the articulated fixtures' handles, knobs and buttons
+/// (`Entity::category` of a `FixturePart` that is not a region).
+pub mod part_category {
+    pub const DRAWER_HANDLE: &str = "drawer handle";
+    pub const MICROWAVE_DOOR_HANDLE: &str = "microwave door handle";
+    pub const CABINET_DOOR_HANDLE: &str = "cabinet door handle";
+    pub const MICROWAVE_BUTTON: &str = "microwave button";
+    pub const STOVE_KNOB: &str = "stove knob";
+    /// Every one of them.
+    pub const ALL: [&str; 5] = [
+        DRAWER_HANDLE,
+        MICROWAVE_DOOR_HANDLE,
+        CABINET_DOOR_HANDLE,
+        MICROWAVE_BUTTON,
+        STOVE_KNOB,
+    ];
+}
+
 /// Controller gains and limits (documented defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -1136,13 +1154,13 @@ impl KitchenEnv {
             if let Some(s) = seen(&[p], Some(a.body)) {
                 let qn = ((q[a.dof.qadr] - a.range.0) / (a.range.1 - a.range.0)).clamp(0.0, 1.0);
                 let category = match a.kind {
-                    ArticulationKind::Drawer => "drawer handle",
+                    ArticulationKind::Drawer => part_category::DRAWER_HANDLE,
                     ArticulationKind::Door if a.name.starts_with("microwave") => {
-                        "microwave door handle"
+                        part_category::MICROWAVE_DOOR_HANDLE
                     }
-                    ArticulationKind::Door => "cabinet door handle",
-                    ArticulationKind::Button => "microwave button",
-                    ArticulationKind::Knob => "stove knob",
+                    ArticulationKind::Door => part_category::CABINET_DOOR_HANDLE,
+                    ArticulationKind::Button => part_category::MICROWAVE_BUTTON,
+                    ArticulationKind::Knob => part_category::STOVE_KNOB,
                 };
                 let m = self.data.xmat(a.body);
                 entities.push(Entity {
