@@ -82,19 +82,21 @@ fn main() -> anyhow::Result<()> {
                     .map(|j| [d.actions[j][0], d.actions[j][1], d.actions[j][2]])
                     .collect();
                 let path = spec.path_commands(target, &base);
-                for (res, feedback) in [(&mut open_res, false), (&mut fb_res, true)] {
-                    HandAnchor::end_effector_with_feedback(feedback).walk(
-                        target,
-                        &base,
-                        |k, step| {
-                            let cmd = [3, 4, 5].map(|c| d.actions[t + k][c]);
-                            for i in 0..3 {
-                                res[i].push(((cmd[i] - step[i]) * EE_STEP_M) as f64);
-                            }
-                            cmd
-                        },
-                    );
+                // the open path's steps are `path`; the feedback path's depend on the commands
+                let cmd_at = |k: usize| spec.channels.map(|c| d.actions[t + k][c]);
+                for (k, step) in path.iter().enumerate() {
+                    let cmd = cmd_at(k);
+                    for i in 0..3 {
+                        open_res[i].push(((cmd[i] - step[i]) * EE_STEP_M) as f64);
+                    }
                 }
+                HandAnchor::end_effector_with_feedback(true).walk(target, &base, |k, step| {
+                    let cmd = cmd_at(k);
+                    for i in 0..3 {
+                        fb_res[i].push(((cmd[i] - step[i]) * EE_STEP_M) as f64);
+                    }
+                    cmd
+                });
                 // the hand's commanded displacement to the close, and the anchor path's
                 let moved: Vec<f64> = (0..3)
                     .map(|i| {

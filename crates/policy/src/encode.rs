@@ -112,11 +112,24 @@ fn most_relevant<'a>(
     kind: EntityKind,
     min_rel: f32,
 ) -> Option<&'a checkvla_obs::Entity> {
+    most_relevant_kept(cfg, obs, prompt, kind, min_rel, |_| true)
+}
+
+/// [`most_relevant`] among the visible entities of `kind` that `keep` accepts.
+fn most_relevant_kept<'a>(
+    cfg: &PolicyConfig,
+    obs: &'a Observation,
+    prompt: &str,
+    kind: EntityKind,
+    min_rel: f32,
+    keep: impl Fn(&checkvla_obs::Entity) -> bool,
+) -> Option<&'a checkvla_obs::Entity> {
     let v = text::embed_cached(prompt, cfg.text_dim);
     ranked_by_relevance(cfg, obs, kind, &v)
-        .first()
+        .into_iter()
+        .find(|(_, e)| keep(e))
         .filter(|(rel, _)| *rel >= min_rel)
-        .map(|&(_, e)| e)
+        .map(|(_, e)| e)
 }
 
 /// The visible fixture part of a `PolicyConfig::hand_anchor_parts` category most relevant to
@@ -131,12 +144,14 @@ fn most_relevant_part<'a>(
     if cfg.hand_anchor_parts.is_empty() {
         return None;
     }
-    let v = text::embed_cached(prompt, cfg.text_dim);
-    ranked_by_relevance(cfg, obs, EntityKind::FixturePart, &v)
-        .into_iter()
-        .find(|(_, e)| cfg.hand_anchor_parts.contains(&e.category))
-        .filter(|(rel, _)| *rel >= crate::config::ANCHOR_MIN_RELEVANCE)
-        .map(|(_, e)| e)
+    most_relevant_kept(
+        cfg,
+        obs,
+        prompt,
+        EntityKind::FixturePart,
+        crate::config::ANCHOR_MIN_RELEVANCE,
+        |e| cfg.hand_anchor_parts.contains(&e.category),
+    )
 }
 
 /// The anchor pose of a chunk that starts at `obs` (`PolicyConfig::mobility_anchor_m`): a
