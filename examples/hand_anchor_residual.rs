@@ -10,151 +10,186 @@
 //! `--parts CATEGORY,...` (`hand_anchor_parts`), subtasks without an object anchor on the
 //! fixture part of those categories that the prompt names. A second line per task gives the
 //! RMS of the per-tick residual (command less the path's step) up to the close, for the open
-//! path and the feedback path (`hand_anchor_feedback`).
+//! path and the feedback path (`hand_anchor_feedback`). With `--place CATEGORY,...`
+//! (`hand_anchor_place`), windows that start while the gripper holds the object and whose
+//! destination is a region of those categories get the place target too and are measured to
+//! the first open command instead; they get a row of their own.
 //!
-//! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M [--parts C,...] TASK...`
+//! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M [--place C,...] [--parts C,...] TASK...`
 mod common;
 
 use checkvla_obs::action::{EE_STEP_M, GRIPPER};
 use checkvla_policy::encode::hand_anchor;
-use checkvla_policy::normalize::HandAnchor;
+use checkvla_policy::normalize::{HandAnchor, HandTarget};
 use checkvla_policy::PolicyConfig;
 
 fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
     anyhow::ensure!(
         a.len() >= 4,
-        "usage: hand_anchor_residual DEMOS REACH_M [--parts CATEGORY,...] TASK..."
+        "usage: hand_anchor_residual DEMOS REACH_M [--place C,...] [--parts CATEGORY,...] TASK..."
     );
     let reach: f32 = a[2].parse()?;
-    let (parts, tasks): (Vec<String>, _) = match a[3].as_str() {
-        "--parts" => {
+    let mut rest = &a[3..];
+    let mut place = Vec::new();
+    if rest.first().is_some_and(|s| s == "--place") {
+        anyhow::ensure!(
+            rest.len() >= 3,
+            "--place takes a comma-separated region category list and then tasks"
+        );
+        place = rest[1].split(',').map(|c| c.trim().to_string()).collect();
+        rest = &rest[2..];
+    }
+    let (parts, tasks): (Vec<String>, _) = match rest.first().map(String::as_str) {
+        Some("--parts") => {
             anyhow::ensure!(
-                a.len() >= 6,
-                "--parts takes a comma-separated category list"
+                rest.len() >= 3,
+                "--parts takes a comma-separated category list and then tasks"
             );
             (
-                a[4].split(',').map(|c| c.trim().to_string()).collect(),
-                &a[5..],
+                rest[1].split(',').map(|c| c.trim().to_string()).collect(),
+                &rest[2..],
             )
         }
-        _ => (Vec::new(), &a[3..]),
+        _ => (Vec::new(), rest),
     };
     let cfg = PolicyConfig {
         text_dim: 256,
         hand_anchor_reach_m: reach,
         hand_anchor_parts: parts,
+        hand_anchor_place: place,
         proprio_dim: 64,
         ..Default::default()
     };
     cfg.validate()?;
     let h = cfg.horizon;
     let verbose = std::env::var_os("VERBOSE").is_some();
-    let spec = HandAnchor::end_effector();
+    let hand_channels = HandAnchor::end_effector().channels;
     println!(
-        "reach {reach} m; the hand's displacement from a boundary window's start to its first close command: RMS / sd (m) plain -> anchored"
+        "reach {reach} m; the hand's displacement from a boundary window's start to its first close command (place rows: first open command): RMS / sd (m) plain -> anchored"
     );
     println!("task | boundary windows | with a target | closing | x | y | z");
     for task in tasks {
         let demos = checkvla::dataset::read_task(std::path::Path::new(&a[1]), task)?;
         anyhow::ensure!(!demos.is_empty(), "{}: no demonstrations of {task}", a[1]);
-        let (mut plain, mut anchored) = ([vec![], vec![], vec![]], [vec![], vec![], vec![]]);
-        // per-tick residuals up to the close (m per tick), open and feedback path
-        let (mut open_res, mut fb_res) = ([vec![], vec![], vec![]], [vec![], vec![], vec![]]);
-        let (mut windows, mut targeted) = (0usize, 0usize);
+        // [reach windows, place windows]
+        let mut stats = [Stats::default(), Stats::default()];
+        let mut windows = 0usize;
         for d in &demos {
             let n = d.observations.len().min(d.actions.len());
             for t in (0..n).step_by(h) {
                 windows += 1;
-                let Some(target) = hand_anchor(&cfg, &d.observations[t]) else {
+                let obs = &d.observations[t];
+                let Some(target) = hand_anchor(&cfg, obs) else {
                     continue;
                 };
-                targeted += 1;
+                let holding = obs.entities.iter().any(|e| e.in_gripper);
+                let st = &mut stats[holding as usize];
+                st.targeted += 1;
                 let end = (t + h).min(n);
-                // a close that began before the window is not this window's reach
-                let Some(close) = (t..end)
-                    .find(|&j| d.actions[j][GRIPPER] < 0.0)
+                // the reach ends at the close, the place at the release; one that began before
+                // the window is not this window's
+                let Some(event) = (t..end)
+                    .find(|&j| (d.actions[j][GRIPPER] < 0.0) != holding)
                     .filter(|&j| j > t)
                 else {
                     continue;
                 };
-                let base: Vec<[f32; 3]> = (t..close)
+                let base: Vec<[f32; 3]> = (t..event)
                     .map(|j| [d.actions[j][0], d.actions[j][1], d.actions[j][2]])
                     .collect();
-                let path = spec.path_commands(target, &base);
-                // the open path's steps are `path`; the feedback path's depend on the commands
-                let cmd_at = |k: usize| spec.channels.map(|c| d.actions[t + k][c]);
-                for (k, step) in path.iter().enumerate() {
-                    let cmd = cmd_at(k);
-                    for i in 0..3 {
-                        open_res[i].push(((cmd[i] - step[i]) * EE_STEP_M) as f64);
-                    }
-                }
-                HandAnchor::end_effector_with_feedback(true).walk(target, &base, |k, step| {
-                    let cmd = cmd_at(k);
-                    for i in 0..3 {
-                        fb_res[i].push(((cmd[i] - step[i]) * EE_STEP_M) as f64);
-                    }
-                    cmd
-                });
-                // the hand's commanded displacement to the close, and the anchor path's
-                let moved: Vec<f64> = (0..3)
-                    .map(|i| {
-                        (t..close)
-                            .map(|j| (d.actions[j][3 + i] * EE_STEP_M) as f64)
-                            .sum()
-                    })
+                let cmds: Vec<[f32; 3]> = (t..event)
+                    .map(|j| hand_channels.map(|c| d.actions[j][c]))
                     .collect();
-                let along: Vec<f64> = (0..3)
-                    .map(|i| path.iter().map(|c| (c[i] * EE_STEP_M) as f64).sum())
-                    .collect();
+                st.add(target, &base, &cmds);
                 if verbose {
                     let offset: Vec<f32> =
                         (0..3).map(|i| target.object[i] - target.hand[i]).collect();
-                    let drive: Vec<f32> = (0..3)
-                        .map(|i| base.iter().map(|b| b[i]).sum::<f32>())
-                        .collect();
                     println!(
-                        "  kitchen {} tick {t} close +{}: object - hand {offset:.3?} moved {moved:.3?} anchor {along:.3?}, base commands summed {drive:.2?}",
+                        "  kitchen {} tick {t} {} +{}: target - hand {offset:.3?}",
                         d.kitchen_seed,
-                        close - t
+                        if holding { "open" } else { "close" },
+                        event - t
                     );
-                }
-                for i in 0..3 {
-                    plain[i].push(moved[i]);
-                    anchored[i].push(moved[i] - along[i]);
                 }
             }
         }
+        for (st, label) in stats.iter().zip(["", " (place)"]) {
+            if label.is_empty() || st.targeted > 0 {
+                st.print(&format!("{task}{label}"), windows);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Displacements and per-tick residuals of the windows of one kind.
+#[derive(Default)]
+struct Stats {
+    targeted: usize,
+    plain: [Vec<f64>; 3],
+    anchored: [Vec<f64>; 3],
+    // per-tick residuals up to the event (m per tick), open and feedback path
+    open_res: [Vec<f64>; 3],
+    fb_res: [Vec<f64>; 3],
+}
+
+impl Stats {
+    /// One window: the anchor path given the window's base commands, and the hand's commands
+    /// `cmds` up to its event.
+    fn add(&mut self, target: HandTarget, base: &[[f32; 3]], cmds: &[[f32; 3]]) {
+        let spec = HandAnchor::end_effector();
+        let path = spec.path_commands(target, base);
+        // the open path's steps are `path`; the feedback path's depend on the commands
+        for (cmd, step) in cmds.iter().zip(&path) {
+            for i in 0..3 {
+                self.open_res[i].push(((cmd[i] - step[i]) * EE_STEP_M) as f64);
+            }
+        }
+        HandAnchor::end_effector_with_feedback(true).walk(target, base, |k, step| {
+            for i in 0..3 {
+                self.fb_res[i].push(((cmds[k][i] - step[i]) * EE_STEP_M) as f64);
+            }
+            cmds[k]
+        });
+        for i in 0..3 {
+            let moved: f64 = cmds.iter().map(|c| (c[i] * EE_STEP_M) as f64).sum();
+            let along: f64 = path.iter().map(|c| (c[i] * EE_STEP_M) as f64).sum();
+            self.plain[i].push(moved);
+            self.anchored[i].push(moved - along);
+        }
+    }
+
+    fn print(&self, label: &str, windows: usize) {
         let f = |i: usize| {
-            if plain[i].is_empty() {
+            if self.plain[i].is_empty() {
                 return "-".to_string();
             }
-            let (pr, ps) = common::rms_std(&plain[i]);
-            let (ar, as_) = common::rms_std(&anchored[i]);
+            let (pr, ps) = common::rms_std(&self.plain[i]);
+            let (ar, as_) = common::rms_std(&self.anchored[i]);
             format!("{pr:.3} / {ps:.3} -> {ar:.3} / {as_:.3}")
         };
         println!(
-            "{task} | {windows} | {targeted} | {} | {} | {} | {}",
-            plain[0].len(),
+            "{label} | {windows} | {} | {} | {} | {} | {}",
+            self.targeted,
+            self.plain[0].len(),
             f(0),
             f(1),
             f(2)
         );
         let g = |i: usize| {
-            if open_res[i].is_empty() {
+            if self.open_res[i].is_empty() {
                 return "-".to_string();
             }
-            let (or, _) = common::rms_std(&open_res[i]);
-            let (fr, _) = common::rms_std(&fb_res[i]);
+            let (or, _) = common::rms_std(&self.open_res[i]);
+            let (fr, _) = common::rms_std(&self.fb_res[i]);
             format!("{or:.4} -> {fr:.4}")
         };
         println!(
-            "  per-tick residual RMS to the close (m per tick), open -> feedback path: {} | {} | {}",
+            "  per-tick residual RMS to the event (m per tick), open -> feedback path: {} | {} | {}",
             g(0),
             g(1),
             g(2)
         );
     }
-    Ok(())
 }

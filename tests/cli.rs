@@ -39,7 +39,7 @@ fn bad_input_is_one_named_error_and_status_1() {
 }
 
 #[test]
-fn a_preset_naming_a_fixture_part_the_environment_lacks_is_refused_by_name() {
+fn a_preset_naming_a_fixture_part_or_region_the_environment_lacks_is_refused_by_name() {
     let smoke = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/configs/presets/smoke.toml"
@@ -47,18 +47,27 @@ fn a_preset_naming_a_fixture_part_the_environment_lacks_is_refused_by_name() {
     .unwrap();
     let dir = std::env::temp_dir().join(format!("checkvla-cli-parts-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    for (parts, refused) in [
-        ("[\"cabinet handle\"]", true),
-        ("[\"cabinet door handle\"]", false),
+    // (key, value, the misspelt name and a known one the message lists; None: accepted)
+    for (key, list, refused) in [
+        (
+            "hand_anchor_parts",
+            "[\"cabinet handle\"]",
+            Some(["`cabinet handle`", "cabinet door handle"]),
+        ),
+        ("hand_anchor_parts", "[\"cabinet door handle\"]", None),
+        (
+            "hand_anchor_place",
+            "[\"counter\", \"basin\"]",
+            Some(["`basin`", "sink"]),
+        ),
+        ("hand_anchor_place", "[\"counter\", \"sink\"]", None),
     ] {
         let preset = dir.join("parts.toml");
         std::fs::write(
             &preset,
             smoke.replacen(
                 "[policy.model]\n",
-                &format!(
-                    "[policy.model]\nhand_anchor_reach_m = 0.9\nhand_anchor_parts = {parts}\n"
-                ),
+                &format!("[policy.model]\nhand_anchor_reach_m = 0.9\n{key} = {list}\n"),
                 1,
             ),
         )
@@ -75,17 +84,13 @@ fn a_preset_naming_a_fixture_part_the_environment_lacks_is_refused_by_name() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(1), "{err}");
         assert!(!err.contains("panicked"), "{err}");
-        if refused {
-            for n in [
-                "hand_anchor_parts",
-                "`cabinet handle`",
-                "cabinet door handle",
-            ] {
+        if let Some(names) = refused {
+            for n in std::iter::once(key).chain(names) {
                 assert!(err.contains(n), "should name {n}: {err}");
             }
         } else {
-            // a known part passes the check; the missing demonstrations are what stops it
-            assert!(!err.contains("hand_anchor_parts"), "{err}");
+            // known names pass the check; the missing demonstrations are what stops it
+            assert!(!err.contains(key), "{err}");
             assert!(err.contains("checkvla collect"), "{err}");
         }
     }

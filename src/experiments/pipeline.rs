@@ -132,13 +132,24 @@ impl Preset {
     }
 
     /// Checks what only the environment can: every `[policy.model] hand_anchor_parts` entry is
-    /// a fixture-part category the observation uses (a misspelt one would never anchor).
+    /// a fixture-part category the observation uses, and every `hand_anchor_place` entry a
+    /// fixture-region category (a misspelt one would never anchor).
     pub fn check(&self) -> Result<()> {
-        use crate::kitchen::env::part_category::ALL;
-        for c in &self.policy.model.hand_anchor_parts {
-            if !ALL.contains(&c.as_str()) {
+        use crate::kitchen::env::{part_category, region_category};
+        let model = &self.policy.model;
+        for c in &model.hand_anchor_parts {
+            if !part_category::ALL.contains(&c.as_str()) {
                 anyhow::bail!(
-                    "[policy.model] hand_anchor_parts: no fixture part is called `{c}`; the environment's handles, knobs and buttons are {ALL:?}"
+                    "[policy.model] hand_anchor_parts: no fixture part is called `{c}`; the environment's handles, knobs and buttons are {:?}",
+                    part_category::ALL
+                );
+            }
+        }
+        for c in &model.hand_anchor_place {
+            if !region_category::ALL.contains(&c.as_str()) {
+                anyhow::bail!(
+                    "[policy.model] hand_anchor_place: no fixture region is called `{c}`; the environment's regions are {:?}",
+                    region_category::ALL
                 );
             }
         }

@@ -79,6 +79,28 @@ pub mod part_category {
     ];
 }
 
+/// The categories of the fixture regions the observation reports (`Entity::category` of a
+/// `FixturePart` that holds objects: a counter top, a drawer's interior, ...).
+pub mod region_category {
+    pub const COUNTER: &str = "counter";
+    pub const SINK: &str = "sink";
+    pub const DRAWER: &str = "drawer";
+    pub const CABINET: &str = "cabinet";
+    pub const MICROWAVE: &str = "microwave";
+    pub const STOVE: &str = "stove";
+    pub const DINING_COUNTER: &str = "dining counter";
+    /// Every one of them.
+    pub const ALL: [&str; 7] = [
+        COUNTER,
+        SINK,
+        DRAWER,
+        CABINET,
+        MICROWAVE,
+        STOVE,
+        DINING_COUNTER,
+    ];
+}
+
 /// Controller gains and limits (documented defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -1201,13 +1223,13 @@ impl KitchenEnv {
             if let Some(s) = seen(&probes, Some(reg.body)) {
                 let kind = w.spec.region(&reg.name).map(|r| r.kind);
                 let category = match kind {
-                    Some(RegionKind::CounterTop) => "counter",
-                    Some(RegionKind::SinkBasin) => "sink",
-                    Some(RegionKind::DrawerInterior) => "drawer",
-                    Some(RegionKind::CabinetInterior) => "cabinet",
-                    Some(RegionKind::MicrowaveInterior) => "microwave",
-                    Some(RegionKind::StoveTop) => "stove",
-                    Some(RegionKind::DiningTop) => "dining counter",
+                    Some(RegionKind::CounterTop) => region_category::COUNTER,
+                    Some(RegionKind::SinkBasin) => region_category::SINK,
+                    Some(RegionKind::DrawerInterior) => region_category::DRAWER,
+                    Some(RegionKind::CabinetInterior) => region_category::CABINET,
+                    Some(RegionKind::MicrowaveInterior) => region_category::MICROWAVE,
+                    Some(RegionKind::StoveTop) => region_category::STOVE,
+                    Some(RegionKind::DiningTop) => region_category::DINING_COUNTER,
                     None => "region",
                 };
                 entities.push(Entity {

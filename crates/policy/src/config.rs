@@ -149,6 +149,17 @@ pub struct PolicyConfig {
     /// when off.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub hand_anchor_feedback: bool,
+    /// With `hand_anchor_reach_m`, an anchor also while the gripper holds an object and the
+    /// prompt's place clause names a fixture region of one of these categories (as the
+    /// environment names them, e.g. "counter", "sink", "microwave", "drawer", "cabinet"): the
+    /// hand reaches for where it would release the object there (`encode::place_point`: the
+    /// point of the region's floor nearest the base, inset by the object's footprint, at the
+    /// object's resting height plus the hand's height above it now), with the same reach,
+    /// bearing and base-speed gates. So the place's end enters exactly, as the grasp's object
+    /// does. Empty (the default): no hand anchor while holding. Left out of the serialised
+    /// config when empty.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub hand_anchor_place: Vec<String>,
 }
 
 /// Least relevance to the subtask prompt of a mobility anchor's fixture part
@@ -276,6 +287,7 @@ impl Default for PolicyConfig {
             hand_anchor_reach_m: 0.0,
             hand_anchor_parts: Vec::new(),
             hand_anchor_feedback: false,
+            hand_anchor_place: Vec::new(),
         }
     }
 }
@@ -435,6 +447,22 @@ impl PolicyConfig {
             return bad(
                 "hand_anchor_feedback",
                 "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path it closes",
+            );
+        }
+        if !self.hand_anchor_place.is_empty() && self.hand_anchor_reach_m <= 0.0 {
+            return bad(
+                "hand_anchor_place",
+                "needs hand_anchor_reach_m > 0 (e.g. 0.9), the reach within which it anchors the hand",
+            );
+        }
+        if self
+            .hand_anchor_place
+            .iter()
+            .any(|c| c.trim().is_empty() || c.trim() != c)
+        {
+            return bad(
+                "hand_anchor_place",
+                "fixture-region categories as the environment names them, without blanks around them (e.g. [\"counter\", \"sink\", \"microwave\"])",
             );
         }
         if !self.hand_anchor_parts.is_empty() && self.hand_anchor_reach_m <= 0.0 {

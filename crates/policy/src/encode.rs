@@ -255,7 +255,10 @@ pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> 
 /// at least [`crate::config::ANCHOR_MIN_OBJECT_RELEVANCE`] (the object a pick reaches for);
 /// without one, the fixture part of a `hand_anchor_parts` category most relevant to it
 /// ([`most_relevant_part`]: the handle of the door a prompt opens).
-/// No anchor: while the gripper holds an object, while the base drives faster than
+/// While the gripper holds an object, the target is the hand's release point in the place
+/// clause's destination when that is a region of a `hand_anchor_place` category
+/// ([`place_point`]); otherwise there is no anchor then.
+/// No anchor: while the base drives faster than
 /// [`HAND_ANCHOR_MAX_BASE_SPEED_MPS`] (the chunk will move the object in the base frame), when
 /// no object is relevant enough, or when the object stands farther than `hand_anchor_reach_m`
 /// from the base centre or more than [`HAND_ANCHOR_MAX_BEARING_RAD`] off the base's heading (in
@@ -266,20 +269,22 @@ pub fn hand_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<HandTarget> 
         return None;
     }
     let vel = obs.proprio.base_vel;
-    if obs.entities.iter().any(|e| e.in_gripper)
-        || vel[0].hypot(vel[1]) > HAND_ANCHOR_MAX_BASE_SPEED_MPS
-    {
+    if vel[0].hypot(vel[1]) > HAND_ANCHOR_MAX_BASE_SPEED_MPS {
         return None;
     }
-    let target = most_relevant(
-        cfg,
-        obs,
-        &obs.subtask,
-        EntityKind::Object,
-        crate::config::ANCHOR_MIN_OBJECT_RELEVANCE,
-    )
-    .or_else(|| most_relevant_part(cfg, obs, &obs.subtask))
-    .map(|e| e.p_in_base)
+    let target = if let Some(held) = obs.entities.iter().find(|e| e.in_gripper) {
+        place_point(cfg, obs, held)
+    } else {
+        most_relevant(
+            cfg,
+            obs,
+            &obs.subtask,
+            EntityKind::Object,
+            crate::config::ANCHOR_MIN_OBJECT_RELEVANCE,
+        )
+        .or_else(|| most_relevant_part(cfg, obs, &obs.subtask))
+        .map(|e| e.p_in_base)
+    }
     .filter(|p| p[0].hypot(p[1]) <= reach && p[1].atan2(p[0]).abs() <= HAND_ANCHOR_MAX_BEARING_RAD);
     let t = HandTarget {
         object: target?,
@@ -291,6 +296,61 @@ pub fn hand_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<HandTarget> 
         .all(|x| x.is_finite())
         .then_some(t)
 }
+
+/// Where the hand would release `held` in the destination of the prompt's place clause
+/// ([`place_clause`]), base frame (`PolicyConfig::hand_anchor_place`): the destination is the
+/// visible fixture region of a `hand_anchor_place` category most relevant to the clause
+/// (relevance at least [`crate::config::ANCHOR_MIN_RELEVANCE`]; ties: nearest to the hand, so
+/// one counter of several is the one at hand). None when the list is empty. In the plane the point is the one of the region's footprint nearest the base
+/// centre, inset by the held object's footprint half-width plus [`PLACE_INSET_M`] (the
+/// region's centre line where it is narrower than that): a counter's front edge straight
+/// ahead, the pulled-out front of a drawer whose back runs under the counter top, an
+/// enclosure's opening, as the expert's spots are; up, the region's floor plus the object's
+/// half-height plus [`PLACE_DROP_M`], plus the hand's height above the object now, so the
+/// object would stand on the floor with the grasp unchanged. None: no clause, no such region,
+/// or a non-finite pose.
+pub fn place_point(
+    cfg: &PolicyConfig,
+    obs: &Observation,
+    held: &checkvla_obs::Entity,
+) -> Option<[f32; 3]> {
+    if cfg.hand_anchor_place.is_empty() {
+        return None;
+    }
+    let clause = place_clause(&obs.subtask)?;
+    let region = most_relevant_kept(
+        cfg,
+        obs,
+        clause,
+        EntityKind::FixturePart,
+        crate::config::ANCHOR_MIN_RELEVANCE,
+        |e| cfg.hand_anchor_place.contains(&e.category),
+    )?;
+    let (c, h) = (region.p_in_base, region.half_size);
+    let inset = held.half_size[0].max(held.half_size[1]) + PLACE_INSET_M;
+    let (s, co) = region.yaw_in_base.sin_cos();
+    // the base centre is the base frame's origin
+    let (dx, dy) = (-c[0], -c[1]);
+    let local = [co * dx + s * dy, -s * dx + co * dy];
+    let lim = [(h[0] - inset).max(0.0), (h[1] - inset).max(0.0)];
+    let (lx, ly) = (
+        local[0].clamp(-lim[0], lim[0]),
+        local[1].clamp(-lim[1], lim[1]),
+    );
+    let hand_above = obs.proprio.ee_in_base[2] - held.p_in_base[2];
+    let p = [
+        c[0] + co * lx - s * ly,
+        c[1] + s * lx + co * ly,
+        c[2] - h[2] + held.half_size[2] + PLACE_DROP_M + hand_above,
+    ];
+    p.iter().all(|x| x.is_finite()).then_some(p)
+}
+
+/// Clearance of a place point from its region's edge beyond the held object's half-width, m.
+pub const PLACE_INSET_M: f32 = 0.03;
+/// Height above its resting height at which a place point releases the object, m (the
+/// expert's release height).
+pub const PLACE_DROP_M: f32 = 0.012;
 
 /// Fastest planar base speed at which a chunk's start gets a hand anchor, m/s: the expert's
 /// base stands still at its pick stance (a drive runs at up to 0.5 m/s).
@@ -1053,5 +1113,111 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(err.contains("hand_anchor_feedback"), "{err}");
+    }
+
+    #[test]
+    fn while_holding_the_place_anchor_is_the_release_point_in_the_named_region_at_hand() {
+        let region = |category: &str, p: [f32; 3], half: [f32; 3], yaw: f32| Entity {
+            p_in_base: p,
+            half_size: half,
+            yaw_in_base: yaw,
+            ..ent(EntityKind::FixturePart, category)
+        };
+        let cup = Entity {
+            p_in_base: [0.45, 0.05, 1.0],
+            half_size: [0.04, 0.04, 0.05],
+            in_gripper: true,
+            ..ent(EntityKind::Object, "cup")
+        };
+        let mut obs = Observation {
+            entities: vec![
+                cup.clone(),
+                // the counter the cup came from, and the sink it goes to (floor at z 0.75)
+                region("counter", [0.6, 0.0, 0.95], [0.3, 0.6, 0.05], 0.0),
+                region("sink", [0.7, -0.3, 0.85], [0.2, 0.15, 0.1], 0.0),
+                // a drawer's interior, whose category is not listed
+                region("drawer", [0.5, 0.0, 0.6], [0.2, 0.3, 0.08], 0.0),
+            ],
+            subtask: "pick the cup from the counter and place it in the sink".into(),
+            ..Default::default()
+        };
+        obs.proprio.ee_in_base = [0.45, 0.05, 1.08];
+        let reach = PolicyConfig {
+            text_dim: 256,
+            proprio_dim: 64,
+            hand_anchor_reach_m: 0.9,
+            ..Default::default()
+        };
+        // without the option: no anchor while holding
+        assert_eq!(hand_anchor(&reach, &obs), None);
+        let cfg = PolicyConfig {
+            hand_anchor_place: vec!["sink".into(), "counter".into()],
+            ..reach
+        };
+        cfg.validate().unwrap();
+        let t = hand_anchor(&cfg, &obs).unwrap();
+        assert_eq!(t.hand, [0.45, 0.05, 1.08]);
+        // the sink's footprint point nearest the base centre, inset by 0.04 + 0.03: x clamps
+        // to 0.7 - 0.13, y to -0.3 + 0.08; up, the floor 0.75 + 0.05 + 0.012 + the hand's 0.08
+        let want = [0.57, -0.22, 0.75 + 0.05 + PLACE_DROP_M + 0.08];
+        for i in 0..3 {
+            assert!(
+                (t.object[i] - want[i]).abs() < 1e-5,
+                "{:?} {want:?}",
+                t.object
+            );
+        }
+        // a turned region: the point is inset in the region's own frame
+        obs.entities[2].yaw_in_base = std::f32::consts::FRAC_PI_2;
+        let turned = hand_anchor(&cfg, &obs).unwrap().object;
+        // local frame: x along base y, y along -base x; clamps to +-0.13 along base y and
+        // +-0.08 along base x
+        assert!(
+            (turned[0] - 0.62).abs() < 1e-5 && (turned[1] + 0.17).abs() < 1e-5,
+            "{turned:?}"
+        );
+        obs.entities[2].yaw_in_base = 0.0;
+        // a region narrower than the inset: its centre line
+        obs.entities[2].half_size = [0.05, 0.15, 0.1];
+        let narrow = hand_anchor(&cfg, &obs).unwrap().object;
+        assert!((narrow[0] - 0.7).abs() < 1e-5, "{narrow:?}");
+        obs.entities[2].half_size = [0.2, 0.15, 0.1];
+        // the same gates as the reach: a destination beyond it, a driving base
+        obs.entities[2].p_in_base = [1.2, -0.3, 0.85];
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        obs.entities[2].p_in_base = [0.7, -0.3, 0.85];
+        obs.proprio.base_vel = [0.3, 0.0, 0.0];
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        obs.proprio.base_vel = [0.0; 3];
+        // no place clause, or no region it names in view: none
+        obs.subtask = "pick the cup from the counter".into();
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        obs.subtask = "pick the cup from the counter and place it in the microwave".into();
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        // a destination whose category is not listed: none
+        obs.subtask = "pick the cup from the counter and place it in the drawer".into();
+        assert_eq!(hand_anchor(&cfg, &obs), None);
+        // not holding: the pick's reach for the cup, as without the option
+        obs.subtask = "pick the cup from the counter and place it in the sink".into();
+        obs.entities[0].in_gripper = false;
+        assert_eq!(hand_anchor(&cfg, &obs).unwrap().object, cup.p_in_base);
+        // the list needs the reach, and names without blanks around them
+        for bad in [
+            PolicyConfig {
+                hand_anchor_reach_m: 0.0,
+                ..cfg.clone()
+            },
+            PolicyConfig {
+                hand_anchor_place: vec!["sink ".into()],
+                ..cfg.clone()
+            },
+            PolicyConfig {
+                hand_anchor_place: vec![String::new()],
+                ..cfg
+            },
+        ] {
+            let err = bad.validate().unwrap_err().to_string();
+            assert!(err.contains("hand_anchor_place"), "{err}");
+        }
     }
 }
