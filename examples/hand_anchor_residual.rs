@@ -13,7 +13,11 @@
 //! path and the feedback path (`hand_anchor_feedback`). With `--place CATEGORY,...`
 //! (`hand_anchor_place`), windows that start while the gripper holds the object and whose
 //! destination is a region of those categories get the place target too and are measured to
-//! the first open command instead; they get a row of their own.
+//! the first open command instead; they get a row of their own. Rows "base held" repeat the
+//! measure over the windows whose base commands, summed per channel up to the event, stay
+//! within one tick at full speed: a window that starts with the base still but then drives or
+//! turns has the path chase a target that the expert's hand waits for (their "with a target"
+//! column counts the windows measured).
 //!
 //! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M [--place C,...] [--parts C,...] TASK...`
 mod common;
@@ -72,8 +76,8 @@ fn main() -> anyhow::Result<()> {
     for task in tasks {
         let demos = checkvla::dataset::read_task(std::path::Path::new(&a[1]), task)?;
         anyhow::ensure!(!demos.is_empty(), "{}: no demonstrations of {task}", a[1]);
-        // [reach windows, place windows]
-        let mut stats = [Stats::default(), Stats::default()];
+        // reach windows, place windows; then the same with the base held
+        let mut stats: [Stats; 4] = Default::default();
         let mut windows = 0usize;
         for d in &demos {
             let n = d.observations.len().min(d.actions.len());
@@ -84,8 +88,7 @@ fn main() -> anyhow::Result<()> {
                     continue;
                 };
                 let holding = obs.entities.iter().any(|e| e.in_gripper);
-                let st = &mut stats[holding as usize];
-                st.targeted += 1;
+                stats[holding as usize].targeted += 1;
                 let end = (t + h).min(n);
                 // the reach ends at the close, the place at the release; one that began before
                 // the window is not this window's
@@ -101,12 +104,20 @@ fn main() -> anyhow::Result<()> {
                 let cmds: Vec<[f32; 3]> = (t..event)
                     .map(|j| hand_channels.map(|c| d.actions[j][c]))
                     .collect();
-                st.add(target, &base, &cmds);
+                let (moved, along) = stats[holding as usize].add(target, &base, &cmds);
+                let drive: Vec<f32> = (0..3)
+                    .map(|i| base.iter().map(|b| b[i]).sum::<f32>())
+                    .collect();
+                if drive.iter().all(|v| v.abs() <= BASE_HELD) {
+                    let held = &mut stats[2 + holding as usize];
+                    held.targeted += 1;
+                    held.add(target, &base, &cmds);
+                }
                 if verbose {
                     let offset: Vec<f32> =
                         (0..3).map(|i| target.object[i] - target.hand[i]).collect();
                     println!(
-                        "  kitchen {} tick {t} {} +{}: target - hand {offset:.3?}",
+                        "  kitchen {} tick {t} {} +{}: target - hand {offset:.3?} moved {moved:.3?} anchor {along:.3?}, base commands summed {drive:.2?}",
                         d.kitchen_seed,
                         if holding { "open" } else { "close" },
                         event - t
@@ -114,14 +125,19 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
-        for (st, label) in stats.iter().zip(["", " (place)"]) {
-            if label.is_empty() || st.targeted > 0 {
+        let labels = ["", " (place)", " (base held)", " (place, base held)"];
+        for (k, (st, label)) in stats.iter().zip(labels).enumerate() {
+            if k == 0 || st.targeted > 0 {
                 st.print(&format!("{task}{label}"), windows);
             }
         }
     }
     Ok(())
 }
+
+/// Largest magnitude of a base channel's commands summed over a window up to its event for the
+/// window to count as one with the base held (1: one tick at full speed, 5 cm or 0.1 rad).
+const BASE_HELD: f32 = 1.0;
 
 /// Displacements and per-tick residuals of the windows of one kind.
 #[derive(Default)]
@@ -136,8 +152,13 @@ struct Stats {
 
 impl Stats {
     /// One window: the anchor path given the window's base commands, and the hand's commands
-    /// `cmds` up to its event.
-    fn add(&mut self, target: HandTarget, base: &[[f32; 3]], cmds: &[[f32; 3]]) {
+    /// `cmds` up to its event; returns the hand's commanded displacement and the path's.
+    fn add(
+        &mut self,
+        target: HandTarget,
+        base: &[[f32; 3]],
+        cmds: &[[f32; 3]],
+    ) -> ([f64; 3], [f64; 3]) {
         let spec = HandAnchor::end_effector();
         let path = spec.path_commands(target, base);
         // the open path's steps are `path`; the feedback path's depend on the commands
@@ -152,12 +173,16 @@ impl Stats {
             }
             cmds[k]
         });
+        let sum = |v: &[[f32; 3]], i: usize| v.iter().map(|c| (c[i] * EE_STEP_M) as f64).sum();
+        let (moved, along) = (
+            [0, 1, 2].map(|i| sum(cmds, i)),
+            [0, 1, 2].map(|i| sum(&path, i)),
+        );
         for i in 0..3 {
-            let moved: f64 = cmds.iter().map(|c| (c[i] * EE_STEP_M) as f64).sum();
-            let along: f64 = path.iter().map(|c| (c[i] * EE_STEP_M) as f64).sum();
-            self.plain[i].push(moved);
-            self.anchored[i].push(moved - along);
+            self.plain[i].push(moved[i]);
+            self.anchored[i].push(moved[i] - along[i]);
         }
+        (moved, along)
     }
 
     fn print(&self, label: &str, windows: usize) {
