@@ -19,9 +19,13 @@
 //! turns has the path chase a target that the expert's hand waits for (their "with a target"
 //! column counts the windows measured).
 //!
-//! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M [--place C,...] [--parts C,...] TASK...`
+//! With `--wait` (`hand_anchor_wait_drive`) the path's hand waits while the window's base
+//! commands drive.
+//!
+//! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M [--wait] [--place C,...] [--parts C,...] TASK...`
 mod common;
 
+use anyhow::Context;
 use checkvla_obs::action::{EE_STEP_M, GRIPPER};
 use checkvla_policy::encode::hand_anchor;
 use checkvla_policy::normalize::{HandAnchor, HandTarget};
@@ -29,46 +33,48 @@ use checkvla_policy::PolicyConfig;
 
 fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
-    anyhow::ensure!(
-        a.len() >= 4,
-        "usage: hand_anchor_residual DEMOS REACH_M [--place C,...] [--parts CATEGORY,...] TASK..."
-    );
+    let usage = "usage: hand_anchor_residual DEMOS REACH_M [--wait] [--place C,...] [--parts C,...] TASK...";
+    anyhow::ensure!(a.len() >= 4, "{usage}");
     let reach: f32 = a[2].parse()?;
     let mut rest = &a[3..];
-    let mut place = Vec::new();
-    if rest.first().is_some_and(|s| s == "--place") {
-        anyhow::ensure!(
-            rest.len() >= 3,
-            "--place takes a comma-separated region category list and then tasks"
-        );
-        place = rest[1].split(',').map(|c| c.trim().to_string()).collect();
+    let (mut place, mut parts, mut wait) = (Vec::new(), Vec::new(), false);
+    let list = |v: &String| -> Vec<String> { v.split(',').map(|c| c.trim().to_string()).collect() };
+    while let Some(flag) = rest.first().filter(|f| f.starts_with("--")) {
+        match flag.as_str() {
+            "--wait" => {
+                wait = true;
+                rest = &rest[1..];
+                continue;
+            }
+            "--place" | "--parts" => {}
+            other => anyhow::bail!("unknown flag {other}; {usage}"),
+        }
+        let v = rest
+            .get(1)
+            .with_context(|| format!("{flag} takes a comma-separated category list; {usage}"))?;
+        if flag == "--place" {
+            place = list(v);
+        } else {
+            parts = list(v);
+        }
         rest = &rest[2..];
     }
-    let (parts, tasks): (Vec<String>, _) = match rest.first().map(String::as_str) {
-        Some("--parts") => {
-            anyhow::ensure!(
-                rest.len() >= 3,
-                "--parts takes a comma-separated category list and then tasks"
-            );
-            (
-                rest[1].split(',').map(|c| c.trim().to_string()).collect(),
-                &rest[2..],
-            )
-        }
-        _ => (Vec::new(), rest),
-    };
+    let tasks = rest;
+    anyhow::ensure!(!tasks.is_empty(), "no tasks; {usage}");
     let cfg = PolicyConfig {
         text_dim: 256,
         hand_anchor_reach_m: reach,
         hand_anchor_parts: parts,
         hand_anchor_place: place,
+        hand_anchor_wait_drive: wait,
         proprio_dim: 64,
         ..Default::default()
     };
     cfg.validate()?;
     let h = cfg.horizon;
     let verbose = std::env::var_os("VERBOSE").is_some();
-    let hand_channels = HandAnchor::end_effector().channels;
+    let anchor = cfg.hand_anchor().context("the reach must be > 0")?;
+    let hand_channels = anchor.channels;
     println!(
         "reach {reach} m; the hand's displacement from a boundary window's start to its first close command (place rows: first open command): RMS / sd (m) plain -> anchored"
     );
@@ -104,14 +110,14 @@ fn main() -> anyhow::Result<()> {
                 let cmds: Vec<[f32; 3]> = (t..event)
                     .map(|j| hand_channels.map(|c| d.actions[j][c]))
                     .collect();
-                let (moved, along) = stats[holding as usize].add(target, &base, &cmds);
+                let (moved, along) = stats[holding as usize].add(anchor, target, &base, &cmds);
                 let drive: Vec<f32> = (0..3)
                     .map(|i| base.iter().map(|b| b[i]).sum::<f32>())
                     .collect();
                 if drive.iter().all(|v| v.abs() <= BASE_HELD) {
                     let held = &mut stats[2 + holding as usize];
                     held.targeted += 1;
-                    held.add(target, &base, &cmds);
+                    held.add(anchor, target, &base, &cmds);
                 }
                 if verbose {
                     let offset: Vec<f32> =
@@ -151,15 +157,20 @@ struct Stats {
 }
 
 impl Stats {
-    /// One window: the anchor path given the window's base commands, and the hand's commands
-    /// `cmds` up to its event; returns the hand's commanded displacement and the path's.
+    /// One window: `anchor`'s path (open; the feedback path for the residuals too) given the
+    /// window's base commands, and the hand's commands `cmds` up to its event; returns the
+    /// hand's commanded displacement and the path's.
     fn add(
         &mut self,
+        anchor: HandAnchor,
         target: HandTarget,
         base: &[[f32; 3]],
         cmds: &[[f32; 3]],
     ) -> ([f64; 3], [f64; 3]) {
-        let spec = HandAnchor::end_effector();
+        let spec = HandAnchor {
+            feedback: false,
+            ..anchor
+        };
         let path = spec.path_commands(target, base);
         // the open path's steps are `path`; the feedback path's depend on the commands
         for (cmd, step) in cmds.iter().zip(&path) {
@@ -167,7 +178,11 @@ impl Stats {
                 self.open_res[i].push(((cmd[i] - step[i]) * EE_STEP_M) as f64);
             }
         }
-        HandAnchor::end_effector_with_feedback(true).walk(target, base, |k, step| {
+        let feedback = HandAnchor {
+            feedback: true,
+            ..anchor
+        };
+        feedback.walk(target, base, |k, step| {
             for i in 0..3 {
                 self.fb_res[i].push(((cmds[k][i] - step[i]) * EE_STEP_M) as f64);
             }

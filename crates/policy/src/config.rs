@@ -149,6 +149,13 @@ pub struct PolicyConfig {
     /// when off.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub hand_anchor_feedback: bool,
+    /// With `hand_anchor_reach_m`, the anchor path's hand waits while the chunk's own base
+    /// commands drive (`normalize::HandAnchor::wait_drive`): a chunk that starts with the base
+    /// still but drives to a stance first gets a path that reaches once the base stands, as
+    /// the expert does, not one that chases the target as it moves in the base frame. Off: the
+    /// path reaches whatever the base does. Left out of the serialised config when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub hand_anchor_wait_drive: bool,
     /// With `hand_anchor_reach_m`, an anchor also while the gripper holds an object and the
     /// prompt's place clause names a fixture region of one of these categories (as the
     /// environment names them, e.g. "counter", "sink", "microwave", "drawer", "cabinet"): the
@@ -287,6 +294,7 @@ impl Default for PolicyConfig {
             hand_anchor_reach_m: 0.0,
             hand_anchor_parts: Vec::new(),
             hand_anchor_feedback: false,
+            hand_anchor_wait_drive: false,
             hand_anchor_place: Vec::new(),
         }
     }
@@ -319,6 +327,7 @@ impl PolicyConfig {
     pub fn hand_anchor(&self) -> Option<crate::normalize::HandAnchor> {
         (self.hand_anchor_reach_m > 0.0).then(|| {
             crate::normalize::HandAnchor::end_effector_with_feedback(self.hand_anchor_feedback)
+                .with_wait_drive(self.hand_anchor_wait_drive)
         })
     }
     /// Length of the pooled feature F_t: pooled_tokens × d_model.
@@ -447,6 +456,12 @@ impl PolicyConfig {
             return bad(
                 "hand_anchor_feedback",
                 "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path it closes",
+            );
+        }
+        if self.hand_anchor_wait_drive && self.hand_anchor_reach_m <= 0.0 {
+            return bad(
+                "hand_anchor_wait_drive",
+                "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path it holds",
             );
         }
         if !self.hand_anchor_place.is_empty() && self.hand_anchor_reach_m <= 0.0 {

@@ -1113,6 +1113,17 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(err.contains("hand_anchor_feedback"), "{err}");
+        // and so does the waiting path
+        let err = PolicyConfig {
+            hand_anchor_wait_drive: true,
+            hand_anchor_reach_m: 0.0,
+            hand_anchor_parts: Vec::new(),
+            ..cfg.clone()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("hand_anchor_wait_drive"), "{err}");
     }
 
     #[test]

@@ -40,7 +40,10 @@
 //! the same target and stay exact inverses up to rounding. With `HandAnchor::feedback` each
 //! tick's step heads for the object from where the chunk's own hand commands so far have put
 //! the hand, rather than from where the path's own steps would have: the forward map reads
-//! those commands, the inverse map produces them tick by tick, so the two stay inverses.
+//! those commands, the inverse map produces them tick by tick, so the two stay inverses. With
+//! `HandAnchor::wait_drive` the path's hand waits while the chunk's own base commands drive
+//! (its step scaled by `drive_wait_gain` of that tick's base command), as the expert drives to
+//! its stance before it reaches; both maps read the same base commands, so they stay inverses.
 
 use serde::{Deserialize, Serialize};
 
@@ -115,6 +118,30 @@ pub struct HandAnchor {
     /// Absent from checkpoints written before the option: off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub feedback: bool,
+    /// the path's hand waits while the chunk's own base commands drive: each tick's step is
+    /// scaled by [`drive_wait_gain`] of that tick's base command, 1 with the base still, 0
+    /// from [`WAIT_DRIVE_FULL`] of full speed (planar or yaw) on, as the expert drives to its
+    /// stance first and reaches after. Off: the path reaches whatever the base does. Absent
+    /// from checkpoints written before the option: off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub wait_drive: bool,
+}
+
+/// Fraction of full speed of a base command (planar or yaw) below which the hand anchor's path
+/// with `HandAnchor::wait_drive` steps at its full step.
+pub const WAIT_DRIVE_STILL: f32 = 0.1;
+/// Fraction of full speed of a base command (planar or yaw) from which the hand anchor's path
+/// with `HandAnchor::wait_drive` holds the hand.
+pub const WAIT_DRIVE_FULL: f32 = 0.3;
+
+/// The factor of the hand anchor path's step under a base command `b` (environment units:
+/// forward, lateral, yaw rate) with `HandAnchor::wait_drive`: 1 up to [`WAIT_DRIVE_STILL`] of
+/// full speed, falling linearly to 0 at [`WAIT_DRIVE_FULL`], of the larger of the planar and
+/// the yaw command.
+pub fn drive_wait_gain(b: [f32; 3]) -> f64 {
+    let s = (b[0] as f64).hypot(b[1] as f64).max((b[2] as f64).abs());
+    let (lo, hi) = (WAIT_DRIVE_STILL as f64, WAIT_DRIVE_FULL as f64);
+    ((hi - s) / (hi - lo)).clamp(0.0, 1.0)
 }
 
 impl HandAnchor {
@@ -126,6 +153,7 @@ impl HandAnchor {
             m_per_unit_tick: checkvla_obs::action::EE_STEP_M,
             base: MobilityAnchor::base_velocity(),
             feedback: false,
+            wait_drive: false,
         }
     }
 
@@ -135,6 +163,11 @@ impl HandAnchor {
             feedback,
             ..HandAnchor::end_effector()
         }
+    }
+
+    /// This anchor with the path's hand waiting while the base drives (`wait_drive`) or not.
+    pub fn with_wait_drive(self, wait_drive: bool) -> HandAnchor {
+        HandAnchor { wait_drive, ..self }
     }
 
     /// The anchor path's hand command (environment units) at each chunk position, given the
@@ -180,7 +213,12 @@ impl HandAnchor {
             let r = [obj[0] - e[0], obj[1] - e[1], obj[2] - e[2]];
             let dist = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
             let k = if dist > d { d / dist } else { 1.0 };
-            let step = r.map(|v| v * k);
+            let g = if self.wait_drive {
+                drive_wait_gain(*b)
+            } else {
+                1.0
+            };
+            let step = r.map(|v| v * k * g);
             let cmd = hand(h, step.map(|v| (v / d) as f32));
             for i in 0..3 {
                 e[i] += if self.feedback {
@@ -897,8 +935,89 @@ mod tests {
             }
         }
         let json = serde_json::to_string(&HandAnchor::end_effector()).unwrap();
-        assert!(!json.contains("feedback"), "{json}");
+        assert!(
+            !json.contains("feedback") && !json.contains("wait_drive"),
+            "{json}"
+        );
         let back: HandAnchor = serde_json::from_str(&json).unwrap();
         assert_eq!(back, HandAnchor::end_effector());
+    }
+
+    #[test]
+    fn a_waiting_path_holds_the_hand_while_the_chunk_drives_and_both_maps_stay_inverses() {
+        assert_eq!(drive_wait_gain([0.05, 0.0, 0.0]), 1.0);
+        assert_eq!(drive_wait_gain([0.0, 0.0, -0.3]), 0.0);
+        assert_eq!(drive_wait_gain([1.0, 0.0, 0.0]), 0.0);
+        assert!((drive_wait_gain([0.12, 0.16, 0.0]) - 0.5).abs() < 1e-6);
+        let target = HandTarget {
+            object: [0.7, -0.2, 0.85],
+            hand: [0.35, 0.05, 1.0],
+        };
+        // ten ticks of driving at full speed, then the base stands
+        let h = 30;
+        let base: Vec<[f32; 3]> = (0..h)
+            .map(|k| if k < 10 { [1.0, 0.0, 0.0] } else { [0.0; 3] })
+            .collect();
+        for feedback in [false, true] {
+            let plain = HandAnchor::end_effector_with_feedback(feedback);
+            let wait = plain.with_wait_drive(true);
+            let (p, w) = (
+                plain.path_commands(target, &base),
+                wait.path_commands(target, &base),
+            );
+            // the waiting path's hand holds while the base drives, then reaches; the plain one
+            // reaches from the start
+            assert!(w[..10].iter().all(|s| *s == [0.0; 3]), "{:?}", &w[..10]);
+            assert!(p[..10].iter().all(|s| s.iter().any(|v| v.abs() > 0.1)));
+            assert!(w[10..].iter().any(|s| s.iter().any(|v| v.abs() > 0.5)));
+            // with the base still throughout, the two paths agree
+            let still = vec![[0.0f32; 3]; h];
+            assert_eq!(
+                plain.path_commands(target, &still),
+                wait.path_commands(target, &still)
+            );
+            // exact inverses, with base motion, on prefixes too
+            let m = 10;
+            let n = ActionNormalizer {
+                mean: vec![0.0, 0.0, 0.0, 0.1, -0.05, 0.02, 0.0, 0.0, 0.3, 0.0],
+                std: vec![0.5, 0.5, 0.4, 0.3, 0.35, 0.25, 0.2, 0.2, 0.9, 0.1],
+                ..ActionNormalizer::identity(m)
+            }
+            .with_hand_anchor(Some(wait));
+            let anchor = ChunkAnchor {
+                base: None,
+                hand: Some(target),
+            };
+            // the base drives in the first two rows and creeps after (a gain between 0 and 1)
+            let y: Vec<f32> = (0..h * m)
+                .map(|i| {
+                    let v = ((i * 7) % 11) as f32 * 0.2 - 1.0;
+                    if i % m < 3 && i / m >= 2 {
+                        0.3 * v
+                    } else {
+                        v
+                    }
+                })
+                .collect();
+            for rows in [h, 7, 1] {
+                let mut v = y[..rows * m].to_vec();
+                n.to_model(&mut v, anchor);
+                // a one-row prefix drives: its path waits, and the map leaves it as it is
+                if rows > 2 {
+                    assert_ne!(v, y[..rows * m].to_vec());
+                } else {
+                    assert_eq!(v, y[..rows * m].to_vec());
+                }
+                n.from_model(&mut v, anchor);
+                for (a, b) in v.iter().zip(&y[..rows * m]) {
+                    assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+                }
+            }
+        }
+        let json =
+            serde_json::to_string(&HandAnchor::end_effector().with_wait_drive(true)).unwrap();
+        assert!(json.contains("wait_drive"), "{json}");
+        let back: HandAnchor = serde_json::from_str(&json).unwrap();
+        assert!(back.wait_drive);
     }
 }

@@ -665,6 +665,30 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
         .unwrap_err()
         .to_string();
     assert!(msg.contains("hand_anchor_feedback"), "{msg}");
+    // a normaliser whose path does not wait while the base drives, under a model that asks
+    // for it: refused at init and at load
+    let waiting = PolicyConfig {
+        hand_anchor_wait_drive: true,
+        ..reaching.clone()
+    };
+    let msg = PolicyCheckpoint::init(
+        &waiting,
+        ActionNormalizer::identity(M).with_hand_anchor(reaching.hand_anchor()),
+        &mut ChaCha8Rng::seed_from_u64(3),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(msg.contains("hand_anchor_wait_drive"), "{msg}");
+    let edited = sidecar.replacen(
+        "\"hand_anchor_reach_m\": 0.9",
+        "\"hand_anchor_reach_m\": 0.9,\n    \"hand_anchor_wait_drive\": true",
+        1,
+    );
+    assert_ne!(edited, sidecar);
+    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("hand_anchor_wait_drive"), "{msg}");
 }
 
 #[test]
