@@ -1,7 +1,8 @@
 //! Diagnostic: one expert episode, one line per tick: stage, base pose, ee (base frame), torso,
 //! hand pitch, cabinet door opening, task object and the robot's contacts. `JOINTS=1` adds arm
 //! joints, servo targets and the gripper opening; `PADS=1` lists each pad contact in the ee
-//! frame with its normal. `cargo run --release --example expert_tick_dump -- TASK KITCHEN SEED`
+//! frame with its normal; `BASE=1` adds the tick's base command (forward, lateral, yaw) and
+//! the base velocity measured after it, base frame. `cargo run --release --example expert_tick_dump -- TASK KITCHEN SEED`
 use checkvla::kitchen::env::{EnvConfig, KitchenEnv, Status};
 use checkvla::kitchen::expert::{Expert, ExpertConfig};
 use checkvla::kitchen::tasks::WorldView;
@@ -54,6 +55,13 @@ fn main() -> anyhow::Result<()> {
                     env.grasped(o)
                 );
             }
+        }
+        if std::env::var_os("BASE").is_some() {
+            let v = env.observe().proprio.base_vel;
+            s += &format!(
+                " cmd {:+.2} {:+.2} {:+.2} vel {:+.3} {:+.3} {:+.3}",
+                noisy[0], noisy[1], noisy[2], v[0], v[1], v[2]
+            );
         }
         if std::env::var_os("JOINTS").is_some() {
             let q = env.data.qpos();
