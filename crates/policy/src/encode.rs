@@ -301,14 +301,14 @@ pub fn hand_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<HandTarget> 
 /// ([`place_clause`]), base frame (`PolicyConfig::hand_anchor_place`): the destination is the
 /// visible fixture region of a `hand_anchor_place` category most relevant to the clause
 /// (relevance at least [`crate::config::ANCHOR_MIN_RELEVANCE`]; ties: nearest to the hand, so
-/// one counter of several is the one at hand). None when the list is empty. In the plane the point is the one of the region's footprint nearest the base
-/// centre, inset by the held object's footprint half-width plus [`PLACE_INSET_M`] (the
-/// region's centre line where it is narrower than that): a counter's front edge straight
-/// ahead, the pulled-out front of a drawer whose back runs under the counter top, an
-/// enclosure's opening, as the expert's spots are; up, the region's floor plus the object's
-/// half-height plus [`PLACE_DROP_M`], plus the hand's height above the object now, so the
-/// object would stand on the floor with the grasp unchanged. None: no clause, no such region,
-/// or a non-finite pose.
+/// one counter of several is the one at hand). In the plane the point is the one of the
+/// region's footprint nearest the base centre, inset by the held object's footprint half-width
+/// plus [`PLACE_INSET_M`] (the region's centre line where it is narrower than that): a
+/// counter's front edge straight ahead, the pulled-out front of a drawer whose back runs under
+/// the counter top, an enclosure's opening, as the expert's spots are; up, the region's floor
+/// plus the object's half-height plus [`PLACE_DROP_M`], plus the hand's height above the
+/// object now, so the object would stand on the floor with the grasp unchanged. None: an empty
+/// list, no place clause, no such region, or a non-finite pose.
 pub fn place_point(
     cfg: &PolicyConfig,
     obs: &Observation,
