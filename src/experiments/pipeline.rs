@@ -137,19 +137,26 @@ impl Preset {
     pub fn check(&self) -> Result<()> {
         use crate::kitchen::env::{part_category, region_category};
         let model = &self.policy.model;
-        for c in &model.hand_anchor_parts {
-            if !part_category::ALL.contains(&c.as_str()) {
+        let lists = [
+            (
+                "hand_anchor_parts",
+                &model.hand_anchor_parts,
+                "fixture part",
+                "handles, knobs and buttons",
+                &part_category::ALL[..],
+            ),
+            (
+                "hand_anchor_place",
+                &model.hand_anchor_place,
+                "fixture region",
+                "regions",
+                &region_category::ALL[..],
+            ),
+        ];
+        for (key, list, kind, known_as, known) in lists {
+            if let Some(c) = list.iter().find(|c| !known.contains(&c.as_str())) {
                 anyhow::bail!(
-                    "[policy.model] hand_anchor_parts: no fixture part is called `{c}`; the environment's handles, knobs and buttons are {:?}",
-                    part_category::ALL
-                );
-            }
-        }
-        for c in &model.hand_anchor_place {
-            if !region_category::ALL.contains(&c.as_str()) {
-                anyhow::bail!(
-                    "[policy.model] hand_anchor_place: no fixture region is called `{c}`; the environment's regions are {:?}",
-                    region_category::ALL
+                    "[policy.model] {key}: no {kind} is called `{c}`; the environment's {known_as} are {known:?}"
                 );
             }
         }

@@ -452,49 +452,50 @@ impl PolicyConfig {
                 "needs the environment's action layout with the end effector's step channels 3, 4 and 5 per tick (not in cumulative_channels)",
             );
         }
-        if self.hand_anchor_feedback && self.hand_anchor_reach_m <= 0.0 {
-            return bad(
-                "hand_anchor_feedback",
-                "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path it closes",
-            );
+        // the keys that refine the hand anchor need it on
+        if self.hand_anchor_reach_m <= 0.0 {
+            let needs_reach = [
+                (
+                    self.hand_anchor_feedback,
+                    "hand_anchor_feedback",
+                    "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path it closes",
+                ),
+                (
+                    self.hand_anchor_wait_drive,
+                    "hand_anchor_wait_drive",
+                    "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path it holds",
+                ),
+                (
+                    !self.hand_anchor_place.is_empty(),
+                    "hand_anchor_place",
+                    "needs hand_anchor_reach_m > 0 (e.g. 0.9), the reach within which it anchors the hand",
+                ),
+                (
+                    !self.hand_anchor_parts.is_empty(),
+                    "hand_anchor_parts",
+                    "needs hand_anchor_reach_m > 0 (e.g. 0.9), the reach within which it anchors the hand",
+                ),
+            ];
+            if let Some(&(_, field, why)) = needs_reach.iter().find(|(on, _, _)| *on) {
+                return bad(field, why);
+            }
         }
-        if self.hand_anchor_wait_drive && self.hand_anchor_reach_m <= 0.0 {
-            return bad(
-                "hand_anchor_wait_drive",
-                "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path it holds",
-            );
-        }
-        if !self.hand_anchor_place.is_empty() && self.hand_anchor_reach_m <= 0.0 {
-            return bad(
-                "hand_anchor_place",
-                "needs hand_anchor_reach_m > 0 (e.g. 0.9), the reach within which it anchors the hand",
-            );
-        }
-        if self
-            .hand_anchor_place
-            .iter()
-            .any(|c| c.trim().is_empty() || c.trim() != c)
-        {
-            return bad(
+        let category_lists = [
+            (
+                &self.hand_anchor_place,
                 "hand_anchor_place",
                 "fixture-region categories as the environment names them, without blanks around them (e.g. [\"counter\", \"sink\", \"microwave\"])",
-            );
-        }
-        if !self.hand_anchor_parts.is_empty() && self.hand_anchor_reach_m <= 0.0 {
-            return bad(
-                "hand_anchor_parts",
-                "needs hand_anchor_reach_m > 0 (e.g. 0.9), the reach within which it anchors the hand",
-            );
-        }
-        if self
-            .hand_anchor_parts
-            .iter()
-            .any(|c| c.trim().is_empty() || c.trim() != c)
-        {
-            return bad(
+            ),
+            (
+                &self.hand_anchor_parts,
                 "hand_anchor_parts",
                 "fixture-part categories as the environment names them, without blanks around them (e.g. [\"cabinet door handle\", \"microwave door handle\"])",
-            );
+            ),
+        ];
+        for (list, field, why) in category_lists {
+            if list.iter().any(|c| c.trim().is_empty() || c.trim() != c) {
+                return bad(field, why);
+            }
         }
         if self.mobility_anchor_place && self.mobility_anchor_m <= 0.0 {
             return bad(

@@ -642,53 +642,39 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
         msg.contains("hand anchor") && msg.contains("hand_anchor_reach_m"),
         "{msg}"
     );
-    // an open-path normaliser under a model that asks for the feedback path: refused too
+    // a plain open-path normaliser under a model that asks for the feedback path, or for a
+    // path that waits while the base drives: refused at init and at load, naming the key
     let feedback = PolicyConfig {
         hand_anchor_feedback: true,
         ..reaching.clone()
     };
-    let msg = PolicyCheckpoint::init(
-        &feedback,
-        ActionNormalizer::identity(M).with_hand_anchor(reaching.hand_anchor()),
-        &mut ChaCha8Rng::seed_from_u64(3),
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(msg.contains("hand_anchor_feedback"), "{msg}");
-    let edited = sidecar.replacen(
-        "\"hand_anchor_reach_m\": 0.9",
-        "\"hand_anchor_reach_m\": 0.9,\n    \"hand_anchor_feedback\": true",
-        1,
-    );
-    assert_ne!(edited, sidecar);
-    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
-        .unwrap_err()
-        .to_string();
-    assert!(msg.contains("hand_anchor_feedback"), "{msg}");
-    // a normaliser whose path does not wait while the base drives, under a model that asks
-    // for it: refused at init and at load
     let waiting = PolicyConfig {
         hand_anchor_wait_drive: true,
         ..reaching.clone()
     };
-    let msg = PolicyCheckpoint::init(
-        &waiting,
-        ActionNormalizer::identity(M).with_hand_anchor(reaching.hand_anchor()),
-        &mut ChaCha8Rng::seed_from_u64(3),
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(msg.contains("hand_anchor_wait_drive"), "{msg}");
-    let edited = sidecar.replacen(
-        "\"hand_anchor_reach_m\": 0.9",
-        "\"hand_anchor_reach_m\": 0.9,\n    \"hand_anchor_wait_drive\": true",
-        1,
-    );
-    assert_ne!(edited, sidecar);
-    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
+    for (model, key) in [
+        (feedback, "hand_anchor_feedback"),
+        (waiting, "hand_anchor_wait_drive"),
+    ] {
+        let msg = PolicyCheckpoint::init(
+            &model,
+            ActionNormalizer::identity(M).with_hand_anchor(reaching.hand_anchor()),
+            &mut ChaCha8Rng::seed_from_u64(3),
+        )
         .unwrap_err()
         .to_string();
-    assert!(msg.contains("hand_anchor_wait_drive"), "{msg}");
+        assert!(msg.contains(key), "{msg}");
+        let edited = sidecar.replacen(
+            "\"hand_anchor_reach_m\": 0.9",
+            &format!("\"hand_anchor_reach_m\": 0.9,\n    \"{key}\": true"),
+            1,
+        );
+        assert_ne!(edited, sidecar);
+        let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains(key), "{msg}");
+    }
 }
 
 #[test]
