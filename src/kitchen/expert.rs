@@ -160,6 +160,9 @@ struct Mem {
     clear_inward: bool,
     /// thin objects (straws): the grasp point frozen when the fingers start to close (world)
     close_ee: Option<[f64; 3]>,
+    /// the articulation this routine acts on, chosen at its first tick among those that
+    /// satisfy the subgoal ([`Expert::choose_articulation`])
+    target: Option<String>,
 }
 
 /// Drive route state.
@@ -510,10 +513,14 @@ impl Expert {
             (None, Step::Navigate { .. }) => self.navigate(env, i),
             (None, Step::PickPlace { .. }) => self.pick_place(env, i),
             (None, Step::Articulate { .. } | Step::Press { .. } | Step::TurnOn { .. }) => {
-                let name = env.task.subgoals[i]
-                    .articulation
-                    .clone()
-                    .unwrap_or_default();
+                let name = match &self.mem.target {
+                    Some(n) => n.clone(),
+                    None => {
+                        let n = choose_articulation(env, i);
+                        self.mem.target = Some(n.clone());
+                        n
+                    }
+                };
                 match env.world.spec.articulation(&name).map(|a| a.kind) {
                     Some(ArticulationKind::Drawer) => self.drawer(env, i, &name),
                     Some(ArticulationKind::Door) => self.door(env, i, &name),
@@ -3122,6 +3129,35 @@ pub fn run_expert_episodes(
     Ok((out, summary))
 }
 
+/// The articulation subgoal `i` acts on: of those that satisfy it
+/// ([`Subgoal::articulation_candidates`]), the one whose handle, knob or button is nearest the
+/// base centre now (ties to the first). "Turn on the stove" is then the burner the robot comes
+/// up to, not a fixed one of two to four identical knobs.
+///
+/// [`Subgoal::articulation_candidates`]: super::tasks::Subgoal::articulation_candidates
+fn choose_articulation(env: &KitchenEnv, i: usize) -> String {
+    let cands = env.task.subgoals[i].articulation_candidates();
+    let b = env.base_pose();
+    let dist = |name: &str| {
+        let spec = &env.world.spec;
+        spec.articulation(name)
+            .and_then(|a| Some((a, spec.station(&a.station)?)))
+            .map(|(a, st)| {
+                let p = st.world_from_station.apply(a.pos_in_station);
+                (p[0] - b.x_m).hypot(p[1] - b.y_m)
+            })
+            .unwrap_or(f64::INFINITY)
+    };
+    let mut best: Option<(&str, f64)> = None;
+    for c in cands {
+        let d = dist(c);
+        if best.is_none_or(|(_, bd)| d < bd) {
+            best = Some((c, d));
+        }
+    }
+    best.map(|(c, _)| c.to_string()).unwrap_or_default()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -3147,6 +3183,48 @@ mod tests {
                 run_expert_episode(Arc::clone(&w), &t, 1, 0.0, &ExpertConfig::default()).unwrap();
             assert!(o.success, "{name} in kitchen 3: {o:?}");
         }
+    }
+
+    /// "Turn on the stove" names no burner: the expert turns the knob nearest its base when
+    /// the routine starts, and the task succeeds on it, also when it is not the stove's first.
+    #[test]
+    fn the_expert_turns_the_knob_nearest_its_base() {
+        let t = tasks::task("turn-on-stove").unwrap();
+        let mut not_first = 0;
+        for seed in 0..6u64 {
+            let w = world(seed);
+            let env = KitchenEnv::new(Arc::clone(&w), &t, 1, EnvConfig::default()).unwrap();
+            let cands: Vec<String> = env.task.subgoals[0]
+                .articulation_candidates()
+                .iter()
+                .map(|c| c.to_string())
+                .collect();
+            let chosen = choose_articulation(&env, 0);
+            let b = env.base_pose();
+            let d = |n: &str| {
+                let a = w.spec.articulation(n).unwrap();
+                let st = w.spec.station(&a.station).unwrap();
+                let p = st.world_from_station.apply(a.pos_in_station);
+                (p[0] - b.x_m).hypot(p[1] - b.y_m)
+            };
+            assert!(cands.iter().all(|c| d(&chosen) <= d(c)), "kitchen {seed}");
+            let mut env = env;
+            let mut ex = Expert::new(ExpertConfig::default());
+            while env.status == Status::Running {
+                let a = ex.act(&env);
+                env.step(&a).unwrap();
+            }
+            assert_eq!(env.status, Status::Success, "kitchen {seed}");
+            for c in &cands {
+                let on = env.articulation(c) >= tasks::OPEN_AT_LEAST;
+                assert_eq!(on, *c == chosen, "kitchen {seed}: {c} (chose {chosen})");
+            }
+            not_first += usize::from(chosen != cands[0]);
+        }
+        assert!(
+            not_first > 0,
+            "some kitchen's nearest knob is not its first"
+        );
     }
 
     #[test]
@@ -3650,6 +3728,7 @@ mod tests {
             name: d.name.clone(),
             at_least: Some(tasks::OPEN_AT_LEAST),
             at_most: None,
+            also: Vec::new(),
         };
         assert!(!open.holds(&env));
         env.data.qpos_mut()[d.dof.qadr] = d.range.1;

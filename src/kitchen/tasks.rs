@@ -435,6 +435,10 @@ pub enum Predicate {
         name: String,
         at_least: Option<f64>,
         at_most: Option<f64>,
+        /// further articulations of which any one counts as well: "turn on the stove" is any
+        /// burner's knob (the expert turns the one nearest its base)
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        also: Vec<String>,
     },
     /// the base within `tol_m` (and `tol_yaw_rad`) of a navigation pose
     BaseAt {
@@ -467,10 +471,11 @@ impl Predicate {
                 name,
                 at_least,
                 at_most,
-            } => {
-                let q = w.articulation(name);
+                also,
+            } => std::iter::once(name).chain(also).any(|n| {
+                let q = w.articulation(n);
                 at_least.is_none_or(|lo| q >= lo) && at_most.is_none_or(|hi| q <= hi)
-            }
+            }),
             Predicate::BaseAt {
                 pose,
                 tol_m,
@@ -556,6 +561,20 @@ fn articulation_for(
         })
 }
 
+impl Subgoal {
+    /// The articulations that satisfy this subgoal: the bound one first, then the others that
+    /// count as well (every knob of the stove for "turn on the stove"). Empty for subgoals
+    /// without one.
+    pub fn articulation_candidates(&self) -> Vec<&str> {
+        match &self.predicate {
+            Predicate::Articulation { name, also, .. } => std::iter::once(name.as_str())
+                .chain(also.iter().map(String::as_str))
+                .collect(),
+            _ => self.articulation.as_deref().into_iter().collect(),
+        }
+    }
+}
+
 /// The region of `place` in `spec` (the first one of its kind; drawers: the top drawer).
 pub fn region_for(spec: &KitchenSpec, place: Place) -> anyhow::Result<String> {
     spec.regions()
@@ -637,23 +656,37 @@ impl TaskDef {
                             name: a.name.clone(),
                             at_least: Some(OPEN_AT_LEAST),
                             at_most: None,
+                            also: Vec::new(),
                         }
                     } else {
                         Predicate::Articulation {
                             name: a.name.clone(),
                             at_least: None,
                             at_most: Some(CLOSED_AT_MOST),
+                            also: Vec::new(),
                         }
                     };
                     (p, false, Some(a.name.clone()), None)
                 }
                 Step::Press { fixture } | Step::TurnOn { fixture } => {
                     let a = articulation_for(spec, fixture)?;
+                    // "turn on the stove" names no burner: any knob of the stove counts
+                    let also = match step {
+                        Step::TurnOn { .. } => spec
+                            .station(&a.station)
+                            .into_iter()
+                            .flat_map(|st| &st.articulations)
+                            .filter(|o| o.kind == a.kind && o.name != a.name)
+                            .map(|o| o.name.clone())
+                            .collect(),
+                        _ => Vec::new(),
+                    };
                     (
                         Predicate::Articulation {
                             name: a.name.clone(),
                             at_least: Some(OPEN_AT_LEAST),
                             at_most: None,
+                            also,
                         },
                         true,
                         Some(a.name.clone()),
@@ -954,6 +987,54 @@ mod tests {
     }
 
     #[test]
+    fn turning_on_the_stove_is_any_knob_of_the_stove() {
+        // bound in kitchens with two to four knobs: the predicate names the first knob and
+        // every other knob of the stove as counting too; pressing the microwave button names
+        // one articulation only
+        let t = task("turn-on-stove").unwrap();
+        let mut counts = std::collections::BTreeSet::new();
+        for seed in 0..30u64 {
+            let spec = crate::kitchen::layout::generate_spec(seed);
+            let knobs: Vec<String> = spec
+                .articulations()
+                .filter(|a| a.kind == ArticulationKind::Knob)
+                .map(|a| a.name.clone())
+                .collect();
+            let b = t.bind(&spec, None).unwrap();
+            let sg = &b.subgoals[0];
+            assert_eq!(sg.articulation_candidates(), knobs, "kitchen {seed}");
+            assert_eq!(sg.articulation.as_deref(), Some(knobs[0].as_str()));
+            counts.insert(knobs.len());
+        }
+        assert!(
+            counts.len() > 1 && counts.iter().all(|n| (2..=4).contains(n)),
+            "{counts:?}"
+        );
+        let spec = crate::kitchen::layout::generate_spec(3);
+        let b = task("press-microwave-button")
+            .unwrap()
+            .bind(&spec, None)
+            .unwrap();
+        assert_eq!(b.subgoals[0].articulation_candidates().len(), 1);
+        // the predicate holds when any one knob is on, and not when none is
+        let mut w = world();
+        w.joints.insert("stove_knob_0".into(), 0.0);
+        w.joints.insert("stove_knob_1".into(), 0.0);
+        let on = Predicate::Articulation {
+            name: "stove_knob_0".into(),
+            at_least: Some(OPEN_AT_LEAST),
+            at_most: None,
+            also: vec!["stove_knob_1".into()],
+        };
+        assert!(!on.holds(&w));
+        w.joints.insert("stove_knob_1".into(), 1.0);
+        assert!(on.holds(&w));
+        w.joints.insert("stove_knob_1".into(), 0.0);
+        w.joints.insert("stove_knob_0".into(), 0.96);
+        assert!(on.holds(&w));
+    }
+
+    #[test]
     fn object_in_region_needs_the_object_inside_with_margin() {
         let mut w = world();
         assert!(in_sink().holds(&w));
@@ -995,11 +1076,13 @@ mod tests {
             name: "drawer".into(),
             at_least: Some(OPEN_AT_LEAST),
             at_most: None,
+            also: Vec::new(),
         };
         let closed = Predicate::Articulation {
             name: "drawer".into(),
             at_least: None,
             at_most: Some(CLOSED_AT_MOST),
+            also: Vec::new(),
         };
         for (q, o, c) in [
             (0.0, false, true),
@@ -1072,6 +1155,7 @@ mod tests {
                         name: "drawer".into(),
                         at_least: Some(0.95),
                         at_most: None,
+                        also: Vec::new(),
                     },
                     false,
                 ),
