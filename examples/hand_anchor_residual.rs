@@ -20,9 +20,11 @@
 //! column counts the windows measured).
 //!
 //! With `--wait` (`hand_anchor_wait_drive`) the path's hand waits while the window's base
-//! commands drive.
+//! commands drive. With `--torso` (`hand_anchor_torso`) the window's torso commands carry the
+//! path's hand, so the hand's commanded steps are compared with a path that the torso lowers
+//! or raises too.
 //!
-//! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M [--wait] [--place C,...] [--parts C,...] TASK...`
+//! `cargo run --release --example hand_anchor_residual -- DEMOS REACH_M [--wait] [--torso] [--place C,...] [--parts C,...] TASK...`
 mod common;
 
 use anyhow::Context;
@@ -33,16 +35,20 @@ use checkvla_policy::PolicyConfig;
 
 fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
-    let usage = "usage: hand_anchor_residual DEMOS REACH_M [--wait] [--place C,...] [--parts C,...] TASK...";
+    let usage = "usage: hand_anchor_residual DEMOS REACH_M [--wait] [--torso] [--place C,...] [--parts C,...] TASK...";
     anyhow::ensure!(a.len() >= 4, "{usage}");
     let reach: f32 = a[2].parse()?;
     let mut rest = &a[3..];
-    let (mut place, mut parts, mut wait) = (Vec::new(), Vec::new(), false);
+    let (mut place, mut parts, mut wait, mut torso) = (Vec::new(), Vec::new(), false, false);
     let list = |v: &String| -> Vec<String> { v.split(',').map(|c| c.trim().to_string()).collect() };
     while let Some(flag) = rest.first().filter(|f| f.starts_with("--")) {
         match flag.as_str() {
-            "--wait" => {
-                wait = true;
+            "--wait" | "--torso" => {
+                if flag == "--wait" {
+                    wait = true;
+                } else {
+                    torso = true;
+                }
                 rest = &rest[1..];
                 continue;
             }
@@ -67,6 +73,7 @@ fn main() -> anyhow::Result<()> {
         hand_anchor_parts: parts,
         hand_anchor_place: place,
         hand_anchor_wait_drive: wait,
+        hand_anchor_torso: torso,
         proprio_dim: 64,
         ..Default::default()
     };
@@ -110,14 +117,19 @@ fn main() -> anyhow::Result<()> {
                 let cmds: Vec<[f32; 3]> = (t..event)
                     .map(|j| hand_channels.map(|c| d.actions[j][c]))
                     .collect();
-                let (moved, along) = stats[holding as usize].add(anchor, target, &base, &cmds);
+                let lift: Vec<f32> = match anchor.torso {
+                    Some(l) => (t..event).map(|j| d.actions[j][l.channel]).collect(),
+                    None => Vec::new(),
+                };
+                let (moved, along) =
+                    stats[holding as usize].add(anchor, target, &base, &lift, &cmds);
                 let drive: Vec<f32> = (0..3)
                     .map(|i| base.iter().map(|b| b[i]).sum::<f32>())
                     .collect();
                 if drive.iter().all(|v| v.abs() <= BASE_HELD) {
                     let held = &mut stats[2 + holding as usize];
                     held.targeted += 1;
-                    held.add(anchor, target, &base, &cmds);
+                    held.add(anchor, target, &base, &lift, &cmds);
                 }
                 if verbose {
                     let offset: Vec<f32> =
@@ -158,20 +170,22 @@ struct Stats {
 
 impl Stats {
     /// One window: `anchor`'s path (open; the feedback path for the residuals too) given the
-    /// window's base commands, and the hand's commands `cmds` up to its event; returns the
-    /// hand's commanded displacement and the path's.
+    /// window's base commands (and torso commands `lift`, read with `anchor.torso`), and the
+    /// hand's commands `cmds` up to its event; returns the hand's commanded displacement and
+    /// the path's (both without the torso's, which they share).
     fn add(
         &mut self,
         anchor: HandAnchor,
         target: HandTarget,
         base: &[[f32; 3]],
+        lift: &[f32],
         cmds: &[[f32; 3]],
     ) -> ([f64; 3], [f64; 3]) {
         let spec = HandAnchor {
             feedback: false,
             ..anchor
         };
-        let path = spec.path_commands(target, base);
+        let path = spec.path_commands(target, base, lift);
         // the open path's steps are `path`; the feedback path's depend on the commands
         for (cmd, step) in cmds.iter().zip(&path) {
             for i in 0..3 {
@@ -182,7 +196,7 @@ impl Stats {
             feedback: true,
             ..anchor
         };
-        feedback.walk(target, base, |k, step| {
+        feedback.walk(target, base, lift, |k, step| {
             for i in 0..3 {
                 self.fb_res[i].push(((cmds[k][i] - step[i]) * EE_STEP_M) as f64);
             }

@@ -80,7 +80,7 @@ impl PolicyCheckpoint {
         if !representation_matches(config, &normalizer) {
             return Err(PolicyError::InvalidConfig {
                 field: "normalizer",
-                why: "its cumulative channels (and one scale per chunk position), chunk frame and anchors must match the model's cumulative_channels, mobility_frame, mobility_anchor_m, hand_anchor_reach_m, hand_anchor_feedback and hand_anchor_wait_drive",
+                why: "its cumulative channels (and one scale per chunk position), chunk frame and anchors must match the model's cumulative_channels, mobility_frame, mobility_anchor_m, hand_anchor_reach_m, hand_anchor_feedback, hand_anchor_wait_drive and hand_anchor_torso",
             });
         }
         let mut store = ParamStore::new();
@@ -155,7 +155,7 @@ impl PolicyCheckpoint {
         }
         if !representation_matches(&sc.config, &sc.normalizer) {
             return Err(side(format!(
-                "the normaliser's cumulative channels {:?} ({} scales), chunk frame {:?}, anchor {:?} and hand anchor {:?} do not match the model's cumulative_channels {:?} (H = {}), mobility_frame {:?}, mobility_anchor_m {}, hand_anchor_reach_m {}, hand_anchor_feedback {} and hand_anchor_wait_drive {}",
+                "the normaliser's cumulative channels {:?} ({} scales), chunk frame {:?}, anchor {:?} and hand anchor {:?} do not match the model's cumulative_channels {:?} (H = {}), mobility_frame {:?}, mobility_anchor_m {}, hand_anchor_reach_m {}, hand_anchor_feedback {}, hand_anchor_wait_drive {} and hand_anchor_torso {}",
                 sc.normalizer.cumulative,
                 sc.normalizer.cumulative_scale.len(),
                 sc.normalizer.chunk_frame,
@@ -167,7 +167,8 @@ impl PolicyCheckpoint {
                 sc.config.mobility_anchor_m,
                 sc.config.hand_anchor_reach_m,
                 sc.config.hand_anchor_feedback,
-                sc.config.hand_anchor_wait_drive
+                sc.config.hand_anchor_wait_drive,
+                sc.config.hand_anchor_torso
             )));
         }
         if !sc.feature_mean.is_empty() && sc.feature_mean.len() != sc.config.feature_len() {

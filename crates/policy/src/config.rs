@@ -156,6 +156,13 @@ pub struct PolicyConfig {
     /// path reaches whatever the base does. Left out of the serialised config when off.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub hand_anchor_wait_drive: bool,
+    /// With `hand_anchor_reach_m`, the anchor path's hand is carried by the chunk's own torso
+    /// commands (`normalize::HandAnchor::torso`), as the environment raises the hand with the
+    /// torso: a reach or a place that also lowers the torso (into a drawer) gets a path that
+    /// ends on its target. Needs the torso channel 9 per tick (not in `cumulative_channels`).
+    /// Off: the path ignores the torso. Left out of the serialised config when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub hand_anchor_torso: bool,
     /// With `hand_anchor_reach_m`, an anchor also while the gripper holds an object and the
     /// prompt's place clause names a fixture region of one of these categories (as the
     /// environment names them, e.g. "counter", "sink", "microwave", "drawer", "cabinet"): the
@@ -295,6 +302,7 @@ impl Default for PolicyConfig {
             hand_anchor_parts: Vec::new(),
             hand_anchor_feedback: false,
             hand_anchor_wait_drive: false,
+            hand_anchor_torso: false,
             hand_anchor_place: Vec::new(),
         }
     }
@@ -328,6 +336,7 @@ impl PolicyConfig {
         (self.hand_anchor_reach_m > 0.0).then(|| {
             crate::normalize::HandAnchor::end_effector_with_feedback(self.hand_anchor_feedback)
                 .with_wait_drive(self.hand_anchor_wait_drive)
+                .with_torso(self.hand_anchor_torso)
         })
     }
     /// Length of the pooled feature F_t: pooled_tokens × d_model.
@@ -452,6 +461,16 @@ impl PolicyConfig {
                 "needs the environment's action layout with the end effector's step channels 3, 4 and 5 per tick (not in cumulative_channels)",
             );
         }
+        if self.hand_anchor_torso
+            && self
+                .cumulative_channels
+                .contains(&crate::normalize::TorsoLift::torso().channel)
+        {
+            return bad(
+                "hand_anchor_torso",
+                "needs the torso channel 9 per tick (not in cumulative_channels)",
+            );
+        }
         // the keys that refine the hand anchor need it on
         if self.hand_anchor_reach_m <= 0.0 {
             let needs_reach = [
@@ -464,6 +483,11 @@ impl PolicyConfig {
                     self.hand_anchor_wait_drive,
                     "hand_anchor_wait_drive",
                     "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path it holds",
+                ),
+                (
+                    self.hand_anchor_torso,
+                    "hand_anchor_torso",
+                    "needs hand_anchor_reach_m > 0 (e.g. 0.9), the anchor whose path the torso carries",
                 ),
                 (
                     !self.hand_anchor_place.is_empty(),

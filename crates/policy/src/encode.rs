@@ -1124,6 +1124,26 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(err.contains("hand_anchor_wait_drive"), "{err}");
+        // the torso-carried path needs the reach, and the torso channel per tick
+        let torso = PolicyConfig {
+            hand_anchor_torso: true,
+            ..cfg.clone()
+        };
+        assert!(torso.validate().is_ok());
+        for bad in [
+            PolicyConfig {
+                hand_anchor_reach_m: 0.0,
+                hand_anchor_parts: Vec::new(),
+                ..torso.clone()
+            },
+            PolicyConfig {
+                cumulative_channels: vec![0, 1, 2, 9],
+                ..torso.clone()
+            },
+        ] {
+            let err = bad.validate().unwrap_err().to_string();
+            assert!(err.contains("hand_anchor_torso"), "{err}");
+        }
     }
 
     #[test]

@@ -1222,6 +1222,7 @@ pub(crate) mod tests {
             hand_anchor_parts: Vec::new(),
             hand_anchor_feedback: false,
             hand_anchor_wait_drive: false,
+            hand_anchor_torso: false,
             hand_anchor_place: Vec::new(),
             position_frequencies: 0,
             hide_odometry: false,

@@ -125,6 +125,32 @@ pub struct HandAnchor {
     /// from checkpoints written before the option: off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub wait_drive: bool,
+    /// the torso lift carries the hand: each tick the path's hand rises by the chunk's own
+    /// torso command (clamped to [−1, 1]) times its step, as the environment raises the hand's
+    /// target with the torso, so a reach that lowers the torso (into a drawer) is not read as
+    /// a hand that fell short. The torso's range stop is not modelled. None: the path ignores
+    /// the torso. Absent from checkpoints written before the option: None.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub torso: Option<TorsoLift>,
+}
+
+/// The torso lift's channel and scale, for [`HandAnchor::torso`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TorsoLift {
+    /// the per-tick torso step channel
+    pub channel: usize,
+    /// metres the torso (and the hand with it) rises per tick at a command of 1
+    pub m_per_unit_tick: f32,
+}
+
+impl TorsoLift {
+    /// The action layout of `checkvla_obs::action`: channel 9 at `TORSO_STEP_M` m per tick.
+    pub fn torso() -> TorsoLift {
+        TorsoLift {
+            channel: 9,
+            m_per_unit_tick: checkvla_obs::action::TORSO_STEP_M,
+        }
+    }
 }
 
 /// Fraction of full speed of a base command (planar or yaw) below which the hand anchor's path
@@ -154,6 +180,7 @@ impl HandAnchor {
             base: MobilityAnchor::base_velocity(),
             feedback: false,
             wait_drive: false,
+            torso: None,
         }
     }
 
@@ -170,16 +197,31 @@ impl HandAnchor {
         HandAnchor { wait_drive, ..self }
     }
 
+    /// This anchor with the path's hand carried by the torso lift ([`TorsoLift::torso`]) or
+    /// not.
+    pub fn with_torso(self, on: bool) -> HandAnchor {
+        HandAnchor {
+            torso: on.then(TorsoLift::torso),
+            ..self
+        }
+    }
+
     /// The anchor path's hand command (environment units) at each chunk position, given the
     /// chunk's base commands there (environment units: forward, lateral, yaw rate): a step at
     /// the hand's full speed toward where the object stands in the base frame at that tick,
     /// stopping on it. The base moves by its commands as `checkvla_obs::nominal_step` integrates
     /// them, turning the object about the base centre; the hand is carried along with the base.
     /// These are the commands of a hand that follows the path, which the feedback path
-    /// ([`Self::walk`]) then gives too.
-    pub fn path_commands(&self, target: HandTarget, base_cmds: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    /// ([`Self::walk`]) then gives too. `torso_cmds`: the chunk's torso commands, read with
+    /// [`Self::torso`] (missing positions count as 0).
+    pub fn path_commands(
+        &self,
+        target: HandTarget,
+        base_cmds: &[[f32; 3]],
+        torso_cmds: &[f32],
+    ) -> Vec<[f32; 3]> {
         let mut out = Vec::with_capacity(base_cmds.len());
-        self.walk(target, base_cmds, |_, step| {
+        self.walk(target, base_cmds, torso_cmds, |_, step| {
             out.push(step);
             step
         });
@@ -190,11 +232,13 @@ impl HandAnchor {
     /// gets the path's step (environment units) and returns the hand command the chunk has
     /// there, which the feedback path (`feedback`) moves the hand by; the open path moves it
     /// by its own step. Calls `hand` once per position, in order, so a caller may produce the
-    /// command from the step (the inverse map) or read it (the forward map).
+    /// command from the step (the inverse map) or read it (the forward map). With
+    /// [`Self::torso`] the hand also rises by `torso_cmds[h]` (0 where missing).
     pub fn walk(
         &self,
         target: HandTarget,
         base_cmds: &[[f32; 3]],
+        torso_cmds: &[f32],
         mut hand: impl FnMut(usize, [f32; 3]) -> [f32; 3],
     ) {
         let d = self.m_per_unit_tick as f64;
@@ -226,6 +270,10 @@ impl HandAnchor {
                 } else {
                     step[i]
                 };
+            }
+            if let Some(t) = self.torso {
+                let c = torso_cmds.get(h).copied().unwrap_or(0.0);
+                e[2] += c.clamp(-1.0, 1.0) as f64 * t.m_per_unit_tick as f64;
             }
             let (vx, vy) = (b[0] as f64 * lin, b[1] as f64 * lin);
             px += c * vx - s * vy;
@@ -349,8 +397,15 @@ impl ActionNormalizer {
             .chunks_exact(m)
             .map(|row| [raw(row, b.vx), raw(row, b.vy), raw(row, b.yaw)])
             .collect();
+        let torso: Vec<f32> = match spec.torso {
+            Some(l) => chunk
+                .chunks_exact(m)
+                .map(|row| raw(row, l.channel))
+                .collect(),
+            None => Vec::new(),
+        };
         let mut rows: Vec<&mut [f32]> = chunk.chunks_exact_mut(m).collect();
-        spec.walk(t, &base, |h, step| {
+        spec.walk(t, &base, &torso, |h, step| {
             let row = &mut *rows[h];
             // the hand command at h: read before the forward map shifts it, after the inverse
             let mut cmd = [0.0f32; 3];
@@ -798,7 +853,7 @@ mod tests {
             object: [1.2, 0.5, 0.8],
             hand: [0.3, 0.0, 1.0],
         };
-        let path = spec.path_commands(far, &base);
+        let path = spec.path_commands(far, &base, &[]);
         let b = spec.base;
         let (mut px, mut py, mut th) = (0.0f64, 0.0f64, 0.0f64);
         for c in &base {
@@ -962,8 +1017,8 @@ mod tests {
             let plain = HandAnchor::end_effector_with_feedback(feedback);
             let wait = plain.with_wait_drive(true);
             let (p, w) = (
-                plain.path_commands(target, &base),
-                wait.path_commands(target, &base),
+                plain.path_commands(target, &base, &[]),
+                wait.path_commands(target, &base, &[]),
             );
             // the waiting path's hand holds while the base drives, then reaches; the plain one
             // reaches from the start
@@ -973,8 +1028,8 @@ mod tests {
             // with the base still throughout, the two paths agree
             let still = vec![[0.0f32; 3]; h];
             assert_eq!(
-                plain.path_commands(target, &still),
-                wait.path_commands(target, &still)
+                plain.path_commands(target, &still, &[]),
+                wait.path_commands(target, &still, &[])
             );
             // exact inverses, with base motion, on prefixes too
             let m = 10;
@@ -1019,5 +1074,79 @@ mod tests {
         assert!(json.contains("wait_drive"), "{json}");
         let back: HandAnchor = serde_json::from_str(&json).unwrap();
         assert!(back.wait_drive);
+    }
+
+    #[test]
+    fn a_torso_carried_path_ends_on_its_target_while_the_torso_lowers_and_both_maps_stay_inverses()
+    {
+        let target = HandTarget {
+            object: [0.6, 0.0, 0.55],
+            hand: [0.4, 0.0, 1.0],
+        };
+        let h = 30;
+        let base = vec![[0.0f32; 3]; h];
+        // the torso goes down at full speed for ten ticks (0.3 m), then stands
+        let torso: Vec<f32> = (0..h).map(|k| if k < 10 { -1.0 } else { 0.0 }).collect();
+        let end = |spec: HandAnchor, cmds: &[[f32; 3]]| {
+            let d = spec.m_per_unit_tick;
+            let mut e = target.hand;
+            for (k, c) in cmds.iter().enumerate() {
+                for i in 0..3 {
+                    e[i] += c[i].clamp(-1.0, 1.0) * d;
+                }
+                e[2] += torso[k] * checkvla_obs::action::TORSO_STEP_M;
+            }
+            e
+        };
+        for feedback in [false, true] {
+            let plain = HandAnchor::end_effector_with_feedback(feedback);
+            let carried = plain.with_torso(true);
+            // the torso-carried path's hand, lowered by the torso too, ends on the object; the
+            // plain path's overshoots it by the torso's 0.3 m
+            let e = end(carried, &carried.path_commands(target, &base, &torso));
+            assert!(
+                (0..3).all(|i| (e[i] - target.object[i]).abs() < 1e-4),
+                "{e:?}"
+            );
+            let e = end(plain, &plain.path_commands(target, &base, &torso));
+            assert!((e[2] - (target.object[2] - 0.3)).abs() < 1e-3, "{e:?}");
+            // without torso commands the two paths agree
+            assert_eq!(
+                plain.path_commands(target, &base, &[]),
+                carried.path_commands(target, &base, &vec![0.0; h])
+            );
+            // exact inverses on prefixes, with the torso channel moving
+            let m = 10;
+            let n = ActionNormalizer {
+                mean: vec![0.0, 0.0, 0.0, 0.1, -0.05, 0.02, 0.0, 0.0, 0.3, -0.1],
+                std: vec![0.5, 0.5, 0.4, 0.3, 0.35, 0.25, 0.2, 0.2, 0.9, 0.4],
+                ..ActionNormalizer::identity(m)
+            }
+            .with_hand_anchor(Some(carried));
+            let anchor = ChunkAnchor {
+                base: None,
+                hand: Some(target),
+            };
+            let y: Vec<f32> = (0..h * m)
+                .map(|i| ((i * 7) % 11) as f32 * 0.2 - 1.0)
+                .collect();
+            for rows in [h, 7, 1] {
+                let mut v = y[..rows * m].to_vec();
+                n.to_model(&mut v, anchor);
+                assert_ne!(v, y[..rows * m].to_vec());
+                n.from_model(&mut v, anchor);
+                for (a, b) in v.iter().zip(&y[..rows * m]) {
+                    assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+                }
+            }
+        }
+        let json = serde_json::to_string(&HandAnchor::end_effector().with_torso(true)).unwrap();
+        assert!(json.contains("torso"), "{json}");
+        let back: HandAnchor = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.torso, Some(TorsoLift::torso()));
+        let old: HandAnchor =
+            serde_json::from_str(&serde_json::to_string(&HandAnchor::end_effector()).unwrap())
+                .unwrap();
+        assert_eq!(old.torso, None);
     }
 }

@@ -642,8 +642,8 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
         msg.contains("hand anchor") && msg.contains("hand_anchor_reach_m"),
         "{msg}"
     );
-    // a plain open-path normaliser under a model that asks for the feedback path, or for a
-    // path that waits while the base drives: refused at init and at load, naming the key
+    // a plain open-path normaliser under a model that asks for the feedback path, for a path
+    // that waits while the base drives, or for one the torso carries: refused at init and at load, naming the key
     let feedback = PolicyConfig {
         hand_anchor_feedback: true,
         ..reaching.clone()
@@ -652,9 +652,14 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
         hand_anchor_wait_drive: true,
         ..reaching.clone()
     };
+    let torso = PolicyConfig {
+        hand_anchor_torso: true,
+        ..reaching.clone()
+    };
     for (model, key) in [
         (feedback, "hand_anchor_feedback"),
         (waiting, "hand_anchor_wait_drive"),
+        (torso, "hand_anchor_torso"),
     ] {
         let msg = PolicyCheckpoint::init(
             &model,
