@@ -151,6 +151,10 @@ enum Command {
         /// of H = 50) before the arm moves
         #[arg(long)]
         sync_stances: bool,
+        /// of equivalent articulations (any knob of the stove), act on the one nearest the
+        /// base (default: the stove's first knob)
+        #[arg(long)]
+        nearest_knob: bool,
         /// print JSON lines (per episode, then a summary)
         #[arg(long)]
         json: bool,
@@ -190,6 +194,10 @@ enum Command {
         /// moves, so every reach starts with a fresh policy call in open-loop execution
         #[arg(long)]
         sync_stances: bool,
+        /// of equivalent articulations (any knob of the stove), the expert acts on the one
+        /// nearest its base (default: the stove's first knob)
+        #[arg(long)]
+        nearest_knob: bool,
         /// distinct training kitchens per task
         #[arg(long, default_value_t = 70)]
         kitchens: usize,
@@ -543,6 +551,7 @@ fn run(cli: Cli) -> Result<()> {
             noise,
             stance_jitter,
             sync_stances,
+            nearest_knob,
             json,
         } => {
             use checkvla::kitchen::expert::{run_expert_episodes, ExpertConfig};
@@ -565,6 +574,7 @@ fn run(cli: Cli) -> Result<()> {
                         ..Default::default()
                     }
                     .stance_sync_period(),
+                    nearest_articulation: nearest_knob,
                     ..ExpertConfig::default()
                 },
             )?;
@@ -681,6 +691,7 @@ fn run(cli: Cli) -> Result<()> {
             continue_ticks,
             stance_jitter,
             sync_stances,
+            nearest_knob,
             kitchens,
             config,
             sets,
@@ -696,6 +707,7 @@ fn run(cli: Cli) -> Result<()> {
                 continue_ticks,
                 stance_jitter_m: stance_jitter,
                 sync_stances,
+                nearest_knob,
                 ..Default::default()
             };
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;

@@ -66,6 +66,11 @@ pub struct CollectConfig {
     /// moves. false leaves the demonstrations and the serialised config unchanged.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub sync_stances: bool,
+    /// Of a subgoal's equivalent articulations (any knob of the stove), the expert acts on the
+    /// one nearest its base (`ExpertConfig::nearest_articulation`). false leaves the
+    /// demonstrations (the stove's first knob) and the serialised config unchanged.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub nearest_knob: bool,
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -86,6 +91,7 @@ impl Default for CollectConfig {
             continue_ticks: 0,
             stance_jitter_m: 0.0,
             sync_stances: false,
+            nearest_knob: false,
         }
     }
 }
@@ -127,6 +133,7 @@ pub fn demonstrate(
         stance_jitter_m: cfg.stance_jitter_m,
         stance_seed: episode_seed,
         stance_sync_period: cfg.stance_sync_period(),
+        nearest_articulation: cfg.nearest_knob,
         ..ExpertConfig::default()
     });
     let mut rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x6465_6d6f_6e73_7472);

@@ -42,6 +42,11 @@ pub struct ExpertConfig {
     /// chunk length H), from a fresh observation of where the base actually stands. 0 (the
     /// default) goes on at once.
     pub stance_sync_period: u64,
+    /// Of the articulations that satisfy a subgoal ("turn on the stove": any of its knobs),
+    /// act on the one nearest the base when the routine starts ([`choose_articulation`]).
+    /// false (the default) acts on the bound one, the station's first (the stove's +y-most
+    /// knob in its own frame), as the shipped demonstrations do.
+    pub nearest_articulation: bool,
 }
 
 impl Default for ExpertConfig {
@@ -52,6 +57,7 @@ impl Default for ExpertConfig {
             trace: false,
             stance_jitter_m: 0.0,
             stance_seed: 0,
+            nearest_articulation: false,
             stance_sync_period: 0,
         }
     }
@@ -516,7 +522,14 @@ impl Expert {
                 let name = match &self.mem.target {
                     Some(n) => n.clone(),
                     None => {
-                        let n = choose_articulation(env, i);
+                        let n = if self.cfg.nearest_articulation {
+                            choose_articulation(env, i)
+                        } else {
+                            env.task.subgoals[i]
+                                .articulation
+                                .clone()
+                                .unwrap_or_default()
+                        };
                         self.mem.target = Some(n.clone());
                         n
                     }
@@ -3185,8 +3198,9 @@ mod tests {
         }
     }
 
-    /// "Turn on the stove" names no burner: the expert turns the knob nearest its base when
-    /// the routine starts, and the task succeeds on it, also when it is not the stove's first.
+    /// "Turn on the stove" names no burner: with `nearest_articulation` the expert turns the
+    /// knob nearest its base when the routine starts, and the task succeeds on it, also when
+    /// it is not the stove's first; by default it turns the first, and succeeds too.
     #[test]
     fn the_expert_turns_the_knob_nearest_its_base() {
         let t = tasks::task("turn-on-stove").unwrap();
@@ -3208,16 +3222,21 @@ mod tests {
                 (p[0] - b.x_m).hypot(p[1] - b.y_m)
             };
             assert!(cands.iter().all(|c| d(&chosen) <= d(c)), "kitchen {seed}");
-            let mut env = env;
-            let mut ex = Expert::new(ExpertConfig::default());
-            while env.status == Status::Running {
-                let a = ex.act(&env);
-                env.step(&a).unwrap();
-            }
-            assert_eq!(env.status, Status::Success, "kitchen {seed}");
-            for c in &cands {
-                let on = env.articulation(c) >= tasks::OPEN_AT_LEAST;
-                assert_eq!(on, *c == chosen, "kitchen {seed}: {c} (chose {chosen})");
+            for (nearest, want) in [(true, &chosen), (false, &cands[0])] {
+                let mut env = KitchenEnv::new(Arc::clone(&w), &t, 1, EnvConfig::default()).unwrap();
+                let mut ex = Expert::new(ExpertConfig {
+                    nearest_articulation: nearest,
+                    ..ExpertConfig::default()
+                });
+                while env.status == Status::Running {
+                    let a = ex.act(&env);
+                    env.step(&a).unwrap();
+                }
+                assert_eq!(env.status, Status::Success, "kitchen {seed}");
+                for c in &cands {
+                    let on = env.articulation(c) >= tasks::OPEN_AT_LEAST;
+                    assert_eq!(on, c == want, "kitchen {seed}: {c} (wanted {want})");
+                }
             }
             not_first += usize::from(chosen != cands[0]);
         }

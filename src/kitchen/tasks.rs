@@ -436,7 +436,8 @@ pub enum Predicate {
         at_least: Option<f64>,
         at_most: Option<f64>,
         /// further articulations of which any one counts as well: "turn on the stove" is any
-        /// burner's knob (the expert turns the one nearest its base)
+        /// burner's knob (the expert turns `name`, the first, or with
+        /// `ExpertConfig::nearest_articulation` the one nearest its base)
         #[serde(default, skip_serializing_if = "Vec::is_empty")]
         also: Vec<String>,
     },
