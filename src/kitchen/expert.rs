@@ -166,8 +166,9 @@ struct Mem {
     clear_inward: bool,
     /// thin objects (straws): the grasp point frozen when the fingers start to close (world)
     close_ee: Option<[f64; 3]>,
-    /// the articulation this routine acts on, chosen at its first tick among those that
-    /// satisfy the subgoal ([`Expert::choose_articulation`])
+    /// the articulation this routine acts on, fixed at its first tick: the subgoal's bound
+    /// one, or with `ExpertConfig::nearest_articulation` the nearest of those that satisfy it
+    /// ([`choose_articulation`])
     target: Option<String>,
 }
 
