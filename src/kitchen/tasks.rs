@@ -565,13 +565,13 @@ fn articulation_for(
 impl Subgoal {
     /// The articulations that satisfy this subgoal: the bound one first, then the others that
     /// count as well (every knob of the stove for "turn on the stove"). Empty for subgoals
-    /// without one.
+    /// without one (only articulation predicates bind one).
     pub fn articulation_candidates(&self) -> Vec<&str> {
         match &self.predicate {
             Predicate::Articulation { name, also, .. } => std::iter::once(name.as_str())
                 .chain(also.iter().map(String::as_str))
                 .collect(),
-            _ => self.articulation.as_deref().into_iter().collect(),
+            _ => Vec::new(),
         }
     }
 }

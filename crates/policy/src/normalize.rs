@@ -621,6 +621,33 @@ mod tests {
         assert_eq!(head, whole[..head_rows * 3]);
     }
 
+    /// For the prefixes of `rows` rows of `y` (`m` columns): to_model then from_model with the
+    /// hand `anchor` gives the prefix back; `changed(rows)` says whether to_model must change
+    /// the prefix (true) or leave it exactly as it is (false).
+    fn assert_hand_maps_invert_on_prefixes(
+        n: &ActionNormalizer,
+        y: &[f32],
+        m: usize,
+        anchor: ChunkAnchor,
+        prefixes: &[usize],
+        changed: impl Fn(usize) -> bool,
+    ) {
+        for &rows in prefixes {
+            let prefix = &y[..rows * m];
+            let mut v = prefix.to_vec();
+            n.to_model(&mut v, anchor);
+            if changed(rows) {
+                assert_ne!(v, prefix);
+            } else {
+                assert_eq!(v, prefix);
+            }
+            n.from_model(&mut v, anchor);
+            for (a, b) in v.iter().zip(prefix) {
+                assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+            }
+        }
+    }
+
     fn y_full_head(n: &ActionNormalizer, x: &[f32]) -> Vec<f32> {
         let mut y = x.to_vec();
         n.to_model(&mut y, None);
@@ -980,15 +1007,7 @@ mod tests {
         let y: Vec<f32> = (0..h * m)
             .map(|i| ((i * 7) % 11) as f32 * 0.2 - 1.0)
             .collect();
-        for rows in [h, 7, 1] {
-            let mut w = y[..rows * m].to_vec();
-            n.to_model(&mut w, anchor);
-            assert_ne!(w, y[..rows * m].to_vec());
-            n.from_model(&mut w, anchor);
-            for (a, b) in w.iter().zip(&y[..rows * m]) {
-                assert!((a - b).abs() < 1e-4, "{a} vs {b}");
-            }
-        }
+        assert_hand_maps_invert_on_prefixes(&n, &y, m, anchor, &[h, 7, 1], |_| true);
         let json = serde_json::to_string(&HandAnchor::end_effector()).unwrap();
         assert!(
             !json.contains("feedback") && !json.contains("wait_drive"),
@@ -1054,20 +1073,8 @@ mod tests {
                     }
                 })
                 .collect();
-            for rows in [h, 7, 1] {
-                let mut v = y[..rows * m].to_vec();
-                n.to_model(&mut v, anchor);
-                // a one-row prefix drives: its path waits, and the map leaves it as it is
-                if rows > 2 {
-                    assert_ne!(v, y[..rows * m].to_vec());
-                } else {
-                    assert_eq!(v, y[..rows * m].to_vec());
-                }
-                n.from_model(&mut v, anchor);
-                for (a, b) in v.iter().zip(&y[..rows * m]) {
-                    assert!((a - b).abs() < 1e-4, "{a} vs {b}");
-                }
-            }
+            // a one-row prefix drives: its path waits, and the map leaves it as it is
+            assert_hand_maps_invert_on_prefixes(&n, &y, m, anchor, &[h, 7, 1], |rows| rows > 2);
         }
         let json =
             serde_json::to_string(&HandAnchor::end_effector().with_wait_drive(true)).unwrap();
@@ -1130,15 +1137,7 @@ mod tests {
             let y: Vec<f32> = (0..h * m)
                 .map(|i| ((i * 7) % 11) as f32 * 0.2 - 1.0)
                 .collect();
-            for rows in [h, 7, 1] {
-                let mut v = y[..rows * m].to_vec();
-                n.to_model(&mut v, anchor);
-                assert_ne!(v, y[..rows * m].to_vec());
-                n.from_model(&mut v, anchor);
-                for (a, b) in v.iter().zip(&y[..rows * m]) {
-                    assert!((a - b).abs() < 1e-4, "{a} vs {b}");
-                }
-            }
+            assert_hand_maps_invert_on_prefixes(&n, &y, m, anchor, &[h, 7, 1], |_| true);
         }
         let json = serde_json::to_string(&HandAnchor::end_effector().with_torso(true)).unwrap();
         assert!(json.contains("torso"), "{json}");
