@@ -52,10 +52,11 @@ fn main() -> anyhow::Result<()> {
             .iter()
             .map(|d| d.observations.len().min(d.actions.len()))
             .collect();
+        let rows: Vec<&[Vec<f32>]> = demos.iter().map(|d| d.actions.as_slice()).collect();
         let (norm, norm_actions) = fit_normalizer(
             &cfg,
             PolicyTrainConfig::default().normalizer_min_std,
-            &demos,
+            &rows,
             &lens,
         );
         let units = [

@@ -579,6 +579,12 @@ pub struct PolicyTrainConfig {
     /// uniformly over the task's windows. Left out of the serialised config when 0.
     #[serde(skip_serializing_if = "is_zero_f64")]
     pub boundary_sample_prob: f64,
+    /// Touch force (N) above which a tick's fingers count as on a fixture (no object held),
+    /// so that the tick's base commands are relabelled with the base's own motion over it
+    /// (`relabel::held_base_labels`); 0, the default, keeps the recorded commands. Left out
+    /// of the serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero_f32")]
+    pub relabel_held_base_force_n: f32,
     /// Worker threads for the per-sample forward/backward (results do not depend on it).
     pub threads: usize,
 }
@@ -662,6 +668,7 @@ impl Default for PolicyTrainConfig {
             ema_decay: 0.999,
             flow_samples: 1,
             boundary_sample_prob: 0.0,
+            relabel_held_base_force_n: 0.0,
             time_sampling: TimeSampling::Uniform,
             loss_weighting: LossWeighting::Uniform,
             threads: 2,

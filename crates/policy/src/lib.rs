@@ -38,6 +38,7 @@ pub mod model;
 pub mod normalize;
 pub mod policy;
 pub mod probe;
+pub mod relabel;
 pub mod resume;
 pub mod sampler;
 pub mod text;
@@ -62,7 +63,7 @@ pub use sampler::{
 };
 pub use train::{
     chunk_target, fit_normalizer, normalized_actions, train_policy, train_policy_from,
-    train_policy_resumable, SaveState, TrainProgress,
+    train_policy_resumable, training_actions, SaveState, TrainProgress,
 };
 
 /// Everything this crate can fail with; none of it panics on bad input.

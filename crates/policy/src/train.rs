@@ -67,14 +67,14 @@ pub fn chunk_target(actions: &[Vec<f32>], t: usize, horizon: usize, action_dim: 
 /// stay valid once running-sum scales are fitted).
 pub fn normalized_actions(
     normalizer: &ActionNormalizer,
-    demos: &[Trajectory],
+    actions: &[&[Vec<f32>]],
     lens: &[usize],
 ) -> Vec<Vec<Vec<f32>>> {
-    demos
+    actions
         .iter()
         .zip(lens)
         .map(|(d, &n)| {
-            d.actions[..n]
+            d[..n]
                 .iter()
                 .map(|a| {
                     let mut a = a.clone();
@@ -87,24 +87,25 @@ pub fn normalized_actions(
 }
 
 /// The action normaliser a fresh training run fits on the first `lens[i]` actions of each
-/// demonstration: per-channel mean and std (floored at `min_std`), the model's chunk frame,
-/// running-sum scales from every 8th chunk window and the model's anchors; with the normalised
-/// actions.
+/// demonstration's action rows (`actions[i]`, the demonstrations' own or relabelled ones, see
+/// [`training_actions`]): per-channel mean and std (floored at `min_std`), the model's chunk
+/// frame, running-sum scales from every 8th chunk window and the model's anchors; with the
+/// normalised actions.
 pub fn fit_normalizer(
     mc: &PolicyConfig,
     min_std: f32,
-    demos: &[Trajectory],
+    actions: &[&[Vec<f32>]],
     lens: &[usize],
 ) -> (ActionNormalizer, Vec<Vec<Vec<f32>>>) {
     let (h, m) = (mc.horizon, mc.action_dim);
-    let all: Vec<f32> = demos
+    let all: Vec<f32> = actions
         .iter()
         .zip(lens)
-        .flat_map(|(d, &n)| d.actions[..n].iter().flatten().copied())
+        .flat_map(|(d, &n)| d[..n].iter().flatten().copied())
         .collect();
     let mut normalizer =
         ActionNormalizer::fit(&all, m, min_std).with_chunk_frame(mc.mobility_frame.chunk_frame());
-    let norm_actions = normalized_actions(&normalizer, demos, lens);
+    let norm_actions = normalized_actions(&normalizer, actions, lens);
     if !mc.cumulative_channels.is_empty() {
         let windows = norm_actions.iter().flat_map(|na| {
             (0..na.len())
@@ -117,6 +118,28 @@ pub fn fit_normalizer(
     }
     let normalizer = normalizer.with_hand_anchor(mc.hand_anchor());
     (normalizer, norm_actions)
+}
+
+/// The action rows a training run of `cfg` learns from, one per demonstration: with
+/// `relabel_held_base_force_n` above 0 the rows of [`crate::relabel::held_base_labels`]
+/// (returned owned, with the summed statistics), else none (the demonstrations' own rows are
+/// used as they are).
+pub fn training_actions(
+    demos: &[Trajectory],
+    cfg: &PolicyTrainConfig,
+) -> Option<(Vec<Vec<Vec<f32>>>, crate::relabel::RelabelStats)> {
+    (cfg.relabel_held_base_force_n > 0.0).then(|| {
+        let mut total = crate::relabel::RelabelStats::default();
+        let rows = demos
+            .iter()
+            .map(|d| {
+                let (a, st) = crate::relabel::held_base_labels(d, cfg.relabel_held_base_force_n);
+                total.add(&st);
+                a
+            })
+            .collect();
+        (rows, total)
+    })
 }
 
 /// The memory rules with `tokens_per_keyframe` set to the model's pooled tokens.
@@ -480,6 +503,17 @@ pub fn train_policy_resumable(
             }
         }
     }
+    if !cfg.relabel_held_base_force_n.is_finite() || cfg.relabel_held_base_force_n < 0.0 {
+        return Err(PolicyError::InvalidConfig {
+            field: "relabel_held_base_force_n",
+            why: "must be a finite force of at least 0 N (0: off)",
+        });
+    }
+    let relabeled = training_actions(demos, cfg);
+    let rows: Vec<&[Vec<f32>]> = match &relabeled {
+        Some((r, _)) => r.iter().map(Vec::as_slice).collect(),
+        None => demos.iter().map(|d| d.actions.as_slice()).collect(),
+    };
     let (normalizer, norm_actions) = match init {
         Some(i) => {
             if i.config != *mc {
@@ -488,11 +522,13 @@ pub fn train_policy_resumable(
                     i.config, mc
                 )));
             }
-            let na = normalized_actions(&i.normalizer, demos, &lens);
+            let na = normalized_actions(&i.normalizer, &rows, &lens);
             (i.normalizer.clone(), na)
         }
-        None => fit_normalizer(mc, cfg.normalizer_min_std, demos, &lens),
+        None => fit_normalizer(mc, cfg.normalizer_min_std, &rows, &lens),
     };
+    drop(rows);
+    drop(relabeled);
 
     let mut ckpt = match init {
         Some(i) => {

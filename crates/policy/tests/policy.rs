@@ -927,6 +927,64 @@ fn a_boundary_sample_rate_outside_zero_one_is_refused_naming_the_key() {
     }
 }
 
+#[test]
+fn held_base_relabelling_trains_on_the_bases_own_motion_and_refuses_a_bad_force() {
+    // the fingers press on something (5 N, nothing held) at every tick and the odometry never
+    // moves: relabelled, every base command but each demonstration's last is 0
+    let demos: Vec<Trajectory> = (0..4)
+        .map(|s| {
+            let mut d = synthetic_demo(60 + s, 40);
+            for o in &mut d.observations {
+                o.proprio.grip_force_n = 5.0;
+            }
+            d
+        })
+        .collect();
+    let cfg = |force: f32| PolicyTrainConfig {
+        model: tiny_model(),
+        steps: 3,
+        batch_size: 2,
+        warmup_steps: 1,
+        relabel_held_base_force_n: force,
+        ..Default::default()
+    };
+    let train = |force: f32| {
+        train_policy(
+            &demos,
+            &cfg(force),
+            |_| {},
+            &mut ChaCha8Rng::seed_from_u64(1),
+        )
+        .map(|(c, _)| c)
+    };
+    let (plain, relabelled) = (train(0.0).unwrap(), train(1.0).unwrap());
+    let recorded: f32 = demos.iter().map(|d| d.actions[0][0].abs()).sum::<f32>() / 4.0;
+    assert!(recorded > 0.1, "the synthetic expert drives: {recorded}");
+    for c in 0..3 {
+        let last = demos.iter().map(|d| d.actions[39][c]).sum::<f32>() / (4.0 * 40.0);
+        assert!(
+            (relabelled.normalizer.mean[c] - last).abs() < 1e-4,
+            "channel {c}: the mean is the last rows' share only, {} vs {last}",
+            relabelled.normalizer.mean[c]
+        );
+    }
+    assert!(plain.normalizer.mean[0].abs() > 5.0 * relabelled.normalizer.mean[0].abs());
+    assert_eq!(plain.normalizer.mean[3..], relabelled.normalizer.mean[3..]);
+    // a force no fixture contact exceeds changes nothing
+    let untouched = train(10.0).unwrap();
+    assert_eq!(untouched.normalizer.mean, plain.normalizer.mean);
+    for bad in [-1.0, f32::NAN, f32::INFINITY] {
+        let err = train(bad).unwrap_err().to_string();
+        assert!(err.contains("relabel_held_base_force_n"), "{bad}: {err}");
+    }
+    // off by default, and then absent from the serialised configuration
+    let json = serde_json::to_string(&PolicyTrainConfig::default()).unwrap();
+    assert!(!json.contains("relabel_held_base_force_n"), "{json}");
+    assert!(serde_json::to_string(&cfg(1.0))
+        .unwrap()
+        .contains("\"relabel_held_base_force_n\":1.0"));
+}
+
 /// A guided-suffix rewrite request: 40 random reference rows with W = 0.5, a hard prefix of 3.
 fn guided_rewrite_request() -> (Vec<f32>, SampleRequest) {
     let mut rng = ChaCha8Rng::seed_from_u64(9);
