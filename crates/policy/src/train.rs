@@ -528,7 +528,17 @@ pub fn train_policy_resumable(
         None => fit_normalizer(mc, cfg.normalizer_min_std, &rows, &lens),
     };
     drop(rows);
-    drop(relabeled);
+    let relabel_note = relabeled.map(|(_, st)| {
+        let per = |k: usize| st.abs_change[k] / st.relabeled.max(1) as f64;
+        format!(
+            "{} of {} ticks relabelled; mean |change| forward {:.3}, lateral {:.3}, yaw {:.3}",
+            st.relabeled,
+            st.ticks,
+            per(0),
+            per(1),
+            per(2)
+        )
+    });
 
     let mut ckpt = match init {
         Some(i) => {
@@ -538,6 +548,9 @@ pub fn train_policy_resumable(
         }
         None => PolicyCheckpoint::init(mc, normalizer.clone(), rng)?,
     };
+    if let Some(n) = relabel_note {
+        ckpt.info.insert("relabel_held_base".into(), n);
+    }
     let model = ckpt.model()?;
     let mut opt = AdamW::new(cfg.optimizer, &ckpt.store);
     let threads = cfg.threads.max(1);

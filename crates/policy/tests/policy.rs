@@ -969,6 +969,9 @@ fn held_base_relabelling_trains_on_the_bases_own_motion_and_refuses_a_bad_force(
         );
     }
     assert!(plain.normalizer.mean[0].abs() > 5.0 * relabelled.normalizer.mean[0].abs());
+    let note = &relabelled.info["relabel_held_base"];
+    assert!(note.starts_with("156 of 156 ticks relabelled"), "{note}");
+    assert!(!plain.info.contains_key("relabel_held_base"));
     assert_eq!(plain.normalizer.mean[3..], relabelled.normalizer.mean[3..]);
     // a force no fixture contact exceeds changes nothing
     let untouched = train(10.0).unwrap();
