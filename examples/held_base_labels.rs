@@ -34,17 +34,17 @@ fn main() -> anyhow::Result<()> {
             let (new, st) = held_base_labels(d, force);
             n += st.ticks;
             held += st.relabeled;
-            for k in 0..3 {
-                gap_held[k] += st.abs_change[k];
+            for (g, c) in gap_held.iter_mut().zip(st.abs_change) {
+                *g += c;
             }
-            for t in 0..st.ticks {
-                if new[t] != d.actions[t] || d.off_label_ticks.binary_search(&(t as u64)).is_ok() {
+            for (t, (row, old)) in new.iter().zip(&d.actions).take(st.ticks).enumerate() {
+                if row != old || d.off_label_ticks.binary_search(&(t as u64)).is_ok() {
                     continue;
                 }
                 let c = odometry_command(&d.observations[t], &d.observations[t + 1]);
                 free += 1;
-                for k in 0..3 {
-                    gap_free[k] += (c[k] - d.actions[t][k]).abs() as f64;
+                for (g, (c, a)) in gap_free.iter_mut().zip(c.iter().zip(old)) {
+                    *g += (c - a).abs() as f64;
                 }
             }
         }

@@ -74,18 +74,18 @@ pub fn held_base_labels(d: &Trajectory, min_force_n: f32) -> (Vec<Vec<f32>>, Rel
         ticks: n.saturating_sub(1),
         ..Default::default()
     };
-    for t in 0..n.saturating_sub(1) {
-        let (a, b) = (&d.observations[t], &d.observations[t + 1]);
+    let pairs = d.observations[..n].windows(2);
+    for (t, (row, ab)) in out.iter_mut().zip(pairs).enumerate() {
+        let (a, b) = (&ab[0], &ab[1]);
         if d.off_label_ticks.binary_search(&(t as u64)).is_ok()
             || !(touches_fixture(a, min_force_n) || touches_fixture(b, min_force_n))
         {
             continue;
         }
         let cmd = odometry_command(a, b);
-        let row = &mut out[t];
-        for k in 0..3.min(row.len()) {
-            st.abs_change[k] += (cmd[k] - row[k]).abs() as f64;
-            row[k] = cmd[k];
+        for ((r, c), g) in row.iter_mut().zip(cmd).zip(&mut st.abs_change) {
+            *g += (c - *r).abs() as f64;
+            *r = c;
         }
         st.relabeled += 1;
     }
