@@ -683,3 +683,69 @@ fn the_range_scan_sees_fixtures_in_front_of_the_walls_and_never_the_robot() {
         );
     }
 }
+
+#[test]
+fn an_open_cabinet_doors_handle_is_turned_by_its_hinge_side_in_its_cabinets_frame() {
+    // what `[policy.model] host_frame` gives the policy for close-cabinet: the handle's heading
+    // relative to its host (the cabinet) has the sign of the door's hinge side. The handle is
+    // out of view at the start, so the expert drives until the head camera sees it.
+    use crate::kitchen::env::{part_category, region_category, EnvConfig, KitchenEnv, Status};
+    use crate::kitchen::expert::{Expert, ExpertConfig};
+    let task = tasks::task("close-cabinet").unwrap();
+    let (mut checked, mut sides) = (0, std::collections::BTreeSet::new());
+    for seed in 0..12u64 {
+        let world = Arc::new(world::KitchenWorld::build(seed).unwrap());
+        let doors: Vec<_> = world
+            .spec
+            .articulations()
+            .filter(|a| a.kind == ArticulationKind::Door && !a.name.starts_with("microwave"))
+            .collect();
+        if doors.len() != 1 {
+            continue;
+        }
+        let Ok(mut env) = KitchenEnv::new(Arc::clone(&world), &task, seed, EnvConfig::default())
+        else {
+            continue;
+        };
+        let mut ex = Expert::new(ExpertConfig::default());
+        let mut seen = None;
+        for _ in 0..30 {
+            let obs = env.observe();
+            if let Some(i) = obs
+                .entities
+                .iter()
+                .position(|e| e.category == part_category::CABINET_DOOR_HANDLE)
+            {
+                seen = Some((obs, i));
+                break;
+            }
+            if env.status != Status::Running {
+                break;
+            }
+            let a = ex.act(&env);
+            env.step(&a).unwrap();
+        }
+        let Some((obs, i)) = seen else {
+            continue;
+        };
+        let j = checkvla_policy::encode::host_of(&obs, i)
+            .unwrap_or_else(|| panic!("kitchen {seed}: the open door's handle has no host"));
+        assert_eq!(
+            obs.entities[j].category,
+            region_category::CABINET,
+            "kitchen {seed}"
+        );
+        let rel = tasks::wrap((obs.entities[i].yaw_in_base - obs.entities[j].yaw_in_base) as f64);
+        assert!(
+            rel.abs() > 0.3 && rel.signum() == doors[0].hinge_side.signum(),
+            "kitchen {seed}: relative heading {rel:.3}, hinge side {}",
+            doors[0].hinge_side
+        );
+        checked += 1;
+        sides.insert(doors[0].hinge_side > 0.0);
+    }
+    assert!(
+        checked >= 5 && sides.len() == 2,
+        "{checked} kitchens, sides {sides:?}"
+    );
+}

@@ -98,6 +98,16 @@ pub struct PolicyConfig {
     /// serialised config when empty.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub near_field_scales_m: Vec<f32>,
+    /// Every entity row also carries its pose in the frame of its host fixture
+    /// (`encode::host_of`: the station-sized fixture region, half-widths of at least 0.15 m,
+    /// that its category names, else whose box lies nearest): a flag that it has one, its
+    /// offset from the host's centre along the host's x, y and z, and the sine and cosine of
+    /// its heading relative to the host's. Where an object stands on a counter, and which way
+    /// an open door has swung (the sign of a handle's relative heading is the hinge side), are
+    /// then inputs instead of differences the network must form between two tokens. Off: none.
+    /// Left out of the serialised config when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub host_frame: bool,
     /// Goal-anchored base running sums (needs `cumulative_channels` to hold the base's
     /// channels 0, 1 and 2, and `mobility_frame = "chunk"`, under which those sums are the
     /// base's position and heading change in the chunk-start frame). The flow model sees them
@@ -186,6 +196,17 @@ pub const ANCHOR_MIN_OBJECT_RELEVANCE: f32 = 0.1;
 pub const MAX_MOBILITY_ANCHOR_M: f32 = 2.0;
 /// Largest `PolicyConfig::hand_anchor_reach_m`.
 pub const MAX_HAND_ANCHOR_REACH_M: f32 = 2.0;
+
+/// Farthest an entity may be from a fixture region's box for the region to be its host
+/// (`PolicyConfig::host_frame`, `encode::host_of`), m.
+pub const HOST_MAX_DISTANCE_M: f32 = 0.6;
+/// The same for a fixture part and the region its category names ("cabinet door handle" and
+/// "cabinet"), m: an open door's handle stands up to a door's width, 0.8 m, in front of its
+/// cabinet's interior.
+pub const HOST_NAMED_MAX_DISTANCE_M: f32 = 1.2;
+
+/// Values `PolicyConfig::host_frame` appends to an entity row.
+pub const HOST_FRAME_DIM: usize = 6;
 
 /// Most near-field scales a policy may have (`PolicyConfig::near_field_scales_m`).
 pub const MAX_NEAR_FIELD_SCALES: usize = 8;
@@ -296,6 +317,7 @@ impl Default for PolicyConfig {
             hide_odometry: false,
             target_slots: 0,
             near_field_scales_m: Vec::new(),
+            host_frame: false,
             mobility_anchor_m: 0.0,
             mobility_anchor_place: false,
             hand_anchor_reach_m: 0.0,

@@ -2,7 +2,7 @@
 //! proprio vector, and one feature row per visible entity (capped, deterministic order).
 //! No learned weights here; the linear token embeddings live in `model`.
 
-use checkvla_obs::{EntityKind, Observation, Seen};
+use checkvla_obs::{Entity, EntityKind, Observation, Seen};
 
 use crate::config::PolicyConfig;
 use crate::normalize::{Anchor, ChunkAnchor, HandTarget};
@@ -45,6 +45,76 @@ pub fn entity_dim(cfg: &PolicyConfig) -> usize {
         + cfg.category_dim
         + 2 * FOURIER_COORDS * cfg.position_frequencies
         + 3 * cfg.near_field_scales_m.len()
+        + if cfg.host_frame {
+            crate::config::HOST_FRAME_DIM
+        } else {
+            0
+        }
+}
+
+/// The host of entity `i` (`PolicyConfig::host_frame`), among the other visible fixture parts
+/// with half-widths of at least [`ANCHOR_MIN_HOLDER_HALF_M`] (counters, sinks, stoves, the
+/// microwave's and cabinets' interiors, drawers; not handles, knobs or buttons). A part whose
+/// category names a region's category as one of its words ("cabinet door handle": "cabinet",
+/// "stove knob": "stove") is hosted by the nearest such region within
+/// [`crate::config::HOST_NAMED_MAX_DISTANCE_M`]: an open door's handle stands a door's width in
+/// front of its cabinet, farther than the counter below. Anything else, or a part whose named
+/// region is not in view, by the region whose box (half-sizes about its centre, turned by its
+/// heading) lies nearest, within [`crate::config::HOST_MAX_DISTANCE_M`]. Ties go to the larger
+/// footprint, then to the earlier entity.
+pub fn host_of(obs: &Observation, i: usize) -> Option<usize> {
+    let e = obs.entities.get(i)?;
+    let nearest = |named: bool, max_d: f32| {
+        let mut best: Option<(f32, f32, usize)> = None;
+        for (j, h) in obs.entities.iter().enumerate() {
+            if j == i
+                || h.kind != EntityKind::FixturePart
+                || h.half_size[0].min(h.half_size[1]) < ANCHOR_MIN_HOLDER_HALF_M
+                || (named && !e.category.split_whitespace().any(|w| w == h.category))
+            {
+                continue;
+            }
+            let l = in_host_frame(e.p_in_base, h);
+            let out: [f32; 3] = std::array::from_fn(|k| (l[k].abs() - h.half_size[k]).max(0.0));
+            let d = (out[0] * out[0] + out[1] * out[1] + out[2] * out[2]).sqrt();
+            if d > max_d {
+                continue;
+            }
+            let area = h.half_size[0] * h.half_size[1];
+            if best.is_none_or(|(bd, ba, _)| d < bd || (d == bd && area > ba)) {
+                best = Some((d, area, j));
+            }
+        }
+        best.map(|b| b.2)
+    };
+    let named = (e.kind == EntityKind::FixturePart)
+        .then(|| nearest(true, crate::config::HOST_NAMED_MAX_DISTANCE_M))
+        .flatten();
+    named.or_else(|| nearest(false, crate::config::HOST_MAX_DISTANCE_M))
+}
+
+/// `p` (base frame) in the frame of host `h`: offset from its centre along its x, y (turned
+/// by its heading) and z.
+fn in_host_frame(p: [f32; 3], h: &Entity) -> [f32; 3] {
+    let (dx, dy) = (p[0] - h.p_in_base[0], p[1] - h.p_in_base[1]);
+    let (s, c) = h.yaw_in_base.sin_cos();
+    [c * dx + s * dy, -s * dx + c * dy, p[2] - h.p_in_base[2]]
+}
+
+/// The [`crate::config::HOST_FRAME_DIM`] host-frame values of entity `i`: 1, its offset in
+/// the host's frame, sin and cos of its heading relative to the host's; zeros without a host.
+fn push_host_frame(out: &mut Vec<f32>, obs: &Observation, i: usize) {
+    match host_of(obs, i) {
+        Some(j) => {
+            let (e, h) = (&obs.entities[i], &obs.entities[j]);
+            out.push(1.0);
+            out.extend_from_slice(&in_host_frame(e.p_in_base, h));
+            let rel = e.yaw_in_base - h.yaw_in_base;
+            out.push(rel.sin());
+            out.push(rel.cos());
+        }
+        None => out.extend_from_slice(&[0.0; crate::config::HOST_FRAME_DIM]),
+    }
 }
 
 /// Appends sin(ω_k x), cos(ω_k x) for each coordinate x of `coords` and ω_k = (π/4)·2^k,
@@ -480,6 +550,9 @@ pub fn encode_observation(cfg: &PolicyConfig, obs: &Observation) -> Result<ObsIn
         }
         for &s in &cfg.near_field_scales_m {
             entities.extend(from_ee.iter().map(|d| (d / s).tanh()));
+        }
+        if cfg.host_frame {
+            push_host_frame(&mut entities, obs, i);
         }
         if entities[start..].iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFinite { what: "entity" });
@@ -1250,5 +1323,100 @@ mod tests {
             let err = bad.validate().unwrap_err().to_string();
             assert!(err.contains("hand_anchor_place"), "{err}");
         }
+    }
+
+    #[test]
+    fn host_frame_features_give_the_pose_on_the_nearest_fixture() {
+        // a counter 1 m ahead facing the robot (its x points back at the base), a cabinet
+        // above it, a cup on the counter, an open cabinet door's handle 0.3 m in front of the
+        // cabinet swung by +1.2 rad, and a cup far from everything
+        let region = |cat: &str, p: [f32; 3], half: [f32; 3]| Entity {
+            kind: EntityKind::FixturePart,
+            category: cat.into(),
+            p_in_base: p,
+            yaw_in_base: std::f32::consts::PI,
+            half_size: half,
+            ..ent(EntityKind::FixturePart, cat)
+        };
+        let counter = region("counter", [1.0, 0.0, 0.9], [0.3, 0.6, 0.02]);
+        let cabinet = region("cabinet", [1.1, 0.0, 1.5], [0.2, 0.4, 0.2]);
+        let cup = Entity {
+            p_in_base: [0.9, 0.2, 0.95],
+            yaw_in_base: 0.5,
+            ..ent(EntityKind::Object, "cup")
+        };
+        let handle = Entity {
+            p_in_base: [0.6, -0.3, 1.5],
+            yaw_in_base: std::f32::consts::PI + 1.2,
+            ..ent(EntityKind::FixturePart, "cabinet door handle")
+        };
+        let far = Entity {
+            p_in_base: [-2.0, 3.0, 0.9],
+            ..ent(EntityKind::Object, "cup")
+        };
+        let obs = hand_at_040_010_090(vec![counter, cabinet, cup, handle, far]);
+        assert_eq!(host_of(&obs, 2), Some(0), "the cup stands on the counter");
+        assert_eq!(host_of(&obs, 3), Some(1), "the handle is the cabinet's");
+        assert_eq!(
+            host_of(&obs, 4),
+            None,
+            "nothing within reach of the far cup"
+        );
+        assert_eq!(
+            host_of(&obs, 1),
+            Some(0),
+            "the cabinet sits over the counter"
+        );
+        // a handle 0.75 m out in front of its cabinet and nearer the counter's box is still
+        // the cabinet's; a cup there would be the counter's
+        let mut out_front = obs.clone();
+        out_front.entities[3].p_in_base = [0.2, -0.3, 1.2];
+        out_front.entities[4].p_in_base = [0.2, -0.3, 1.2];
+        assert_eq!(host_of(&out_front, 3), Some(1));
+        assert_eq!(host_of(&out_front, 4), Some(0));
+        let base = PolicyConfig {
+            proprio_dim: obs.proprio.to_vec().len(),
+            near_field_scales_m: vec![0.1],
+            ..Default::default()
+        };
+        let cfg = PolicyConfig {
+            host_frame: true,
+            ..base.clone()
+        };
+        let (d0, d) = (entity_dim(&base), entity_dim(&cfg));
+        assert_eq!(d, d0 + crate::config::HOST_FRAME_DIM);
+        let (x0, x) = (
+            encode_observation(&base, &obs).unwrap(),
+            encode_observation(&cfg, &obs).unwrap(),
+        );
+        let row = |i: usize| &x.entities[i * d + d0..(i + 1) * d];
+        for i in 0..5 {
+            assert_eq!(
+                x.entities[i * d..i * d + d0],
+                x0.entities[i * d0..(i + 1) * d0]
+            );
+        }
+        // the cup: 0.1 m toward the base (the counter's +x), 0.2 m to the base's left (the
+        // counter's −y), 5 cm above its centre; heading 0.5 − π
+        let want = [
+            1.0,
+            0.1,
+            -0.2,
+            0.05,
+            (0.5 - std::f32::consts::PI).sin(),
+            (0.5f32 - std::f32::consts::PI).cos(),
+        ];
+        for (k, (&g, &w)) in row(2).iter().zip(&want).enumerate() {
+            assert!((g - w).abs() < 1e-5, "cup {k}: {g} vs {w}");
+        }
+        // the handle: swung by +1.2 rad relative to its cabinet (the other hinge side gives −)
+        assert!((row(3)[4] - 1.2f32.sin()).abs() < 1e-5 && (row(3)[5] - 1.2f32.cos()).abs() < 1e-5);
+        assert!((row(3)[1] - 0.5).abs() < 1e-5 && (row(3)[2] - 0.3).abs() < 1e-5);
+        assert_eq!(row(4), &[0.0; crate::config::HOST_FRAME_DIM]);
+        // old configurations deserialise with the features off, and off stays unserialised
+        let json = serde_json::to_string(&base).unwrap();
+        assert!(!json.contains("host_frame"));
+        let back: PolicyConfig = serde_json::from_str(&json).unwrap();
+        assert!(!back.host_frame);
     }
 }

@@ -1228,6 +1228,7 @@ pub(crate) mod tests {
             hide_odometry: false,
             target_slots: 0,
             near_field_scales_m: Vec::new(),
+            host_frame: false,
         }
     }
 
