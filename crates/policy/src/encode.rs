@@ -295,9 +295,7 @@ pub fn mobility_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<Anchor> 
                 && e.half_size[0].min(e.half_size[1]) >= ANCHOR_MIN_HOLDER_HALF_M
         })
         .filter(|e| {
-            let (dx, dy) = (tx - e.p_in_base[0], ty - e.p_in_base[1]);
-            let (s, c) = e.yaw_in_base.sin_cos();
-            let (lx, ly) = (c * dx + s * dy, -s * dx + c * dy);
+            let [lx, ly, _] = in_host_frame([tx, ty, 0.0], e);
             lx.abs() <= e.half_size[0] + ANCHOR_FOOTPRINT_MARGIN_M
                 && ly.abs() <= e.half_size[1] + ANCHOR_FOOTPRINT_MARGIN_M
         })
@@ -456,7 +454,7 @@ const ANCHOR_FOOTPRINT_MARGIN_M: f32 = 0.02;
 const ANCHOR_MIN_HOLDER_HALF_M: f32 = 0.15;
 
 /// `a` wrapped into [−π, π).
-fn wrap_angle(a: f32) -> f32 {
+pub(crate) fn wrap_angle(a: f32) -> f32 {
     use std::f32::consts::{PI, TAU};
     (a + PI).rem_euclid(TAU) - PI
 }

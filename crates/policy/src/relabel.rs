@@ -31,8 +31,7 @@ pub fn odometry_command(a: &Observation, b: &Observation) -> [f32; 3] {
     let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
     let fwd = c * dx + s * dy;
     let lat = -s * dx + c * dy;
-    let dyaw = (q[2] - p[2] + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU)
-        - std::f32::consts::PI;
+    let dyaw = crate::encode::wrap_angle(q[2] - p[2]);
     let v = action::BASE_LIN_MPS * action::DT_S;
     [
         (fwd / v).clamp(-1.0, 1.0),
