@@ -2,7 +2,7 @@
 //! the ticks where an open-loop policy is called (every 50th), over clean expert episodes.
 //! The target is the task object before the grasp, the destination region while it is held,
 //! the handle / knob / button of an articulation step, a region of the station to drive to.
-//! `cargo run --release --example visibility_stats -- [EPISODES_PER_TASK] [MAX_ENTITIES]`
+//! `[PANELS=1] cargo run --release --example visibility_stats -- [EPISODES_PER_TASK] [MAX_ENTITIES]`
 use checkvla::kitchen::env::{EnvConfig, KitchenEnv, Status};
 use checkvla::kitchen::expert::{Expert, ExpertConfig};
 use checkvla::kitchen::tasks::Step;
@@ -19,8 +19,12 @@ fn main() -> anyhow::Result<()> {
             let world = Arc::new(checkvla::kitchen::world::KitchenWorld::build(
                 9000 + ep * 7 + task.name.len() as u64,
             )?);
-            let Ok(mut env) = KitchenEnv::new(Arc::clone(&world), &task, ep, EnvConfig::default())
-            else {
+            // PANELS=1: `[env] articulation_panel_probes = true`
+            let cfg = EnvConfig {
+                articulation_panel_probes: std::env::var("PANELS").is_ok_and(|v| v == "1"),
+                ..EnvConfig::default()
+            };
+            let Ok(mut env) = KitchenEnv::new(Arc::clone(&world), &task, ep, cfg) else {
                 continue;
             };
             let mut ex = Expert::new(ExpertConfig::default());

@@ -134,11 +134,45 @@ pub struct EnvConfig {
     /// Left out of the resolved config when 0.
     #[serde(skip_serializing_if = "is_zero_usize")]
     pub range_scan_rays: usize,
+    /// An articulation is seen when its handle or a point of its panel's face is (the panel's
+    /// centre and four points towards its corners, as regions are probed). Off, only the
+    /// handle: an open cabinet door stands beside the robot that starts at the cabinet, its
+    /// handle 90° off the head camera's axis, out of view until the robot turns. Left out of
+    /// the resolved config when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub articulation_panel_probes: bool,
 }
 
 /// `skip_serializing_if` for optional counts that are off at 0.
 pub(crate) fn is_zero_usize(n: &usize) -> bool {
     *n == 0
+}
+
+/// Probe points of a box panel: its centre and four points at 0.6 of the way to the corners
+/// of its mid-plane across its two longest half-axes (a thin door's face).
+fn panel_probes(centre: [f64; 3], xmat: &[f64; 9], half: [f64; 3]) -> [[f64; 3]; 5] {
+    let thin = (0..3)
+        .min_by(|&i, &j| half[i].total_cmp(&half[j]))
+        .unwrap_or(2);
+    let (a, b) = match thin {
+        0 => (1, 2),
+        1 => (0, 2),
+        _ => (0, 1),
+    };
+    let point = |sa: f64, sb: f64| {
+        let mut local = [0.0; 3];
+        local[a] = sa * 0.6 * half[a];
+        local[b] = sb * 0.6 * half[b];
+        let w = mat_vec(xmat, local);
+        [centre[0] + w[0], centre[1] + w[1], centre[2] + w[2]]
+    };
+    [
+        centre,
+        point(1.0, 1.0),
+        point(1.0, -1.0),
+        point(-1.0, 1.0),
+        point(-1.0, -1.0),
+    ]
 }
 
 /// Geom groups that rays see: all but group 2, the robot's own links.
@@ -158,6 +192,7 @@ impl Default for EnvConfig {
             depth_images: false,
             subtask_prompts: true,
             range_scan_rays: 0,
+            articulation_panel_probes: false,
         }
     }
 }
@@ -1173,7 +1208,17 @@ impl KitchenEnv {
         }
         for a in &w.articulations {
             let p = self.data.site_xpos(a.handle_site);
-            if let Some(s) = seen(&[p], Some(a.body)) {
+            let mut probes = vec![p];
+            if self.cfg.articulation_panel_probes {
+                if let Some(g) = a.panel_geom {
+                    probes.extend(panel_probes(
+                        self.data.geom_xpos(g),
+                        &self.data.geom_xmat(g),
+                        w.model.geom_size(g),
+                    ));
+                }
+            }
+            if let Some(s) = seen(&probes, Some(a.body)) {
                 let qn = ((q[a.dof.qadr] - a.range.0) / (a.range.1 - a.range.0)).clamp(0.0, 1.0);
                 let category = match a.kind {
                     ArticulationKind::Drawer => part_category::DRAWER_HANDLE,

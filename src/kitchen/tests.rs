@@ -749,3 +749,72 @@ fn an_open_cabinet_doors_handle_is_turned_by_its_hinge_side_in_its_cabinets_fram
         "{checked} kitchens, sides {sides:?}"
     );
 }
+
+#[test]
+fn panel_probes_see_the_open_cabinet_door_beside_the_robot_at_the_start() {
+    // `[env] articulation_panel_probes`: at the start of close-cabinet the open door's handle
+    // stands beside the robot, 90° off the head camera's axis, so the handle alone is out of
+    // view; the door's panel reaches into view and, probed, reports the handle at once. The
+    // key changes which entities are seen, never where they are reported.
+    use crate::kitchen::env::{part_category, EnvConfig, KitchenEnv};
+    let task = tasks::task("close-cabinet").unwrap();
+    let on = EnvConfig {
+        articulation_panel_probes: true,
+        ..EnvConfig::default()
+    };
+    let (mut episodes, mut seen_off, mut seen_on) = (0, 0, 0);
+    for seed in 0..10u64 {
+        let world = Arc::new(world::KitchenWorld::build(seed).unwrap());
+        let door = world
+            .articulations
+            .iter()
+            .find(|a| a.kind == ArticulationKind::Door && !a.name.starts_with("microwave"));
+        let Some(door) = door else { continue };
+        assert!(
+            door.panel_geom.is_some(),
+            "kitchen {seed}: the door has no panel geom"
+        );
+        let handle = |cfg: &EnvConfig| {
+            let env = KitchenEnv::new(Arc::clone(&world), &task, seed, cfg.clone()).ok()?;
+            let obs = env.observe();
+            let all: Vec<_> = obs
+                .entities
+                .iter()
+                .map(|e| (e.category.clone(), e.p_in_base))
+                .collect();
+            Some((
+                obs.entities
+                    .iter()
+                    .find(|e| e.category == part_category::CABINET_DOOR_HANDLE)
+                    .map(|e| e.p_in_base),
+                all,
+            ))
+        };
+        let (Some((off, all_off)), Some((on_h, all_on))) =
+            (handle(&EnvConfig::default()), handle(&on))
+        else {
+            continue;
+        };
+        episodes += 1;
+        seen_off += off.is_some() as usize;
+        seen_on += on_h.is_some() as usize;
+        if let (Some(a), Some(b)) = (off, on_h) {
+            assert_eq!(a, b, "kitchen {seed}: the probes moved the reported handle");
+        }
+        // everything seen without the probes is seen with them, at the same place
+        for e in &all_off {
+            assert!(
+                all_on.contains(e),
+                "kitchen {seed}: {e:?} lost with the probes"
+            );
+        }
+    }
+    assert!(
+        episodes >= 5,
+        "only {episodes} close-cabinet episodes built"
+    );
+    assert!(
+        seen_on >= episodes - 1 && seen_on >= seen_off + episodes / 2,
+        "handle seen at the start in {seen_on} of {episodes} with the probes, {seen_off} without"
+    );
+}

@@ -31,6 +31,9 @@ pub struct ObjectIds {
     pub half_size: [f64; 3],
 }
 
+/// MuJoCo's mjtGeom value of a box.
+const MJ_GEOM_BOX: i32 = 6;
+
 #[derive(Clone, Debug)]
 pub struct ArticulationIds {
     pub name: String,
@@ -40,6 +43,10 @@ pub struct ArticulationIds {
     pub body: BodyId,
     pub handle_site: SiteId,
     pub handle_geom: GeomId,
+    /// The largest box geom of the moving body other than the handle (a door's panel, a
+    /// drawer's front), whose face the observation can probe besides the handle
+    /// (`EnvConfig::articulation_panel_probes`); None when the body has no other box.
+    pub panel_geom: Option<GeomId>,
 }
 
 #[derive(Clone, Debug)]
@@ -195,14 +202,28 @@ impl KitchenWorld {
         let mut articulations = Vec::new();
         for a in spec.articulations() {
             let d = dof(m, &a.joint)?;
+            let body = m.body(&a.body)?;
+            let handle_geom = m.geom(&a.handle_geom)?;
+            let panel_geom = (0..m.ngeom())
+                .map(GeomId)
+                .filter(|&g| {
+                    g != handle_geom && m.geom_body(g) == body && m.geom_type(g) == MJ_GEOM_BOX
+                })
+                .map(|g| {
+                    let h = m.geom_size(g);
+                    (g, h[0] * h[1] * h[2])
+                })
+                .max_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|(g, _)| g);
             articulations.push(ArticulationIds {
                 name: a.name.clone(),
                 kind: a.kind,
                 dof: d,
                 range: (a.range[0], a.range[1]),
-                body: m.body(&a.body)?,
+                body,
                 handle_site: m.site(&a.handle_site)?,
-                handle_geom: m.geom(&a.handle_geom)?,
+                handle_geom,
+                panel_geom,
             });
         }
         let mut regions = Vec::new();
