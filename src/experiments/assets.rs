@@ -48,6 +48,51 @@ impl AssetPaths {
     pub fn manifest(&self) -> PathBuf {
         self.root.join("MANIFEST.json")
     }
+    /// The resolved configuration the assets were trained under (written by `train`).
+    pub fn config(&self) -> PathBuf {
+        self.root.join("config.toml")
+    }
+}
+
+/// The `[env]` keys on which this run differs from the configuration the assets were trained
+/// under (their `config.toml`), as `env.key: assets A, this run B` lines; empty when the
+/// assets record no configuration. What the environment observes (probes, scans, prompts)
+/// then differs from what the policy and monitor were trained on.
+pub fn env_differences(
+    paths: &AssetPaths,
+    env: &crate::kitchen::env::EnvConfig,
+) -> Result<Vec<String>> {
+    let p = paths.config();
+    if !p.exists() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    let table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+    let trained: crate::kitchen::env::EnvConfig = match table.get("env") {
+        Some(v) => v
+            .clone()
+            .try_into()
+            .with_context(|| format!("the [env] section of {}", p.display()))?,
+        None => return Ok(Vec::new()),
+    };
+    let as_table = |e: &crate::kitchen::env::EnvConfig| -> Result<toml::Table> {
+        Ok(toml::Table::try_from(e)?)
+    };
+    let (a, b) = (as_table(&trained)?, as_table(env)?);
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let show = |v: Option<&toml::Value>| v.map_or("unset".to_string(), |v| v.to_string());
+    Ok(keys
+        .into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| {
+            format!(
+                "env.{k}: assets {}, this run {}",
+                show(a.get(k)),
+                show(b.get(k))
+            )
+        })
+        .collect())
 }
 
 fn file_hash(path: &Path) -> Result<String> {
@@ -123,4 +168,47 @@ pub fn load_calibration(
         }
     }
     Ok(cal)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kitchen::env::EnvConfig;
+
+    #[test]
+    fn env_differences_name_the_keys_the_run_changes_from_the_assets_configuration() {
+        let dir = std::env::temp_dir().join(format!("checkvla-assets-env-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let paths = AssetPaths::new(&dir);
+        // no configuration recorded: nothing to compare
+        assert!(env_differences(&paths, &EnvConfig::default())
+            .unwrap()
+            .is_empty());
+        let trained = crate::settings::Settings {
+            env: EnvConfig {
+                articulation_panel_probes: true,
+                ..EnvConfig::default()
+            },
+            ..Default::default()
+        };
+        std::fs::write(paths.config(), crate::config::to_toml(&trained).unwrap()).unwrap();
+        let d = env_differences(&paths, &EnvConfig::default()).unwrap();
+        assert_eq!(
+            d,
+            vec!["env.articulation_panel_probes: assets true, this run unset".to_string()]
+        );
+        assert!(env_differences(&paths, &trained.env).unwrap().is_empty());
+        let other = EnvConfig {
+            init_jitter_m: 0.05,
+            ..trained.env.clone()
+        };
+        let d = env_differences(&paths, &other).unwrap();
+        assert_eq!(d.len(), 1, "{d:?}");
+        assert!(d[0].starts_with("env.init_jitter_m: assets 0.02"), "{d:?}");
+        // a configuration that is not TOML is an error naming the file
+        std::fs::write(paths.config(), "[env\n").unwrap();
+        let e = env_differences(&paths, &EnvConfig::default()).unwrap_err();
+        assert!(format!("{e:#}").contains("config.toml"), "{e:#}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

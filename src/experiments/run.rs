@@ -111,6 +111,14 @@ impl Models {
     /// for exactly these checkpoints.
     pub fn load(paths: &AssetPaths, mode: ExecutionMode, settings: &Settings) -> Result<Models> {
         let (policy, policy_hash) = assets::load_policy(paths)?;
+        let differences = assets::env_differences(paths, &settings.env)?;
+        if !differences.is_empty() {
+            eprintln!(
+                "warning: this run's environment differs from the one {} was trained in ({}); pass the assets' values with --set to evaluate them as trained",
+                paths.root.display(),
+                differences.join("; ")
+            );
+        }
         let needs_monitor = !matches!(mode, ExecutionMode::OpenLoop);
         let (monitor, trigger) = if needs_monitor {
             let m = assets::load_monitor(paths)?;
