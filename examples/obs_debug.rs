@@ -1,7 +1,7 @@
 //! Diagnostic: what the head camera sees at the start of an episode, and for every task region
 //! why it is or is not visible (out of view, or the geom its ray hits first), and the same for
 //! every articulation's handle and the geoms of its moving body.
-//! `[PANELS=1] cargo run --release --example obs_debug -- TASK KITCHEN SEED`
+//! `[PANELS=0] cargo run --release --example obs_debug -- TASK KITCHEN SEED`
 use checkvla::kitchen::env::{EnvConfig, KitchenEnv};
 use checkvla::mujoco::ObjKind;
 use std::sync::Arc;
@@ -10,9 +10,9 @@ mod common;
 
 fn main() -> anyhow::Result<()> {
     let (task, world, seed) = common::task_kitchen_seed()?;
-    // PANELS=1: `[env] articulation_panel_probes = true`
+    // PANELS=0: `[env] articulation_panel_probes = false`
     let cfg = EnvConfig {
-        articulation_panel_probes: std::env::var("PANELS").is_ok_and(|v| v == "1"),
+        articulation_panel_probes: std::env::var("PANELS").map_or(true, |v| v != "0"),
         ..EnvConfig::default()
     };
     let env = KitchenEnv::new(Arc::clone(&world), &task, seed, cfg)?;

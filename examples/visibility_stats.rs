@@ -2,7 +2,7 @@
 //! the ticks where an open-loop policy is called (every 50th), over clean expert episodes.
 //! The target is the task object before the grasp, the destination region while it is held,
 //! the handle / knob / button of an articulation step, a region of the station to drive to.
-//! `[PANELS=1] cargo run --release --example visibility_stats -- [EPISODES_PER_TASK] [MAX_ENTITIES]`
+//! `[PANELS=0] cargo run --release --example visibility_stats -- [EPISODES_PER_TASK] [MAX_ENTITIES]`
 use checkvla::kitchen::env::{EnvConfig, KitchenEnv, Status};
 use checkvla::kitchen::expert::{Expert, ExpertConfig};
 use checkvla::kitchen::tasks::Step;
@@ -19,9 +19,9 @@ fn main() -> anyhow::Result<()> {
             let world = Arc::new(checkvla::kitchen::world::KitchenWorld::build(
                 9000 + ep * 7 + task.name.len() as u64,
             )?);
-            // PANELS=1: `[env] articulation_panel_probes = true`
+            // PANELS=0: `[env] articulation_panel_probes = false`
             let cfg = EnvConfig {
-                articulation_panel_probes: std::env::var("PANELS").is_ok_and(|v| v == "1"),
+                articulation_panel_probes: std::env::var("PANELS").map_or(true, |v| v != "0"),
                 ..EnvConfig::default()
             };
             let Ok(mut env) = KitchenEnv::new(Arc::clone(&world), &task, ep, cfg) else {

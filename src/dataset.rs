@@ -25,6 +25,28 @@ pub struct Manifest {
     pub counts: BTreeMap<String, usize>,
     pub kitchen_seeds: Vec<u64>,
     pub settings_hash: String,
+    /// the `[env]` the trajectories were recorded under (what the observations hold); absent
+    /// in datasets written before it was recorded
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub env: Option<serde_json::Value>,
+}
+
+impl Manifest {
+    /// The `[env]` keys on which `env` differs from the one the dataset was recorded under,
+    /// or a note that the dataset does not say (recorded before manifests kept it: then its
+    /// observations lack the articulation panel probes).
+    pub fn env_differences(&self, env: &crate::kitchen::env::EnvConfig) -> Result<Vec<String>> {
+        match &self.env {
+            Some(v) => {
+                let recorded = crate::kitchen::env::EnvConfig::from_recorded(v.clone())
+                    .context("the manifest's env record")?;
+                env.differences(&recorded, "dataset")
+            }
+            None => Ok(vec![
+                "the manifest records no [env]: its observations predate the record and lack the articulation panel probes (env.articulation_panel_probes = true by default now); re-collect, or pass --set env.articulation_panel_probes=false".to_string(),
+            ]),
+        }
+    }
 }
 
 fn task_file(dir: &Path, task: &str) -> PathBuf {
@@ -108,6 +130,38 @@ pub fn write_manifest(dir: &Path, m: &Manifest) -> Result<()> {
     Ok(())
 }
 
+/// Print a warning for each `[env]` key on which `env` differs from the one the dataset in
+/// `dir` was recorded under (nothing when `dir` has no manifest).
+pub fn warn_env_differences(dir: &Path, env: &crate::kitchen::env::EnvConfig) -> Result<()> {
+    if !dir.join("manifest.json").exists() {
+        return Ok(());
+    }
+    for d in read_manifest(dir)?.env_differences(env)? {
+        eprintln!(
+            "warning: {} was recorded under another environment: {d}",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// Refuse to add trajectories to the dataset in `dir` under an `[env]` other than the one its
+/// manifest records: the folder would mix observations of two kinds.
+pub fn check_env_for_append(dir: &Path, env: &crate::kitchen::env::EnvConfig) -> Result<()> {
+    if !dir.join("manifest.json").exists() {
+        return Ok(());
+    }
+    let d = read_manifest(dir)?.env_differences(env)?;
+    if !d.is_empty() {
+        anyhow::bail!(
+            "{} was recorded under another environment ({}): collect into a new folder, or pass the dataset's values with --set",
+            dir.display(),
+            d.join("; ")
+        );
+    }
+    Ok(())
+}
+
 pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let p = dir.join("manifest.json");
     let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
@@ -161,6 +215,48 @@ mod tests {
         assert_eq!(back, vec![traj(1), traj(2), traj(3)]);
         assert_eq!(read_all(&dir).unwrap().len(), 3);
         assert!(read_task(&dir, "missing").unwrap().is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_dataset_recorded_under_another_environment_is_named_and_not_appended_to() {
+        use crate::kitchen::env::EnvConfig;
+        let dir = std::env::temp_dir().join(format!("checkvla-ds-env-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let env = EnvConfig::default();
+        // no manifest: nothing to compare
+        check_env_for_append(&dir, &env).unwrap();
+        let manifest = |env: Option<serde_json::Value>| Manifest {
+            version: DATASET_VERSION,
+            command: "test".into(),
+            kind: "test".into(),
+            counts: BTreeMap::new(),
+            kitchen_seeds: Vec::new(),
+            settings_hash: String::new(),
+            env,
+        };
+        let off = EnvConfig {
+            articulation_panel_probes: false,
+            ..EnvConfig::default()
+        };
+        write_manifest(&dir, &manifest(Some(serde_json::to_value(&off).unwrap()))).unwrap();
+        assert_eq!(
+            read_manifest(&dir).unwrap().env,
+            manifest(Some(serde_json::to_value(&off).unwrap())).env
+        );
+        check_env_for_append(&dir, &off).unwrap();
+        let e = check_env_for_append(&dir, &env).unwrap_err().to_string();
+        assert!(
+            e.contains("env.articulation_panel_probes: dataset false, this run true")
+                && e.contains("--set"),
+            "{e}"
+        );
+        // a manifest from before the record: its observations had no panel probes
+        write_manifest(&dir, &manifest(None)).unwrap();
+        let text = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+        assert!(!text.contains("\"env\""), "{text}");
+        let e = check_env_for_append(&dir, &env).unwrap_err().to_string();
+        assert!(e.contains("records no [env]"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -719,6 +719,7 @@ fn run(cli: Cli) -> Result<()> {
                 counts: report.kept.clone(),
                 kitchen_seeds: Vec::new(),
                 settings_hash: settings.hash(),
+                env: Some(serde_json::to_value(&settings.env)?),
             };
             checkvla::dataset::write_manifest(&out, &manifest)?;
             for (t, n) in &report.kept {
@@ -757,6 +758,9 @@ fn run(cli: Cli) -> Result<()> {
             match stage {
                 Some(TrainStage::Policy { data, init }) => {
                     let dirs: Vec<&std::path::Path> = data.iter().map(|d| d.as_path()).collect();
+                    for d in &dirs {
+                        checkvla::dataset::warn_env_differences(d, &settings.env)?;
+                    }
                     let defs = p.task_defs()?;
                     let names: Vec<&str> = defs.iter().map(|t| t.name).collect();
                     let init = match init {

@@ -69,30 +69,12 @@ pub fn env_differences(
     let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
     let table: toml::Table =
         toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
-    let trained: crate::kitchen::env::EnvConfig = match table.get("env") {
-        Some(v) => v
-            .clone()
-            .try_into()
-            .with_context(|| format!("the [env] section of {}", p.display()))?,
-        None => return Ok(Vec::new()),
+    let Some(recorded) = table.get("env") else {
+        return Ok(Vec::new());
     };
-    let as_table = |e: &crate::kitchen::env::EnvConfig| -> Result<toml::Table> {
-        Ok(toml::Table::try_from(e)?)
-    };
-    let (a, b) = (as_table(&trained)?, as_table(env)?);
-    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-    let show = |v: Option<&toml::Value>| v.map_or("unset".to_string(), |v| v.to_string());
-    Ok(keys
-        .into_iter()
-        .filter(|k| a.get(*k) != b.get(*k))
-        .map(|k| {
-            format!(
-                "env.{k}: assets {}, this run {}",
-                show(a.get(k)),
-                show(b.get(k))
-            )
-        })
-        .collect())
+    let trained = crate::kitchen::env::EnvConfig::from_recorded(serde_json::to_value(recorded)?)
+        .with_context(|| format!("the [env] section of {}", p.display()))?;
+    env.differences(&trained, "assets")
 }
 
 fn file_hash(path: &Path) -> Result<String> {
@@ -192,10 +174,14 @@ mod tests {
             ..Default::default()
         };
         std::fs::write(paths.config(), crate::config::to_toml(&trained).unwrap()).unwrap();
-        let d = env_differences(&paths, &EnvConfig::default()).unwrap();
+        let off = EnvConfig {
+            articulation_panel_probes: false,
+            ..EnvConfig::default()
+        };
+        let d = env_differences(&paths, &off).unwrap();
         assert_eq!(
             d,
-            vec!["env.articulation_panel_probes: assets true, this run unset".to_string()]
+            vec!["env.articulation_panel_probes: assets true, this run false".to_string()]
         );
         assert!(env_differences(&paths, &trained.env).unwrap().is_empty());
         let other = EnvConfig {
@@ -205,6 +191,18 @@ mod tests {
         let d = env_differences(&paths, &other).unwrap();
         assert_eq!(d.len(), 1, "{d:?}");
         assert!(d[0].starts_with("env.init_jitter_m: assets 0.02"), "{d:?}");
+        // a configuration written before the probes existed ran without them
+        let old = crate::config::to_toml(&crate::settings::Settings::default())
+            .unwrap()
+            .replace("articulation_panel_probes = true\n", "");
+        std::fs::write(paths.config(), old).unwrap();
+        assert!(env_differences(&paths, &off).unwrap().is_empty());
+        assert_eq!(
+            env_differences(&paths, &EnvConfig::default())
+                .unwrap()
+                .len(),
+            1
+        );
         // a configuration that is not TOML is an error naming the file
         std::fs::write(paths.config(), "[env\n").unwrap();
         let e = env_differences(&paths, &EnvConfig::default()).unwrap_err();

@@ -691,6 +691,25 @@ pub fn pipeline(
     let demos_dir: PathBuf = work.join("demos");
     let creport = collect(&demos_dir, &tasks, seed, &preset.collect, &settings.env)
         .context("collecting demonstrations")?;
+    if !demos_dir.join("manifest.json").exists() {
+        // what the folder holds and under which [env], so a later run that would add to it
+        // under another one is refused
+        crate::dataset::write_manifest(
+            &demos_dir,
+            &crate::dataset::Manifest {
+                version: crate::dataset::DATASET_VERSION,
+                command: command.to_string(),
+                kind: format!(
+                    "scripted-expert demonstrations, DART noise {}",
+                    preset.collect.noise_std
+                ),
+                counts: creport.kept.clone(),
+                kitchen_seeds: Vec::new(),
+                settings_hash: settings.hash(),
+                env: Some(serde_json::to_value(&settings.env)?),
+            },
+        )?;
+    }
     let rounds = if preset.handover.episodes_per_task == 0 {
         0
     } else {
@@ -889,6 +908,7 @@ pub fn cached_rollouts(
                 counts: by_task.iter().map(|(k, v)| (k.clone(), v.len())).collect(),
                 kitchen_seeds: Vec::new(),
                 settings_hash: settings.hash(),
+                env: Some(serde_json::to_value(&settings.env)?),
             },
         )?;
     }

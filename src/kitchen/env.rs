@@ -135,11 +135,11 @@ pub struct EnvConfig {
     #[serde(skip_serializing_if = "is_zero_usize")]
     pub range_scan_rays: usize,
     /// An articulation is seen when its handle or a point of its panel's face is (the panel's
-    /// centre and four points towards its corners, as regions are probed). Off, only the
-    /// handle: an open cabinet door stands beside the robot that starts at the cabinet, its
-    /// handle 90° off the head camera's axis, out of view until the robot turns. Left out of
-    /// the resolved config when off.
-    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    /// centre and four points towards its corners, as regions are probed); it is reported at
+    /// its handle either way. Off, only the handle is probed: an open cabinet door stands
+    /// beside the robot that starts at the cabinet, its handle 90° off the head camera's axis,
+    /// out of view until the robot turns. A configuration written before this key existed
+    /// ran with it off (`assets::env_differences` reads it so).
     pub articulation_panel_probes: bool,
 }
 
@@ -192,12 +192,48 @@ impl Default for EnvConfig {
             depth_images: false,
             subtask_prompts: true,
             range_scan_rays: 0,
-            articulation_panel_probes: false,
+            articulation_panel_probes: true,
         }
     }
 }
 
 impl EnvConfig {
+    /// The configuration a recorded `[env]` (a resolved config's section, a dataset
+    /// manifest's record) stands for: its keys over the defaults, except that a record without
+    /// `articulation_panel_probes` predates that key and ran with it off.
+    pub fn from_recorded(mut v: serde_json::Value) -> Result<EnvConfig> {
+        if let Some(m) = v.as_object_mut() {
+            m.entry("articulation_panel_probes")
+                .or_insert(serde_json::Value::Bool(false));
+        }
+        Ok(serde_json::from_value(v)?)
+    }
+
+    /// One line `env.key: {label} A, this run B` for each key on which `recorded` and this
+    /// run's configuration differ ("unset" for an optional key left out).
+    pub fn differences(&self, recorded: &EnvConfig, label: &str) -> Result<Vec<String>> {
+        let table = |e: &EnvConfig| -> Result<serde_json::Map<String, serde_json::Value>> {
+            match serde_json::to_value(e)? {
+                serde_json::Value::Object(m) => Ok(m),
+                _ => bail!("EnvConfig serialises to a table"),
+            }
+        };
+        let (a, b) = (table(recorded)?, table(self)?);
+        let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+        let show = |v: Option<&serde_json::Value>| v.map_or("unset".to_string(), |v| v.to_string());
+        Ok(keys
+            .into_iter()
+            .filter(|k| a.get(*k) != b.get(*k))
+            .map(|k| {
+                format!(
+                    "env.{k}: {label} {}, this run {}",
+                    show(a.get(k)),
+                    show(b.get(k))
+                )
+            })
+            .collect())
+    }
+
     /// Checks the fields a bad value of would panic or silently misbehave.
     pub fn validate(&self) -> Result<()> {
         let check = |name: &str, v: f64| -> Result<()> {

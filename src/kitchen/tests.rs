@@ -758,8 +758,10 @@ fn panel_probes_see_the_open_cabinet_door_beside_the_robot_at_the_start() {
     // key changes which entities are seen, never where they are reported.
     use crate::kitchen::env::{part_category, EnvConfig, KitchenEnv};
     let task = tasks::task("close-cabinet").unwrap();
-    let on = EnvConfig {
-        articulation_panel_probes: true,
+    let on = EnvConfig::default();
+    assert!(on.articulation_panel_probes, "the probes are on by default");
+    let off = EnvConfig {
+        articulation_panel_probes: false,
         ..EnvConfig::default()
     };
     let (mut episodes, mut seen_off, mut seen_on) = (0, 0, 0);
@@ -790,9 +792,7 @@ fn panel_probes_see_the_open_cabinet_door_beside_the_robot_at_the_start() {
                 all,
             ))
         };
-        let (Some((off, all_off)), Some((on_h, all_on))) =
-            (handle(&EnvConfig::default()), handle(&on))
-        else {
+        let (Some((off, all_off)), Some((on_h, all_on))) = (handle(&off), handle(&on)) else {
             continue;
         };
         episodes += 1;
