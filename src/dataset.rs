@@ -33,8 +33,8 @@ pub struct Manifest {
 
 impl Manifest {
     /// The `[env]` keys on which `env` differs from the one the dataset was recorded under,
-    /// or a note that the dataset does not say (recorded before manifests kept it: then its
-    /// observations lack the articulation panel probes).
+    /// or a note that the dataset does not say (written before manifests kept it, and so most
+    /// likely collected without the articulation panel probes).
     pub fn env_differences(&self, env: &crate::kitchen::env::EnvConfig) -> Result<Vec<String>> {
         match &self.env {
             Some(v) => {
@@ -43,7 +43,7 @@ impl Manifest {
                 env.differences(&recorded, "dataset")
             }
             None => Ok(vec![
-                "the manifest records no [env]: its observations predate the record and lack the articulation panel probes (env.articulation_panel_probes = true by default now); re-collect, or pass --set env.articulation_panel_probes=false".to_string(),
+                "the manifest records no [env] (it was written before manifests kept one), so it was most likely collected without the articulation panel probes, which are on by default now; re-collect, or train and run with --set env.articulation_panel_probes=false".to_string(),
             ]),
         }
     }
