@@ -22,6 +22,18 @@ fn main() -> anyhow::Result<()> {
     }
     let cam = env.head_camera();
     let m = &world.model;
+    // the geom a ray hit first, its body and the distance
+    let describe = |hit: Option<(f64, checkvla::mujoco::GeomId)>| {
+        hit.map(|(h, g)| {
+            format!(
+                "{} (body {}) at {:.2}",
+                m.name_of(ObjKind::Geom, g.0),
+                m.name_of(ObjKind::Body, m.geom_body(g).0),
+                h
+            )
+        })
+        .unwrap_or_else(|| "nothing".into())
+    };
     for r in &world.regions {
         let bp = env.data.xpos(r.body);
         let bm = env.data.xmat(r.body);
@@ -43,13 +55,7 @@ fn main() -> anyhow::Result<()> {
             m.name_of(ObjKind::Body, r.body.0),
             dist,
             proj.is_some(),
-            hit.map(|(h, g)| format!(
-                "{} (body {}) at {:.2}",
-                m.name_of(ObjKind::Geom, g.0),
-                m.name_of(ObjKind::Body, m.geom_body(g).0),
-                h
-            ))
-            .unwrap_or_else(|| "nothing".into())
+            describe(hit)
         );
     }
     // the same for every articulation's handle (the observation's probe point for it)
@@ -67,13 +73,7 @@ fn main() -> anyhow::Result<()> {
             a.name,
             dist,
             cam.project(&env.data, p).is_some(),
-            hit.map(|(h, g)| format!(
-                "{} (body {}) at {:.2}",
-                m.name_of(ObjKind::Geom, g.0),
-                m.name_of(ObjKind::Body, m.geom_body(g).0),
-                h
-            ))
-            .unwrap_or_else(|| "nothing".into())
+            describe(hit)
         );
         {
             let (c, ax) = cam.pose(&env.data);
