@@ -29,9 +29,34 @@ pub struct Manifest {
     /// in datasets written before it was recorded
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub env: Option<serde_json::Value>,
+    /// for rollouts: the hash of the policy checkpoint that was rolled out
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy: Option<String>,
 }
 
+/// `kind` of the manifest [`claim_for_append`] writes into a new folder before its first
+/// trajectory; the run that finishes the collection replaces it with its own.
+pub const PROVISIONAL_KIND: &str = "collection in progress";
+
 impl Manifest {
+    /// The manifest a collection writes before its first trajectory: only the `[env]`.
+    pub fn provisional(env: &crate::kitchen::env::EnvConfig) -> Result<Self> {
+        Ok(Self {
+            version: DATASET_VERSION,
+            command: String::new(),
+            kind: PROVISIONAL_KIND.to_string(),
+            counts: BTreeMap::new(),
+            kitchen_seeds: Vec::new(),
+            settings_hash: String::new(),
+            env: Some(serde_json::to_value(env)?),
+            policy: None,
+        })
+    }
+
+    pub fn is_provisional(&self) -> bool {
+        self.kind == PROVISIONAL_KIND
+    }
+
     /// The `[env]` keys on which `env` differs from the one the dataset was recorded under,
     /// or a note that the dataset does not say (written before manifests kept it, and so most
     /// likely collected without the articulation panel probes).
@@ -131,9 +156,16 @@ pub fn write_manifest(dir: &Path, m: &Manifest) -> Result<()> {
 }
 
 /// Print a warning for each `[env]` key on which `env` differs from the one the dataset in
-/// `dir` was recorded under (nothing when `dir` has no manifest).
+/// `dir` was recorded under, or one that says nothing records it (trajectories without a
+/// manifest).
 pub fn warn_env_differences(dir: &Path, env: &crate::kitchen::env::EnvConfig) -> Result<()> {
     if !dir.join("manifest.json").exists() {
+        if holds_trajectories(dir) {
+            eprintln!(
+                "warning: {} has no manifest.json, so nothing says which [env] its observations were recorded under",
+                dir.display()
+            );
+        }
         return Ok(());
     }
     for d in read_manifest(dir)?.env_differences(env)? {
@@ -145,11 +177,31 @@ pub fn warn_env_differences(dir: &Path, env: &crate::kitchen::env::EnvConfig) ->
     Ok(())
 }
 
-/// Refuse to add trajectories to the dataset in `dir` under an `[env]` other than the one its
-/// manifest records: the folder would mix observations of two kinds.
-pub fn check_env_for_append(dir: &Path, env: &crate::kitchen::env::EnvConfig) -> Result<()> {
+/// Whether `dir` holds any task file (`<task>.jsonl.zst`).
+pub fn holds_trajectories(dir: &Path) -> bool {
+    std::fs::read_dir(dir).is_ok_and(|rd| {
+        rd.filter_map(|e| e.ok()).any(|e| {
+            e.file_name()
+                .to_str()
+                .is_some_and(|n| n.ends_with(".jsonl.zst"))
+        })
+    })
+}
+
+/// Make `dir` ready for trajectories recorded under `env`. A folder with a manifest must
+/// record the same `[env]`, or the folder would mix observations of two kinds. A folder with
+/// trajectories but no manifest is refused, since nothing says what its observations hold. A
+/// new or empty folder gets a provisional manifest with `env`, so a collection interrupted
+/// before it writes its own still says what it recorded.
+pub fn claim_for_append(dir: &Path, env: &crate::kitchen::env::EnvConfig) -> Result<()> {
     if !dir.join("manifest.json").exists() {
-        return Ok(());
+        if holds_trajectories(dir) {
+            anyhow::bail!(
+                "{} holds trajectories but no manifest.json, so nothing says which [env] they were recorded under: collect into a new folder (or write the manifest, with its \"env\" record, by hand; README \"Demonstrations\")",
+                dir.display()
+            );
+        }
+        return write_manifest(dir, &Manifest::provisional(env)?);
     }
     let d = read_manifest(dir)?.env_differences(env)?;
     if !d.is_empty() {
@@ -224,8 +276,13 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("checkvla-ds-env-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let env = EnvConfig::default();
-        // no manifest: nothing to compare
-        check_env_for_append(&dir, &env).unwrap();
+        // a new folder is claimed: a provisional manifest records the [env] before any
+        // trajectory is written
+        claim_for_append(&dir, &env).unwrap();
+        let provisional = read_manifest(&dir).unwrap();
+        assert!(provisional.is_provisional() && provisional.counts.is_empty());
+        assert_eq!(provisional.env, Some(serde_json::to_value(&env).unwrap()));
+        claim_for_append(&dir, &env).unwrap();
         let manifest = |env: Option<serde_json::Value>| Manifest {
             version: DATASET_VERSION,
             command: "test".into(),
@@ -234,6 +291,7 @@ mod tests {
             kitchen_seeds: Vec::new(),
             settings_hash: String::new(),
             env,
+            policy: None,
         };
         let off = EnvConfig {
             articulation_panel_probes: false,
@@ -244,8 +302,8 @@ mod tests {
             read_manifest(&dir).unwrap().env,
             manifest(Some(serde_json::to_value(&off).unwrap())).env
         );
-        check_env_for_append(&dir, &off).unwrap();
-        let e = check_env_for_append(&dir, &env).unwrap_err().to_string();
+        claim_for_append(&dir, &off).unwrap();
+        let e = claim_for_append(&dir, &env).unwrap_err().to_string();
         assert!(
             e.contains("env.articulation_panel_probes: dataset false, this run true")
                 && e.contains("--set"),
@@ -255,8 +313,20 @@ mod tests {
         write_manifest(&dir, &manifest(None)).unwrap();
         let text = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
         assert!(!text.contains("\"env\""), "{text}");
-        let e = check_env_for_append(&dir, &env).unwrap_err().to_string();
+        let e = claim_for_append(&dir, &env).unwrap_err().to_string();
         assert!(e.contains("records no [env]"), "{e}");
+        // trajectories without any manifest: nothing says what they hold
+        std::fs::remove_file(dir.join("manifest.json")).unwrap();
+        claim_for_append(&dir, &env).unwrap();
+        std::fs::remove_file(dir.join("manifest.json")).unwrap();
+        append(&dir, "open-drawer", &[traj(1)]).unwrap();
+        assert!(holds_trajectories(&dir));
+        let e = claim_for_append(&dir, &env).unwrap_err().to_string();
+        assert!(
+            e.contains("no manifest.json") && e.contains("new folder"),
+            "{e}"
+        );
+        assert!(!dir.join("manifest.json").exists());
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

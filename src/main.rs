@@ -720,6 +720,7 @@ fn run(cli: Cli) -> Result<()> {
                 kitchen_seeds: Vec::new(),
                 settings_hash: settings.hash(),
                 env: Some(serde_json::to_value(&settings.env)?),
+                policy: None,
             };
             checkvla::dataset::write_manifest(&out, &manifest)?;
             for (t, n) in &report.kept {

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use checkvla::experiments::assets::{self, AssetPaths};
-use checkvla::experiments::pipeline::{pipeline, Preset};
+use checkvla::experiments::pipeline::{self, pipeline, Preset};
 use checkvla::experiments::run::{episode_specs, run_spec, Models, WorldCache};
 use checkvla::settings::Settings;
 use checkvla_control::ExecutionMode;
@@ -84,5 +84,29 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     let world = WorldCache::default().get(spec.kitchen_seed).unwrap();
     let r = run_spec(&world, spec, &settings, &models, None).unwrap();
     assert!(r.ticks > 0 && r.policy_calls >= 1);
+    // a verifier stage run alone rolls the policy in `out` out once into the work folder (it
+    // may then find no nominal success to train on at this size); with another policy in
+    // `out`, those rollouts are refused rather than reused
+    let work = dir.join("work");
+    let stage = || pipeline::verifier_stage("encoder", &out, &work, &preset, &settings, 3);
+    if let Err(e) = stage() {
+        assert!(format!("{e:#}").contains("nominal success"), "{e:#}");
+    }
+    let kept = checkvla::dataset::read_manifest(&work.join("rollouts")).unwrap();
+    assert_eq!(kept.policy.as_deref(), Some(hash.as_str()));
+    for f in ["policy.json", "policy.safetensors"] {
+        std::fs::copy(
+            work.join("policy-round0/checkpoints").join(f),
+            out.root.join("checkpoints").join(f),
+        )
+        .unwrap();
+    }
+    let e = format!("{:#}", stage().unwrap_err());
+    assert!(
+        e.contains(&format!("rollouts of policy {hash}, not of the policy in"))
+            && e.contains(&round0_hash)
+            && e.contains("delete"),
+        "{e}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -241,7 +241,7 @@ pub fn collect(
         }
     }
     crate::kitchen::expert::check_stance_jitter(cfg.stance_jitter_m)?;
-    crate::dataset::check_env_for_append(dir, env_cfg)?;
+    crate::dataset::claim_for_append(dir, env_cfg)?;
     let cache = WorldCache::default();
     let quota = Quota {
         label: "collect",

@@ -691,9 +691,9 @@ pub fn pipeline(
     let demos_dir: PathBuf = work.join("demos");
     let creport = collect(&demos_dir, &tasks, seed, &preset.collect, &settings.env)
         .context("collecting demonstrations")?;
-    if !demos_dir.join("manifest.json").exists() {
-        // what the folder holds and under which [env], so a later run that would add to it
-        // under another one is refused
+    // collect left a provisional manifest in a folder it started: say what the folder holds
+    // and under which [env], so a later run that would add to it under another one is refused
+    if crate::dataset::read_manifest(&demos_dir)?.is_provisional() {
         crate::dataset::write_manifest(
             &demos_dir,
             &crate::dataset::Manifest {
@@ -707,6 +707,7 @@ pub fn pipeline(
                 kitchen_seeds: Vec::new(),
                 settings_hash: settings.hash(),
                 env: Some(serde_json::to_value(&settings.env)?),
+                policy: None,
             },
         )?;
     }
@@ -871,7 +872,9 @@ pub fn pipeline(
 }
 
 /// Rollouts of the policy in `out`, generated once and kept in `work/rollouts` (training set)
-/// and `work/rollouts-heldout` (nominal successes for the span statistics).
+/// and `work/rollouts-heldout` (nominal successes for the span statistics). Kept rollouts are
+/// reused only if they are of the same policy checkpoint and `[env]`; a run interrupted while
+/// writing them starts them again.
 pub fn cached_rollouts(
     out: &AssetPaths,
     work: &Path,
@@ -881,16 +884,55 @@ pub fn cached_rollouts(
 ) -> Result<(Vec<Trajectory>, Vec<Trajectory>)> {
     let train_dir = work.join("rollouts");
     let held_dir = work.join("rollouts-heldout");
+    let (ckpt, hash) = assets::load_policy(out)?;
+    let command = format!("rollouts of policy {hash}");
     if train_dir.join("manifest.json").exists() {
+        let m = crate::dataset::read_manifest(&train_dir)?;
+        // manifests written before the `policy` field name the policy in the command only
+        let of = m.policy.clone().or_else(|| {
+            m.command
+                .strip_prefix("rollouts of policy ")
+                .map(str::to_string)
+        });
+        let fix = format!(
+            "delete {} and {} to roll the policy out again",
+            train_dir.display(),
+            held_dir.display()
+        );
+        if of.as_deref() != Some(hash.as_str()) {
+            anyhow::bail!(
+                "{} holds rollouts of policy {}, not of the policy in {} ({hash}): {fix}",
+                train_dir.display(),
+                of.as_deref().unwrap_or("(not recorded)"),
+                out.root.display()
+            );
+        }
+        let d = m.env_differences(&settings.env)?;
+        if !d.is_empty() {
+            anyhow::bail!(
+                "{} was rolled out under another environment ({}): {fix}",
+                train_dir.display(),
+                d.join("; ")
+            );
+        }
         return Ok((
             crate::dataset::read_all(&train_dir)?,
             crate::dataset::read_all(&held_dir).unwrap_or_default(),
         ));
     }
-    let (ckpt, hash) = assets::load_policy(out)?;
+    // no manifest: nothing, or what an interrupted run appended; start both sets afresh
+    for dir in [&train_dir, &held_dir] {
+        match std::fs::remove_dir_all(dir) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(e).with_context(|| format!("clearing {}", dir.display()))
+            }
+            _ => {}
+        }
+    }
     let tasks = preset.task_defs()?;
     let all = rollouts_stage(&ckpt, &tasks, settings, &preset.rollouts, seed)?;
     let (train, held) = split_rollouts(all, &preset.rollouts);
+    // the training set's manifest last: its presence says both sets are complete
     for (dir, set) in [(&held_dir, &held), (&train_dir, &train)] {
         let mut by_task: BTreeMap<String, Vec<Trajectory>> = BTreeMap::new();
         for t in set.iter() {
@@ -903,12 +945,13 @@ pub fn cached_rollouts(
             dir,
             &crate::dataset::Manifest {
                 version: crate::dataset::DATASET_VERSION,
-                command: format!("rollouts of policy {hash}"),
+                command: command.clone(),
                 kind: "policy rollouts (nominal, natural failures, perturbed)".into(),
                 counts: by_task.iter().map(|(k, v)| (k.clone(), v.len())).collect(),
                 kitchen_seeds: Vec::new(),
                 settings_hash: settings.hash(),
                 env: Some(serde_json::to_value(&settings.env)?),
+                policy: Some(hash.clone()),
             },
         )?;
     }
