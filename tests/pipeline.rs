@@ -84,14 +84,19 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     let world = WorldCache::default().get(spec.kitchen_seed).unwrap();
     let r = run_spec(&world, spec, &settings, &models, None).unwrap();
     assert!(r.ticks > 0 && r.policy_calls >= 1);
-    // a verifier stage run alone rolls the policy in `out` out once into the work folder (it
-    // may then find no nominal success to train on at this size); with another policy in
-    // `out`, those rollouts are refused rather than reused
+    // the verifier stages run one at a time roll the policy in `out` out once into the work
+    // folder, train on those rollouts plus the demonstrations as the pipeline does, and leave
+    // a bundle that loads; with another policy in `out`, the kept rollouts are refused rather
+    // than reused
     let work = dir.join("work");
-    let stage = || pipeline::verifier_stage("encoder", &out, &work, &preset, &settings, 3);
-    if let Err(e) = stage() {
-        assert!(format!("{e:#}").contains("nominal success"), "{e:#}");
+    let stage = |s: &str| pipeline::verifier_stage(s, &out, &work, &preset, &settings, 3);
+    for s in ["encoder", "world-model", "risk-head"] {
+        stage(s).unwrap();
     }
+    assert_eq!(
+        assets::load_monitor(&out).unwrap().variant,
+        preset.verifier.variant
+    );
     let kept = checkvla::dataset::read_manifest(&work.join("rollouts")).unwrap();
     assert_eq!(kept.policy.as_deref(), Some(hash.as_str()));
     for f in ["policy.json", "policy.safetensors"] {
@@ -101,7 +106,7 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
         )
         .unwrap();
     }
-    let e = format!("{:#}", stage().unwrap_err());
+    let e = format!("{:#}", stage("encoder").unwrap_err());
     assert!(
         e.contains(&format!("rollouts of policy {hash}, not of the policy in"))
             && e.contains(&round0_hash)

@@ -970,15 +970,18 @@ pub fn verifier_stage(
 ) -> Result<String> {
     use checkvla_verifier::encoder::Encoder;
     use checkvla_verifier::world_model::WorldModel;
-    let (train, held) = cached_rollouts(out, work, preset, settings, seed)?;
-    let nominal: Vec<Trajectory> = train
-        .iter()
-        .filter(|t| t.success && matches!(t.label, TrajectoryLabel::Nominal))
-        .cloned()
-        .collect();
-    if nominal.is_empty() {
-        anyhow::bail!("none of the {} rollouts is a nominal success: the policy must succeed sometimes to train the verifier", train.len());
+    let (mut train, held) = cached_rollouts(out, work, preset, settings, seed)?;
+    // as in the pipeline, the expert demonstrations join the rollouts as nominal successes
+    let demos_dir = work.join("demos");
+    if crate::dataset::holds_trajectories(&demos_dir) {
+        train.extend(crate::dataset::read_all(&demos_dir)?);
+    } else {
+        eprintln!(
+            "note: no demonstrations in {}: the verifier trains on the rollouts alone (the pipeline adds the expert demonstrations)",
+            demos_dir.display()
+        );
     }
+    let nominal = super::verifier_pipeline::nominal_successes(&train)?;
     let dir = out.monitor();
     std::fs::create_dir_all(&dir)?;
     let cfg = &preset.verifier;
@@ -1008,9 +1011,7 @@ pub fn verifier_stage(
         }
         "world-model" => {
             let enc = Encoder::from_bytes(&read("encoder.safetensors")?)?;
-            let mut wm_cfg = cfg.world_model.clone();
-            wm_cfg.shuffle_actions =
-                cfg.variant == checkvla_verifier::monitor::MonitorVariant::ActionShuffled;
+            let wm_cfg = super::verifier_pipeline::world_model_config(cfg);
             let mut bar = Progress::new(
                 "train world model",
                 wm_cfg.teacher_forcing_steps + wm_cfg.self_rollout_steps,
@@ -1030,36 +1031,20 @@ pub fn verifier_stage(
         "risk-head" => {
             let encoder = Encoder::from_bytes(&read("encoder.safetensors")?)?;
             let world_model = WorldModel::from_bytes(&read("world_model.safetensors")?)?;
-            let mut models = MonitorModels {
-                encoder,
-                world_model,
-                span_stats: None,
-                risk_head: None,
-                verifier: settings.verifier.clone(),
-                chunk_len: settings.control.chunk_len,
-                variant: cfg.variant,
-            };
-            let span_source = if held.is_empty() { &nominal } else { &held };
-            models.span_stats = Some(checkvla_verifier::train::fit_span_stats(
-                &models,
-                span_source,
-            )?);
             let (ckpt, _) = assets::load_policy(out)?;
             let memory = memory_summaries(&ckpt, settings, &train)?;
-            let episodes = checkvla_verifier::train::risk_episodes(
-                &models,
+            let mut bar = Progress::new("train risk head", cfg.risk_head.steps);
+            let (models, rep, _) = super::verifier_pipeline::complete_monitor(
+                encoder,
+                world_model,
                 &train,
+                &held,
                 Some(&memory),
-                &cfg.risk_head.onset,
+                &settings.verifier,
+                settings.control.chunk_len,
+                cfg,
+                &mut |_| bar.inc(1),
             )?;
-            let mut risk_cfg = cfg.risk_head.clone();
-            risk_cfg.model.memory_dim = memory.iter().flatten().next().map_or(0, |m| m.len());
-            let mut bar = Progress::new("train risk head", risk_cfg.steps);
-            let (risk, rep) =
-                checkvla_verifier::train::train_risk_head(&episodes, &risk_cfg, &mut |_| {
-                    bar.inc(1)
-                })?;
-            models.risk_head = Some(risk);
             save_bundle(&models, &dir)?;
             format!(
                 "risk head {}: loss {:.4} -> {:.4}; monitor bundle complete in {}",

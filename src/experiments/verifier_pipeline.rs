@@ -53,18 +53,8 @@ pub struct VerifierTrainReport {
     pub n_heldout: usize,
 }
 
-/// Train φ, Ψ, span statistics and R. `train` holds every class of rollout; `heldout` holds
-/// nominal successes not used for Ψ (the span statistics are fitted on them); `memory` holds
-/// m(ρ_t) per tick of every `train` trajectory (R then reads it; None: R ignores memory).
-pub fn train_verifier(
-    train: &[Trajectory],
-    heldout: &[Trajectory],
-    memory: Option<&[Vec<Vec<f32>>]>,
-    verifier: &VerifierConfig,
-    chunk_len: usize,
-    cfg: &VerifierTrainConfig,
-    progress: &mut dyn FnMut(&Progress<'_>),
-) -> Result<(MonitorModels, VerifierTrainReport)> {
+/// The nominal successes among `train`: what φ and Ψ learn from.
+pub fn nominal_successes(train: &[Trajectory]) -> Result<Vec<Trajectory>> {
     let nominal: Vec<Trajectory> = train
         .iter()
         .filter(|t| t.success && matches!(t.label, TrajectoryLabel::Nominal))
@@ -73,13 +63,36 @@ pub fn train_verifier(
     if nominal.is_empty() {
         anyhow::bail!("no nominal successes among {} rollouts: the policy must succeed sometimes to train the verifier", train.len());
     }
-    let (encoder, enc_rep) = train_encoder(&nominal, &cfg.encoder, progress)?;
+    Ok(nominal)
+}
+
+/// Ψ's training configuration under `cfg`'s variant: action-shuffled pairs for the
+/// action-shuffled control, no action input for the observation-only one.
+pub fn world_model_config(cfg: &VerifierTrainConfig) -> WorldModelTrainConfig {
     let mut wm_cfg = cfg.world_model.clone();
     wm_cfg.shuffle_actions = cfg.variant == MonitorVariant::ActionShuffled;
     if cfg.variant == MonitorVariant::ObservationOnly {
         wm_cfg.model.conditioning = checkvla_verifier::world_model::Conditioning::ObservationOnly;
     }
-    let (world_model, wm_rep) = train_world_model(&nominal, &encoder, &wm_cfg, progress)?;
+    wm_cfg
+}
+
+/// With φ and Ψ trained and frozen: span statistics on `heldout`'s successes (on the nominal
+/// successes of `train` when there are none), then R on every class of `train` (a window of
+/// one tick for the instantaneous variant). Returns the validated bundle, R's report and the
+/// number of held-out successes used.
+#[allow(clippy::too_many_arguments)]
+pub fn complete_monitor(
+    encoder: Encoder,
+    world_model: WorldModel,
+    train: &[Trajectory],
+    heldout: &[Trajectory],
+    memory: Option<&[Vec<Vec<f32>>]>,
+    verifier: &VerifierConfig,
+    chunk_len: usize,
+    cfg: &VerifierTrainConfig,
+    progress: &mut dyn FnMut(&Progress<'_>),
+) -> Result<(MonitorModels, TrainReport, usize)> {
     let mut models = MonitorModels {
         encoder,
         world_model,
@@ -90,8 +103,12 @@ pub fn train_verifier(
         variant: cfg.variant,
     };
     let held: Vec<Trajectory> = heldout.iter().filter(|t| t.success).cloned().collect();
-    let span_source = if held.is_empty() { &nominal } else { &held };
-    models.span_stats = Some(fit_span_stats(&models, span_source)?);
+    let span_source = if held.is_empty() {
+        nominal_successes(train)?
+    } else {
+        held.clone()
+    };
+    models.span_stats = Some(fit_span_stats(&models, &span_source)?);
     let episodes = risk_episodes(&models, train, memory, &cfg.risk_head.onset)?;
     let mut risk_cfg = cfg.risk_head.clone();
     risk_cfg.model.memory_dim = memory
@@ -103,6 +120,37 @@ pub fn train_verifier(
     let (risk_head, risk_rep) = train_risk_head(&episodes, &risk_cfg, progress)?;
     models.risk_head = Some(risk_head);
     models.validate()?;
+    Ok((models, risk_rep, held.len()))
+}
+
+/// Train φ, Ψ, span statistics and R. `train` holds every class of rollout; `heldout` holds
+/// nominal successes not used for Ψ (the span statistics are fitted on them); `memory` holds
+/// m(ρ_t) per tick of every `train` trajectory (R then reads it; None: R ignores memory).
+/// `checkvla train encoder | world-model | risk-head` run the same three steps one at a time.
+pub fn train_verifier(
+    train: &[Trajectory],
+    heldout: &[Trajectory],
+    memory: Option<&[Vec<Vec<f32>>]>,
+    verifier: &VerifierConfig,
+    chunk_len: usize,
+    cfg: &VerifierTrainConfig,
+    progress: &mut dyn FnMut(&Progress<'_>),
+) -> Result<(MonitorModels, VerifierTrainReport)> {
+    let nominal = nominal_successes(train)?;
+    let (encoder, enc_rep) = train_encoder(&nominal, &cfg.encoder, progress)?;
+    let (world_model, wm_rep) =
+        train_world_model(&nominal, &encoder, &world_model_config(cfg), progress)?;
+    let (models, risk_rep, n_heldout) = complete_monitor(
+        encoder,
+        world_model,
+        train,
+        heldout,
+        memory,
+        verifier,
+        chunk_len,
+        cfg,
+        progress,
+    )?;
     let count = |f: fn(&TrajectoryLabel) -> bool| train.iter().filter(|t| f(&t.label)).count();
     let report = VerifierTrainReport {
         encoder: enc_rep,
@@ -111,7 +159,7 @@ pub fn train_verifier(
         n_nominal: nominal.len(),
         n_natural: count(|l| matches!(l, TrajectoryLabel::NaturalFailure { .. })),
         n_perturbed: count(|l| matches!(l, TrajectoryLabel::Perturbed { .. })),
-        n_heldout: held.len(),
+        n_heldout,
     };
     Ok((models, report))
 }
@@ -216,4 +264,31 @@ pub fn load_bundle(dir: &Path) -> Result<MonitorModels> {
 /// The onset rule the metrics use (the same one the risk head trains with).
 pub fn onset_rule(cfg: &VerifierTrainConfig) -> OnsetRule {
     cfg.risk_head.onset.clone()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use checkvla_verifier::world_model::Conditioning;
+
+    #[test]
+    fn the_controls_world_model_configurations_follow_the_variant() {
+        let cfg = |variant| VerifierTrainConfig {
+            variant,
+            ..VerifierTrainConfig::tiny()
+        };
+        let full = world_model_config(&cfg(MonitorVariant::Full));
+        assert!(!full.shuffle_actions);
+        assert_eq!(
+            full.model.conditioning,
+            cfg(MonitorVariant::Full).world_model.model.conditioning
+        );
+        assert_ne!(full.model.conditioning, Conditioning::ObservationOnly);
+        let shuffled = world_model_config(&cfg(MonitorVariant::ActionShuffled));
+        assert!(shuffled.shuffle_actions);
+        assert_eq!(shuffled.model.conditioning, full.model.conditioning);
+        let obs_only = world_model_config(&cfg(MonitorVariant::ObservationOnly));
+        assert!(!obs_only.shuffle_actions);
+        assert_eq!(obs_only.model.conditioning, Conditioning::ObservationOnly);
+    }
 }
