@@ -108,7 +108,7 @@ pub fn load_monitor(paths: &AssetPaths) -> Result<Arc<MonitorModels>> {
 }
 
 /// What a calibration must match: the policy hash, every monitor model's version, the
-/// settings hash.
+/// version of the task predicates (which episodes are nominal successes), the settings hash.
 pub fn provenance(
     policy_hash: &str,
     monitor: &MonitorModels,
@@ -116,6 +116,10 @@ pub fn provenance(
 ) -> BTreeMap<String, String> {
     let mut p: BTreeMap<String, String> = monitor.provenance().into_iter().collect();
     p.insert("policy".into(), policy_hash.to_string());
+    p.insert(
+        "predicates".into(),
+        crate::kitchen::tasks::PREDICATES_VERSION.to_string(),
+    );
     p.insert("settings".into(), settings_hash.to_string());
     p
 }
@@ -144,7 +148,7 @@ pub fn load_calibration(
                 p.display()
             ),
             None => anyhow::bail!(
-                "calibration {} records no {k}: it was made for other checkpoints; run `checkvla calibrate`",
+                "calibration {} records no {k}: it was made for other checkpoints or by an older checkvla; run `checkvla calibrate`",
                 p.display()
             ),
         }

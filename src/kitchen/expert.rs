@@ -3235,7 +3235,8 @@ mod tests {
                 }
                 assert_eq!(env.status, Status::Success, "kitchen {seed}");
                 for c in &cands {
-                    let on = env.articulation(c) >= tasks::OPEN_AT_LEAST;
+                    let on = env.articulation(c)
+                        >= tasks::knob_on_at_least(w.spec.articulation(c).unwrap());
                     assert_eq!(on, c == want, "kitchen {seed}: {c} (wanted {want})");
                 }
             }

@@ -154,7 +154,7 @@ pub enum Step {
     Articulate { fixture: Fixture, open: bool },
     /// press a button (latched once pressed)
     Press { fixture: Fixture },
-    /// turn a knob on (normalised ≥ 0.95)
+    /// turn a knob on (turned at least [`KNOB_ON_RAD`] from off, as in RoboCasa)
     TurnOn { fixture: Fixture },
     /// drive the base to a station's navigation pose
     Navigate { to: Place },
@@ -535,6 +535,19 @@ pub const OPEN_AT_LEAST: f64 = 0.95;
 pub const CLOSED_AT_MOST: f64 = 0.05;
 pub const REGION_MARGIN_M: f64 = 0.005;
 pub const GRIPPER_FAR_M: f64 = 0.10;
+/// Version of the success and subgoal predicates, recorded with a calibration (its nominal
+/// successes are episodes these predicates call successful). 2: a knob is on from
+/// [`KNOB_ON_RAD`] (1: at 0.95 of its range).
+pub const PREDICATES_VERSION: u32 = 2;
+
+/// A knob is on once turned at least this far from off, rad: RoboCasa's burner test
+/// (`0.35 <= |q| <= 2π − 0.35`; our knobs turn one way only, 0-1.6 rad)
+pub const KNOB_ON_RAD: f64 = 0.35;
+
+/// The normalised state at which knob `a` is on ([`KNOB_ON_RAD`] over its range).
+pub fn knob_on_at_least(a: &super::layout::Articulation) -> f64 {
+    KNOB_ON_RAD / (a.range[1] - a.range[0])
+}
 
 fn articulation_for(
     spec: &KitchenSpec,
@@ -682,10 +695,16 @@ impl TaskDef {
                             .collect(),
                         _ => Vec::new(),
                     };
+                    // a button is pressed at the end of its travel; a knob is on once
+                    // turned past RoboCasa's burner threshold
+                    let at_least = match step {
+                        Step::TurnOn { .. } => knob_on_at_least(a),
+                        _ => OPEN_AT_LEAST,
+                    };
                     (
                         Predicate::Articulation {
                             name: a.name.clone(),
-                            at_least: Some(OPEN_AT_LEAST),
+                            at_least: Some(at_least),
                             at_most: None,
                             also,
                         },
@@ -1017,6 +1036,15 @@ mod tests {
             .bind(&spec, None)
             .unwrap();
         assert_eq!(b.subgoals[0].articulation_candidates().len(), 1);
+        // a knob is on from RoboCasa's 0.35 rad on (0.21875 of the 1.6 rad range), the button
+        // pressed only at 0.95 of its travel
+        let at_least =
+            |t: &str| match &task(t).unwrap().bind(&spec, None).unwrap().subgoals[0].predicate {
+                Predicate::Articulation { at_least, .. } => at_least.unwrap(),
+                p => panic!("{p:?}"),
+            };
+        assert!((at_least("turn-on-stove") - 0.35 / 1.6).abs() < 1e-12);
+        assert_eq!(at_least("press-microwave-button"), OPEN_AT_LEAST);
         // the predicate holds when any one knob is on, and not when none is
         let mut w = world();
         w.joints.insert("stove_knob_0".into(), 0.0);
