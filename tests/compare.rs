@@ -135,6 +135,7 @@ fn toy_result(unit: &PairedSpec, mode: ExecutionMode, r: &EpisodeRecord) -> Epis
         grasps: None,
         lifted: None,
         object_at_end: None,
+        articulations_at_end: Default::default(),
     }
 }
 

@@ -70,6 +70,18 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
             assert!(r.grasps.is_none() && r.lifted.is_none(), "{r:?}");
             assert!(r.object_at_end.is_none(), "{r:?}");
         }
+        // and where each articulation a subgoal names ended: close-drawer's drawer (closed in
+        // a success), drawer-then-close's drawer, none for a pick-and-place
+        let states = &r.articulations_at_end;
+        assert!(states.values().all(|q| (0.0..=1.0).contains(q)), "{r:?}");
+        match r.task.as_str() {
+            "pick-counter-to-drawer" => assert!(states.is_empty(), "{r:?}"),
+            t => {
+                assert_eq!(states.len(), 1, "{r:?}");
+                let q = *states.values().next().unwrap();
+                assert!(!(t == "close-drawer" && r.success) || q <= 0.05, "{r:?}");
+            }
+        }
     }
     let pick = &a.tasks[1].1;
     let (g, l) = (pick.grasp_rate.unwrap(), pick.lift_rate.unwrap());

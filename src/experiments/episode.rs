@@ -78,6 +78,12 @@ pub struct EpisodeResult {
     /// ([`crate::kitchen::env::KitchenEnv::object_whereabouts`]; None as for `grasps`)
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub object_at_end: Option<String>,
+    /// the normalised state (0 closed or off, 1 open or on) at the end of every articulation
+    /// a subgoal of the task names, candidates included (each knob of the stove): how far a
+    /// failed door, drawer or knob got. Empty for tasks without one, and in rows written
+    /// before this field existed.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub articulations_at_end: BTreeMap<String, f64>,
 }
 
 impl EpisodeResult {
@@ -149,6 +155,19 @@ impl EpisodeResult {
                 .env
                 .as_ref()
                 .and_then(|e| e.task.object.as_deref().map(|o| e.object_whereabouts(o))),
+            articulations_at_end: env
+                .env
+                .as_ref()
+                .map(|e| {
+                    use crate::kitchen::tasks::WorldView;
+                    e.task
+                        .subgoals
+                        .iter()
+                        .flat_map(|sg| sg.articulation_candidates())
+                        .map(|n| (n.to_string(), (1e3 * e.articulation(n)).round() / 1e3))
+                        .collect()
+                })
+                .unwrap_or_default(),
         }
     }
 }
