@@ -1,5 +1,6 @@
-//! Diagnostic: does the policy's reach follow the object? For each pick-and-place
-//! demonstration of TASK, the observation REACH_LEAD ticks before the expert first commands the
+//! Diagnostic: does the policy's reach follow the object? For each demonstration of TASK
+//! (pick-and-place, or a fixture task: then the target is the fixture part, a handle or a
+//! knob, nearest the hand when it first closes), the observation REACH_LEAD ticks before the expert first commands the
 //! hand closed (the tick the reach is planned from) goes to the policy as recorded and with the
 //! task object's entity moved by 5 cm forward, sideways and up (base frame). The hand's
 //! commanded displacement from that tick to the close tick (end-effector and torso channels
@@ -109,9 +110,20 @@ fn main() -> anyhow::Result<()> {
         }
         let t0 = close - lead;
         let obs = &d.observations[t0];
-        // the task object: the entity of the instruction's category nearest the hand at close
+        // the task object: the entity of the instruction's category nearest the hand at close;
+        // for a task without one (a door, a knob), the fixture part nearest the hand then
         let hand = d.observations[close].proprio.ee_in_base;
-        let Some(target) = common::instruction_object_near(obs, hand) else {
+        let Some(target) = common::instruction_object_near(obs, hand).or_else(|| {
+            let d2 = |e: &checkvla_obs::Entity| -> f32 {
+                (0..3).map(|k| (e.p_in_base[k] - hand[k]).powi(2)).sum()
+            };
+            obs.entities
+                .iter()
+                .enumerate()
+                .filter(|(_, e)| e.kind == checkvla_obs::EntityKind::FixturePart)
+                .min_by(|(_, a), (_, b)| d2(a).total_cmp(&d2(b)))
+                .map(|(i, _)| i)
+        }) else {
             continue;
         };
         used += 1;
