@@ -113,7 +113,9 @@ fn main() -> anyhow::Result<()> {
         // the task object: the entity of the instruction's category nearest the hand at close;
         // for a task without one (a door, a knob), the fixture part nearest the hand then
         let hand = d.observations[close].proprio.ee_in_base;
-        let Some(target) = common::instruction_object_near(obs, hand).or_else(|| {
+        let object = common::instruction_object_near(obs, hand)
+            .filter(|&i| obs.entities[i].kind == checkvla_obs::EntityKind::Object);
+        let Some(target) = object.or_else(|| {
             let d2 = |e: &checkvla_obs::Entity| -> f32 {
                 (0..3).map(|k| (e.p_in_base[k] - hand[k]).powi(2)).sum()
             };
@@ -144,10 +146,12 @@ fn main() -> anyhow::Result<()> {
                 .sqrt(),
         );
         let mut row = format!(
-            "kitchen {:4} t0 {:3} lead {:2}: expert {} policy {} |",
+            "kitchen {:4} t0 {:3} lead {:2} target {} ({:?}): expert {} policy {} |",
             d.kitchen_seed,
             t0,
             lead,
+            obs.entities[target].category,
+            obs.entities[target].seen,
             cm(expert),
             cm(p)
         );
