@@ -188,7 +188,38 @@ pub fn demonstrate(
         return Ok((None, ticks));
     }
     let n = observations.len() as u64;
-    let success_tick = (cfg.continue_ticks > 0).then_some(n);
+    // a knob is on at 0.35 rad, partway through the expert's turn: when the task ends on one,
+    // record the rest of the turn to the stop, so the demonstration shows a whole turn (as the
+    // demonstrations collected while the knob was on only at its stop did) and not a hand that
+    // stops at the threshold
+    let knob = env.task.subgoals.last().and_then(|sg| {
+        matches!(sg.step, crate::kitchen::tasks::Step::TurnOn { .. }).then(|| {
+            sg.articulation_candidates()
+                .iter()
+                .map(|c| c.to_string())
+                .collect::<Vec<_>>()
+        })
+    });
+    let mut finishing = 0usize;
+    if let Some(knobs) = &knob {
+        use crate::kitchen::tasks::WorldView;
+        let turned = |env: &KitchenEnv| {
+            knobs
+                .iter()
+                .any(|k| env.articulation(k) >= crate::kitchen::tasks::OPEN_AT_LEAST)
+        };
+        while !turned(&env) && finishing < KNOB_FINISH_MAX_TICKS {
+            let obs = env.observe();
+            let a = expert.act_past_success(&env);
+            if !env.step_past_end(&a)? {
+                break;
+            }
+            observations.push(obs);
+            actions.push(a.to_vec());
+            finishing += 1;
+        }
+    }
+    let success_tick = (cfg.continue_ticks > 0 || finishing > 0).then_some(n);
     for _ in 0..cfg.continue_ticks {
         let obs = env.observe();
         let a = expert.act_past_success(&env);
@@ -216,6 +247,10 @@ pub fn demonstrate(
         ticks,
     ))
 }
+
+/// The most ticks a demonstration that ends on a knob records after the success to finish
+/// the turn (the expert's turn from on to the stop takes about 25).
+pub const KNOB_FINISH_MAX_TICKS: usize = 60;
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct CollectReport {
@@ -388,6 +423,44 @@ mod tests {
         // the key the pipeline stores stays what it was when the rate is 0
         let json = serde_json::to_string(&plain).unwrap();
         assert!(!json.contains("recovery_rate"), "{json}");
+    }
+
+    #[test]
+    fn a_demonstration_that_ends_on_a_knob_records_the_whole_turn() {
+        // the knob is on at 0.35 rad, partway through the turn; the demonstration goes on to
+        // the stop, and chunk windows start only before the success
+        let env_cfg = EnvConfig::default();
+        let task = crate::kitchen::tasks::task("turn-on-stove").unwrap();
+        for k in host_kitchens(&task, Split::Train, 2) {
+            let world = Arc::new(crate::kitchen::world::KitchenWorld::build(k).unwrap());
+            let (d, ticks) =
+                demonstrate(world, &task, 0, &CollectConfig::default(), &env_cfg).unwrap();
+            let d = d.expect("expert succeeds");
+            let n = d.success_tick.expect("recorded past the success") as usize;
+            assert_eq!(
+                n as u64, ticks,
+                "kitchen {k}: the success tick ends the episode"
+            );
+            assert!(
+                d.actions.len() > n,
+                "kitchen {k}: nothing recorded past the success"
+            );
+            assert!(d.actions.len() <= n + KNOB_FINISH_MAX_TICKS);
+            assert_eq!(d.window_starts(), n);
+            let knob = |o: &checkvla_obs::Observation| {
+                o.entities
+                    .iter()
+                    .filter(|e| e.category == "stove knob")
+                    .map(|e| e.state)
+                    .fold(0.0f32, f32::max)
+            };
+            let last = knob(d.observations.last().unwrap());
+            assert!(
+                knob(&d.observations[n - 1]) < 0.9,
+                "kitchen {k}: turned before the success"
+            );
+            assert!(last > 0.9, "kitchen {k}: the turn stopped at {last}");
+        }
     }
 
     #[test]
