@@ -107,5 +107,43 @@ fn evaluation_summarises_per_kind_and_resumes_from_its_results() {
         serde_json::to_string(&a).unwrap(),
         serde_json::to_string(&b).unwrap()
     );
+    // the folder records what made its rows; a run under other settings or in another mode
+    // would mix two experiments' rows and is refused, naming what differs
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("episodes.run.json")).unwrap())
+            .unwrap();
+    assert_eq!(record["settings"], settings.hash());
+    assert!(record["models"]["policy"]
+        .as_str()
+        .unwrap()
+        .starts_with("sha256:"));
+    let mut other = settings.clone();
+    other.policy.consensus_samples = 1;
+    let e = format!("{:#}", evaluate(&args, &other).unwrap_err());
+    assert!(
+        e.contains("holds rows of another run") && e.contains("settings: kept"),
+        "{e}"
+    );
+    let shadow = EvalArgs {
+        tasks: args.tasks.clone(),
+        mode: ExecutionMode::Shadow,
+        episodes: args.episodes,
+        seed: args.seed,
+        split: args.split,
+        out: args.out.clone(),
+        assets: AssetPaths::shipped(),
+    };
+    let e = format!("{:#}", evaluate(&shadow, &settings).unwrap_err());
+    assert!(e.contains("mode: kept \"open-loop\""), "{e}");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap(),
+        lines
+    );
+    // rows from before the record: resumed only under the configuration beside them
+    std::fs::remove_file(dir.join("episodes.run.json")).unwrap();
+    let e = format!("{:#}", evaluate(&args, &other).unwrap_err());
+    assert!(e.contains("without a run record"), "{e}");
+    evaluate(&args, &settings).unwrap();
+    assert!(dir.join("episodes.run.json").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -73,6 +73,86 @@ impl Progress {
     }
 }
 
+/// What the rows of a results file depend on, kept beside it as `<results stem>.run.json`:
+/// the command, its execution mode and episode choice, the settings hash and the checkpoints
+/// ([`super::run::Models::provenance`]). A run that would add rows to a results file written
+/// under another identity is refused, naming the keys that differ, since resuming it would mix
+/// two experiments' rows. A results file without the record (written before it existed) is
+/// resumed only if the `config.toml` beside it is this run's configuration.
+pub fn claim_results(
+    results: &Path,
+    identity: &serde_json::Value,
+    config_toml: &str,
+) -> Result<()> {
+    let record = results.with_extension("run.json");
+    let has_rows = std::fs::metadata(results).is_ok_and(|m| m.len() > 0);
+    if has_rows {
+        let fix = "write to another --out folder, or delete its results to start over";
+        match std::fs::read_to_string(&record) {
+            Ok(text) => {
+                let kept: serde_json::Value = serde_json::from_str(&text)
+                    .with_context(|| format!("{} is not a run record", record.display()))?;
+                let differ = identity_differences(&kept, identity);
+                if !differ.is_empty() {
+                    anyhow::bail!(
+                        "{} holds rows of another run ({}): {fix}",
+                        results.display(),
+                        differ.join("; ")
+                    );
+                }
+            }
+            Err(_) => {
+                let config = results.with_file_name("config.toml");
+                let kept = std::fs::read_to_string(&config).unwrap_or_default();
+                if kept != config_toml {
+                    anyhow::bail!(
+                        "{} holds rows without a run record, and {} is not this run's configuration (or is missing): {fix}",
+                        results.display(),
+                        config.display()
+                    );
+                }
+                eprintln!(
+                    "note: resuming {} (written before runs kept a record of their checkpoints; its configuration matches)",
+                    results.display()
+                );
+            }
+        }
+    }
+    std::fs::write(&record, serde_json::to_string_pretty(identity)?)
+        .with_context(|| format!("writing {}", record.display()))?;
+    Ok(())
+}
+
+/// The keys (dotted for nested objects) on which two run records differ, with both values.
+fn identity_differences(kept: &serde_json::Value, now: &serde_json::Value) -> Vec<String> {
+    fn walk(prefix: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        match (a, b) {
+            (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+                let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+                for k in keys {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    let null = serde_json::Value::Null;
+                    walk(
+                        &key,
+                        x.get(k).unwrap_or(&null),
+                        y.get(k).unwrap_or(&null),
+                        out,
+                    );
+                }
+            }
+            _ if a != b => out.push(format!("{prefix}: kept {a}, this run {b}")),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk("", kept, now, &mut out);
+    out
+}
+
 /// Run `f` on every job id in `jobs` in parallel, the workers taking jobs in the order of
 /// `jobs` (longest first keeps the cores busy to the end). With `results` set, finished jobs
 /// are appended to that JSONL file and jobs already present there are not run again. The

@@ -233,8 +233,21 @@ pub fn evaluate(args: &EvalArgs, settings: &Settings) -> Result<EvalReport> {
     let results_path = match &args.out {
         Some(dir) => {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-            std::fs::write(dir.join("config.toml"), crate::config::to_toml(settings)?)?;
-            Some(dir.join("episodes.jsonl"))
+            let config = crate::config::to_toml(settings)?;
+            let results = dir.join("episodes.jsonl");
+            // the tasks and the episode count may change between resumed runs (job ids are
+            // per task and episode); what each episode is and what ran it may not
+            let identity = serde_json::json!({
+                "command": "evaluate",
+                "mode": mode_name(args.mode),
+                "split": format!("{:?}", args.split),
+                "seed": args.seed,
+                "settings": settings.hash(),
+                "models": models.provenance,
+            });
+            super::batch::claim_results(&results, &identity, &config)?;
+            std::fs::write(dir.join("config.toml"), config)?;
+            Some(results)
         }
         None => None,
     };

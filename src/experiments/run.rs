@@ -2,6 +2,7 @@
 //! execution mode, in parallel, with the trained policy and the calibrated verifier. Each
 //! episode's row is appended to `--out` as it finishes (resumable); the summary follows.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -104,6 +105,10 @@ pub struct Models {
     pub runtime: PolicyRuntimeConfig,
     pub monitor: Option<Arc<MonitorModels>>,
     pub trigger: Trigger,
+    /// What results made with these models depend on: the policy's hash, the predicates'
+    /// version, and for modes that load them every monitor model's version and the
+    /// calibration file's hash (results folders record it; `batch::claim_results`).
+    pub provenance: BTreeMap<String, String>,
 }
 
 impl Models {
@@ -120,15 +125,28 @@ impl Models {
             );
         }
         let needs_monitor = !matches!(mode, ExecutionMode::OpenLoop);
+        let mut provenance = BTreeMap::from([
+            ("policy".to_string(), policy_hash.clone()),
+            (
+                "predicates".to_string(),
+                crate::kitchen::tasks::PREDICATES_VERSION.to_string(),
+            ),
+        ]);
         let (monitor, trigger) = if needs_monitor {
             let m = assets::load_monitor(paths)?;
+            provenance.extend(m.provenance());
             let trigger = match mode {
                 ExecutionMode::Periodic => Trigger::Shadow,
                 // shadow runs log risk; with a calibration they also log would-be alarms
                 ExecutionMode::Shadow if !paths.calibration().exists() => Trigger::Shadow,
                 _ => {
                     let expected = assets::provenance(&policy_hash, &m, &settings.hash());
-                    Trigger::Conformal(assets::load_calibration(paths, &expected)?)
+                    let c = assets::load_calibration(paths, &expected)?;
+                    provenance.insert(
+                        "calibration".to_string(),
+                        checkvla_nn::content_hash(&std::fs::read(paths.calibration())?),
+                    );
+                    Trigger::Conformal(c)
                 }
             };
             (Some(m), trigger)
@@ -136,6 +154,7 @@ impl Models {
             (None, Trigger::Shadow)
         };
         Ok(Models {
+            provenance,
             policy_weights: PolicyWeights::new(policy.clone())?,
             policy,
             runtime: settings.policy.runtime(),
@@ -399,7 +418,17 @@ pub fn run(args: &RunArgs, settings: &Settings) -> Result<(Vec<EpisodeResult>, R
     let cache = WorldCache::default();
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        std::fs::write(dir.join("config.toml"), crate::config::to_toml(settings)?)?;
+        let config = crate::config::to_toml(settings)?;
+        let identity = serde_json::json!({
+            "command": "run",
+            "task": args.task,
+            "mode": mode_name(args.mode),
+            "specs": serde_json::to_value(&specs)?,
+            "settings": settings.hash(),
+            "models": models.provenance,
+        });
+        super::batch::claim_results(&dir.join("episodes.jsonl"), &identity, &config)?;
+        std::fs::write(dir.join("config.toml"), config)?;
     }
     let results_path = args.out.as_ref().map(|d| d.join("episodes.jsonl"));
     let jobs: Vec<u64> = (0..specs.len() as u64).collect();
