@@ -930,6 +930,14 @@ fn run(cli: Cli) -> Result<()> {
             )?;
             let (make_policy, make_monitor) = factories(&models)?;
             std::fs::create_dir_all(&out)?;
+            claim_paired_results(
+                &out.join("episodes.jsonl"),
+                "compare",
+                &units,
+                serde_json::to_value(compare::CompareOptions::default())?,
+                &settings,
+                &models,
+            )?;
             let c = compare::run_kitchen_comparison(
                 &units,
                 &compare::CompareOptions::default(),
@@ -967,6 +975,14 @@ fn run(cli: Cli) -> Result<()> {
             )?;
             let (make_policy, make_monitor) = factories(&models)?;
             std::fs::create_dir_all(&out)?;
+            claim_paired_results(
+                &out.join("branches.jsonl"),
+                "sweep-latency",
+                &units,
+                serde_json::to_value(paired::BranchStudyOptions::latency_sweep(&d_lats))?,
+                &settings,
+                &models,
+            )?;
             let study = paired::run_kitchen_branch_study(
                 &units,
                 &paired::BranchStudyOptions::latency_sweep(&d_lats),
@@ -1174,6 +1190,31 @@ fn factories(
 
 /// The checkpoints and the paired units (test-split kitchens that host the first task) of a
 /// `compare` or `sweep-latency` run.
+/// Record what a paired study's rows depend on beside its results file and refuse to resume
+/// one made under another (`batch::claim_results`): the units, the study's options, the
+/// settings and the checkpoints.
+fn claim_paired_results(
+    results: &std::path::Path,
+    command: &str,
+    units: &[checkvla::experiments::compare::PairedSpec],
+    options: serde_json::Value,
+    settings: &checkvla::settings::Settings,
+    models: &checkvla::experiments::run::Models,
+) -> Result<()> {
+    let identity = serde_json::json!({
+        "command": command,
+        "units": units,
+        "options": options,
+        "settings": settings.hash(),
+        "models": models.provenance,
+    });
+    checkvla::experiments::batch::claim_results(
+        results,
+        &identity,
+        &checkvla::config::to_toml(settings)?,
+    )
+}
+
 fn paired_units(
     model: &ModelArgs,
     settings: &checkvla::settings::Settings,

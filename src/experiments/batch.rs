@@ -261,6 +261,40 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_results_file_resumes_only_under_the_run_record_it_was_made_with() {
+        let dir = std::env::temp_dir().join(format!("checkvla-claim-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let results = dir.join("rows.jsonl");
+        let id = serde_json::json!({"mode": "open-loop", "models": {"policy": "a"}});
+        // a new file: claimed, and the record written beside it
+        claim_results(&results, &id, "cfg").unwrap();
+        assert!(dir.join("rows.run.json").exists());
+        std::fs::write(&results, "{\"job\":0,\"result\":1}\n").unwrap();
+        claim_results(&results, &id, "cfg").unwrap();
+        let other = serde_json::json!({"mode": "checkvla", "models": {"policy": "b"}});
+        let e = claim_results(&results, &other, "cfg")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("mode: kept \"open-loop\", this run \"checkvla\"")
+                && e.contains("models.policy: kept \"a\", this run \"b\""),
+            "{e}"
+        );
+        // rows without a record: only under the configuration beside them
+        std::fs::remove_file(dir.join("rows.run.json")).unwrap();
+        assert!(claim_results(&results, &id, "cfg")
+            .unwrap_err()
+            .to_string()
+            .contains("without a run record"));
+        std::fs::write(dir.join("config.toml"), "cfg").unwrap();
+        claim_results(&results, &id, "other cfg").unwrap_err();
+        claim_results(&results, &id, "cfg").unwrap();
+        assert!(dir.join("rows.run.json").exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn results_do_not_depend_on_the_thread_count_and_runs_resume() {
         let jobs: Vec<u64> = (0..40).collect();
         let f = |j: u64| -> Result<u64> { Ok(j * j + 1) };
