@@ -208,27 +208,18 @@ pub fn demonstrate(
                 .iter()
                 .any(|k| env.articulation(k) >= crate::kitchen::tasks::OPEN_AT_LEAST)
         };
-        while !turned(&env) && finishing < KNOB_FINISH_MAX_TICKS {
-            let obs = env.observe();
-            let a = expert.act_past_success(&env);
-            if !env.step_past_end(&a)? {
-                break;
-            }
-            observations.push(obs);
-            actions.push(a.to_vec());
+        while !turned(&env)
+            && finishing < KNOB_FINISH_MAX_TICKS
+            && record_past_success(&mut env, &mut expert, &mut observations, &mut actions)?
+        {
             finishing += 1;
         }
     }
     let success_tick = (cfg.continue_ticks > 0 || finishing > 0).then_some(n);
     for _ in 0..cfg.continue_ticks {
-        let obs = env.observe();
-        let a = expert.act_past_success(&env);
-        if !env.step_past_end(&a)? {
-            // diverged while finishing: keep what was recorded before
+        if !record_past_success(&mut env, &mut expert, &mut observations, &mut actions)? {
             break;
         }
-        observations.push(obs);
-        actions.push(a.to_vec());
     }
     Ok((
         Some(Trajectory {
@@ -246,6 +237,24 @@ pub fn demonstrate(
         }),
         ticks,
     ))
+}
+
+/// One tick past the task's success: the expert finishes its routine and the tick is recorded.
+/// False (nothing recorded) when the physics diverged, so what was recorded before is kept.
+fn record_past_success(
+    env: &mut KitchenEnv,
+    expert: &mut Expert,
+    observations: &mut Vec<checkvla_obs::Observation>,
+    actions: &mut Vec<Vec<f32>>,
+) -> Result<bool> {
+    let obs = env.observe();
+    let a = expert.act_past_success(env);
+    if !env.step_past_end(&a)? {
+        return Ok(false);
+    }
+    observations.push(obs);
+    actions.push(a.to_vec());
+    Ok(true)
 }
 
 /// The most ticks a demonstration that ends on a knob records after the success to finish

@@ -103,12 +103,14 @@ pub fn complete_monitor(
         variant: cfg.variant,
     };
     let held: Vec<Trajectory> = heldout.iter().filter(|t| t.success).cloned().collect();
-    let span_source = if held.is_empty() {
-        nominal_successes(train)?
+    let fallback;
+    let span_source: &[Trajectory] = if held.is_empty() {
+        fallback = nominal_successes(train)?;
+        &fallback
     } else {
-        held.clone()
+        &held
     };
-    models.span_stats = Some(fit_span_stats(&models, &span_source)?);
+    models.span_stats = Some(fit_span_stats(&models, span_source)?);
     let episodes = risk_episodes(&models, train, memory, &cfg.risk_head.onset)?;
     let mut risk_cfg = cfg.risk_head.clone();
     risk_cfg.model.memory_dim = memory
