@@ -40,6 +40,16 @@ pub struct PolicySampling {
     /// robot, instead of on each position's command (`PolicyRuntimeConfig::
     /// guidance_on_positions`); false: the paper's mix. Measured in README "Policy sampling".
     pub guidance_on_positions: bool,
+    /// classifier-free guidance on the scene (`PolicyRuntimeConfig::scene_guidance`): each
+    /// velocity is v_u + w (v_c − v_u), the scene-free field v_u extrapolated through the
+    /// observed one; needs a policy trained with `[policy.model] scene_dropout`. 1: off.
+    /// Left out of the serialised settings (and so of their hash) when 1.
+    #[serde(skip_serializing_if = "is_one")]
+    pub scene_guidance: f32,
+}
+
+fn is_one(x: &f32) -> bool {
+    *x == 1.0
 }
 
 impl Default for PolicySampling {
@@ -49,6 +59,7 @@ impl Default for PolicySampling {
             noise_scale: 1.0,
             mobility_smoothing_ticks: 1,
             guidance_on_positions: false,
+            scene_guidance: 1.0,
         }
     }
 }
@@ -60,6 +71,13 @@ impl PolicySampling {
                 "policy.noise_scale = {} is not a noise scale: use a finite value >= 0 (1: the \
                  flow model's own distribution)",
                 self.noise_scale
+            );
+        }
+        if !(self.scene_guidance.is_finite() && self.scene_guidance >= 0.0) {
+            anyhow::bail!(
+                "policy.scene_guidance = {} is not a guidance scale: use a finite value >= 0 \
+                 (1: off; above 1 strengthens what the scene changes in a chunk)",
+                self.scene_guidance
             );
         }
         if self.mobility_smoothing_ticks % 2 == 0 || self.mobility_smoothing_ticks > 49 {
@@ -80,6 +98,7 @@ impl PolicySampling {
             noise_scale: self.noise_scale,
             mobility_smoothing_ticks: self.mobility_smoothing_ticks,
             guidance_on_positions: self.guidance_on_positions,
+            scene_guidance: self.scene_guidance,
             ..Default::default()
         }
     }
@@ -142,5 +161,22 @@ mod tests {
             assert!(e.contains("policy.noise_scale"), "{e}");
         }
         assert!(Settings::load(None, &["policy.noise_scale=0.5".into()]).is_ok());
+    }
+
+    #[test]
+    fn scene_guidance_is_checked_by_name_and_left_out_of_the_hash_when_off() {
+        for bad in ["-1", "nan", "inf"] {
+            let e = Settings::load(None, &[format!("policy.scene_guidance={bad}")])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("policy.scene_guidance"), "{e}");
+        }
+        let on = Settings::load(None, &["policy.scene_guidance=1.5".into()]).unwrap();
+        assert_eq!(on.policy.runtime().scene_guidance, 1.5);
+        // off, the settings (and so every earlier run record's hash) are as before the key
+        let off = Settings::load(None, &["policy.scene_guidance=1".into()]).unwrap();
+        assert!(!toml::to_string(&off).unwrap().contains("scene_guidance"));
+        assert_eq!(off.hash(), Settings::default().hash());
+        assert_ne!(on.hash(), off.hash());
     }
 }

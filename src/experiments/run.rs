@@ -153,11 +153,16 @@ impl Models {
         } else {
             (None, Trigger::Shadow)
         };
+        let policy_weights = PolicyWeights::new(policy.clone())?;
+        let runtime = settings.policy.runtime();
+        policy_weights.check_runtime(&runtime).map_err(|e| {
+            anyhow::anyhow!("policy.scene_guidance = {}: {e}", runtime.scene_guidance)
+        })?;
         Ok(Models {
             provenance,
-            policy_weights: PolicyWeights::new(policy.clone())?,
+            policy_weights,
             policy,
-            runtime: settings.policy.runtime(),
+            runtime,
             monitor,
             trigger,
         })

@@ -184,6 +184,15 @@ pub struct PolicyConfig {
     /// config when empty.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub hand_anchor_place: Vec<String>,
+    /// Probability that a training sample is shown without its scene: no entity tokens and
+    /// an empty keyframe bank, the instruction, proprioception and odometry kept. The network
+    /// then also learns the scene-free chunk of each prompt, the unconditional branch that
+    /// classifier-free guidance (`PolicyRuntimeConfig::scene_guidance`) extrapolates away
+    /// from. A training setting recorded here because it decides what the checkpoint can do:
+    /// a runtime scene guidance other than 1 is refused on a checkpoint trained with 0. 0 (the
+    /// default): never. Left out of the serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero_f32")]
+    pub scene_dropout: f32,
 }
 
 /// Least relevance to the subtask prompt of a mobility anchor's fixture part
@@ -326,6 +335,7 @@ impl Default for PolicyConfig {
             hand_anchor_wait_drive: false,
             hand_anchor_torso: false,
             hand_anchor_place: Vec::new(),
+            scene_dropout: 0.0,
         }
     }
 }
@@ -542,6 +552,12 @@ impl PolicyConfig {
             if list.iter().any(|c| c.trim().is_empty() || c.trim() != c) {
                 return bad(field, why);
             }
+        }
+        if !(0.0..1.0).contains(&self.scene_dropout) {
+            return bad(
+                "scene_dropout",
+                "must lie in [0, 1): the share of training samples shown without their scene (e.g. 0.1)",
+            );
         }
         if self.mobility_anchor_place && self.mobility_anchor_m <= 0.0 {
             return bad(

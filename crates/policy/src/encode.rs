@@ -33,6 +33,20 @@ pub struct ObsInputs {
     pub n_entities: usize,
 }
 
+impl ObsInputs {
+    /// The same inputs without their scene, as `PolicyConfig::scene_dropout` trains and scene
+    /// guidance samples: no entity tokens, and the proprio vector's scene-derived tail (the
+    /// target slots and the range scan, everything after `cfg.proprio_dim`) zeroed. The
+    /// instruction, the robot's own state and its odometry stay.
+    pub fn drop_scene(&mut self, cfg: &PolicyConfig) {
+        self.entities.clear();
+        self.n_entities = 0;
+        if let Some(tail) = self.proprio.get_mut(cfg.proprio_dim..) {
+            tail.fill(0.0);
+        }
+    }
+}
+
 /// Position coordinates with Fourier features (`PolicyConfig::position_frequencies`): the
 /// position in the base frame and the offset from the end effector.
 pub const FOURIER_COORDS: usize = 6;

@@ -1229,6 +1229,7 @@ pub(crate) mod tests {
             target_slots: 0,
             near_field_scales_m: Vec::new(),
             host_frame: false,
+            scene_dropout: 0.0,
         }
     }
 

@@ -55,6 +55,14 @@ pub struct PolicyRuntimeConfig {
     /// Channels the flow model already sees as sums (`cumulative_channels`) and the gripper's
     /// opening target are mixed as they are either way.
     pub guidance_on_positions: bool,
+    /// Classifier-free guidance on the scene, w: every velocity the sampler reads is
+    /// v_u + w (v_c − v_u), v_c under the observation and v_u under the same observation
+    /// without its scene (`ObsInputs::drop_scene`, an empty bank), so w > 1 strengthens what
+    /// the scene changes in a chunk: where the handle or the object stands. Needs a checkpoint
+    /// trained with `PolicyConfig::scene_dropout` > 0 (others are refused) and costs a second
+    /// prefix and a second expert pass per Euler step. 1 (the default): off, the policy's own
+    /// field, bit for bit.
+    pub scene_guidance: f32,
 }
 
 impl Default for PolicyRuntimeConfig {
@@ -68,7 +76,14 @@ impl Default for PolicyRuntimeConfig {
             noise_scale: 1.0,
             mobility_smoothing_ticks: 1,
             guidance_on_positions: false,
+            scene_guidance: 1.0,
         }
+    }
+}
+
+impl PolicyRuntimeConfig {
+    fn scene_guided(&self) -> bool {
+        self.scene_guidance != 1.0
     }
 }
 
@@ -162,6 +177,70 @@ struct ExpertField<'a> {
     prefix: &'a PrefixActs<f32>,
     expert: &'a mut ExpertActs<f32>,
     proprio: &'a [f32],
+    /// scene guidance: the scene-free branch the field extrapolates away from
+    uncond: Option<Unconditional<'a>>,
+}
+
+/// The scene-free branch of a scene-guided field (`PolicyRuntimeConfig::scene_guidance`).
+struct Unconditional<'a> {
+    prefix: &'a PrefixActs<f32>,
+    expert: &'a mut ExpertActs<f32>,
+    proprio: &'a [f32],
+    w: f32,
+    scratch: Vec<Vec<f32>>,
+}
+
+impl<'a> Unconditional<'a> {
+    fn new(
+        prefix: &'a PrefixActs<f32>,
+        expert: &'a mut ExpertActs<f32>,
+        proprio: &'a [f32],
+        w: f32,
+    ) -> Self {
+        Self {
+            prefix,
+            expert,
+            proprio,
+            w,
+            scratch: Vec::new(),
+        }
+    }
+
+    /// The branch when all its parts are there (scene guidance on), else none.
+    fn of(
+        expert: Option<&'a mut ExpertActs<f32>>,
+        prefix: Option<&'a PrefixActs<f32>>,
+        proprio: Option<&'a [f32]>,
+        w: f32,
+    ) -> Option<Self> {
+        match (expert, prefix, proprio) {
+            (Some(e), Some(p), Some(q)) => Some(Self::new(p, e, q, w)),
+            _ => None,
+        }
+    }
+
+    /// vs ← v_u + w (vs − v_u), v_u the scene-free velocities of the same states.
+    fn guide(
+        &mut self,
+        model: &PolicyModel,
+        p: &Params<'_, f32>,
+        ys: &[&[f32]],
+        u: f32,
+        vs: &mut [&mut [f32]],
+    ) {
+        self.scratch.resize_with(ys.len(), Vec::new);
+        for (sc, v) in self.scratch.iter_mut().zip(vs.iter()) {
+            sc.resize(v.len(), 0.0);
+        }
+        let mut outs: Vec<&mut [f32]> = self.scratch.iter_mut().map(|s| &mut s[..]).collect();
+        model.expert_forward_batch(p, self.prefix, self.expert, self.proprio, ys, u, &mut outs);
+        let w = self.w;
+        for (v, vu) in vs.iter_mut().zip(&self.scratch) {
+            for (a, b) in v.iter_mut().zip(vu) {
+                *a = b + w * (*a - b);
+            }
+        }
+    }
 }
 
 impl<'a> ExpertField<'a> {
@@ -178,7 +257,13 @@ impl<'a> ExpertField<'a> {
             prefix,
             expert,
             proprio,
+            uncond: None,
         }
+    }
+
+    fn with_uncond(mut self, uncond: Option<Unconditional<'a>>) -> Self {
+        self.uncond = uncond;
+        self
     }
 }
 
@@ -186,6 +271,9 @@ impl VelocityField for ExpertField<'_> {
     fn velocity(&mut self, y: &[f32], u: f32, v: &mut [f32]) {
         self.model
             .expert_forward(self.p, self.prefix, self.expert, self.proprio, y, u, v);
+        if let Some(un) = &mut self.uncond {
+            un.guide(self.model, self.p, &[y], u, &mut [v]);
+        }
     }
 }
 
@@ -193,6 +281,9 @@ impl BatchVelocityField for ExpertField<'_> {
     fn velocities(&mut self, ys: &[&[f32]], u: f32, vs: &mut [&mut [f32]]) {
         self.model
             .expert_forward_batch(self.p, self.prefix, self.expert, self.proprio, ys, u, vs);
+        if let Some(un) = &mut self.uncond {
+            un.guide(self.model, self.p, ys, u, vs);
+        }
     }
 }
 
@@ -243,6 +334,25 @@ pub struct PolicyWeights {
 }
 
 impl PolicyWeights {
+    /// Whether these weights can run under `runtime`: scene guidance needs a checkpoint
+    /// trained with scene dropout.
+    pub fn check_runtime(&self, runtime: &PolicyRuntimeConfig) -> Result<(), PolicyError> {
+        let w = runtime.scene_guidance;
+        if !w.is_finite() || w < 0.0 {
+            return Err(PolicyError::InvalidConfig {
+                field: "scene_guidance",
+                why: "must be a finite scale of at least 0 (1: off)",
+            });
+        }
+        if runtime.scene_guided() && self.model.cfg.scene_dropout <= 0.0 {
+            return Err(PolicyError::InvalidConfig {
+                field: "scene_guidance",
+                why: "needs a policy trained with [policy.model] scene_dropout > 0, which this checkpoint was not (it never saw a scene-free input): use 1 or retrain",
+            });
+        }
+        Ok(())
+    }
+
     pub fn new(ckpt: PolicyCheckpoint) -> Result<Self, PolicyError> {
         Ok(Self {
             model: Arc::new(ckpt.model()?),
@@ -264,12 +374,18 @@ pub struct CheckVlaPolicy {
     /// Expert caches of the consensus draws: two halves, each integrated as one batch, on two
     /// threads (empty when there is a single draw).
     halves: Vec<ExpertActs<f32>>,
+    /// Scene guidance's scene-free branch: its prefix and single-draw caches, and its halves
+    /// (`None` and empty when the guidance is off).
+    uncond_acts: Option<ModelActs<f32>>,
+    uncond_halves: Vec<ExpertActs<f32>>,
     last_scores: Option<PolicyScores>,
 }
 
 impl CheckVlaPolicy {
     pub fn new(ckpt: PolicyCheckpoint, runtime: PolicyRuntimeConfig) -> Result<Self, PolicyError> {
-        Ok(Self::from_weights(&PolicyWeights::new(ckpt)?, runtime))
+        let w = PolicyWeights::new(ckpt)?;
+        w.check_runtime(&runtime)?;
+        Ok(Self::from_weights(&w, runtime))
     }
 
     /// A policy (with its own caches) on shared weights.
@@ -278,17 +394,27 @@ impl CheckVlaPolicy {
         // the parameters are fixed from here on: the flow-time conditioning can be memoised
         acts.expert.time_memo = crate::model::TimeMemo::on();
         let k = runtime.consensus_samples.max(1);
-        let halves = if k == 1 {
-            Vec::new()
+        let make_halves = || -> Vec<ExpertActs<f32>> {
+            if k == 1 {
+                Vec::new()
+            } else {
+                [k.div_ceil(2), k / 2]
+                    .into_iter()
+                    .map(|b| {
+                        let mut ea = w.model.expert_acts(w.model.max_prefix_tokens(), b);
+                        ea.time_memo = crate::model::TimeMemo::on();
+                        ea
+                    })
+                    .collect()
+            }
+        };
+        let halves = make_halves();
+        let (uncond_acts, uncond_halves) = if runtime.scene_guided() {
+            let mut ua = w.model.acts(runtime.max_bank_tokens);
+            ua.expert.time_memo = crate::model::TimeMemo::on();
+            (Some(ua), make_halves())
         } else {
-            [k.div_ceil(2), k / 2]
-                .into_iter()
-                .map(|b| {
-                    let mut ea = w.model.expert_acts(w.model.max_prefix_tokens(), b);
-                    ea.time_memo = crate::model::TimeMemo::on();
-                    ea
-                })
-                .collect()
+            (None, Vec::new())
         };
         Self {
             model: Arc::clone(&w.model),
@@ -298,6 +424,8 @@ impl CheckVlaPolicy {
             runtime,
             acts,
             halves,
+            uncond_acts,
+            uncond_halves,
             last_scores: None,
         }
     }
@@ -381,6 +509,24 @@ impl CheckVlaPolicy {
         let p = self.store.params();
         self.model
             .prefix_forward(&p, &mut self.acts.prefix, &inputs, bank)?;
+        if self.runtime.scene_guided() && self.model.cfg.scene_dropout <= 0.0 {
+            return Err(PolicyError::InvalidConfig {
+                field: "scene_guidance",
+                why: "needs a policy trained with [policy.model] scene_dropout > 0",
+            });
+        }
+        // scene guidance: the same observation without its scene, and no bank
+        let uncond_inputs = match &mut self.uncond_acts {
+            Some(ua) => {
+                let mut ui = inputs.clone();
+                ui.drop_scene(cfg);
+                self.model
+                    .prefix_forward(&p, &mut ua.prefix, &ui, &BankTokens::empty())?;
+                Some(ui)
+            }
+            None => None,
+        };
+        let w_scene = self.runtime.scene_guidance;
         let mut reference = req.reference.to_vec();
         if reference.iter().any(|x| !x.is_finite()) || req.weights.iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::NonFinite {
@@ -427,8 +573,20 @@ impl CheckVlaPolicy {
         let ModelActs { prefix, expert, .. } = &mut self.acts;
         let (model, prefix, proprio) = (&self.model, &*prefix, &inputs.proprio[..]);
         let (guidance, sampler) = (&guidance, &sampler);
+        let (mut uncond_single, uncond_prefix) = match &mut self.uncond_acts {
+            Some(ModelActs { prefix, expert, .. }) => (Some(expert), Some(&*prefix)),
+            None => (None, None),
+        };
+        let uncond_proprio = uncond_inputs.as_ref().map(|i| &i.proprio[..]);
         let mut candidates = if k == 1 {
-            let mut field = ExpertField::new(model, &p, prefix, expert, proprio);
+            let mut field = ExpertField::new(model, &p, prefix, expert, proprio).with_uncond(
+                Unconditional::of(
+                    uncond_single.as_deref_mut(),
+                    uncond_prefix,
+                    uncond_proprio,
+                    w_scene,
+                ),
+            );
             vec![integrate(
                 &mut field,
                 &main_noise[0],
@@ -441,8 +599,12 @@ impl CheckVlaPolicy {
         } else {
             // the consensus draws in two batches on two threads (each draw depends only on
             // its own noise, so the result is the same on any thread count)
-            let run = |ea: &mut ExpertActs<f32>, noises: &[Vec<f32>]| {
-                let mut field = ExpertField::new(model, &p, prefix, ea, proprio);
+            let run = |ea: &mut ExpertActs<f32>,
+                       eu: Option<&mut ExpertActs<f32>>,
+                       noises: &[Vec<f32>]| {
+                let mut field = ExpertField::new(model, &p, prefix, ea, proprio).with_uncond(
+                    Unconditional::of(eu, uncond_prefix, uncond_proprio, w_scene),
+                );
                 let noises: Vec<&[f32]> = noises.iter().map(|z| &z[..]).collect();
                 integrate_batch(&mut field, &noises, h, m, guidance, sampler, None)
             };
@@ -450,12 +612,18 @@ impl CheckVlaPolicy {
             let [ea, eb] = &mut self.halves[..] else {
                 unreachable!("two halves for several draws")
             };
-            let (a, b) = rayon::join(|| run(ea, first), || run(eb, second));
+            let (ua, ub) = match &mut self.uncond_halves[..] {
+                [ua, ub] => (Some(ua), Some(ub)),
+                _ => (None, None),
+            };
+            let (a, b) = rayon::join(|| run(ea, ua, first), || run(eb, ub, second));
             let mut candidates = a?;
             candidates.extend(b?);
             candidates
         };
-        let mut field = ExpertField::new(model, &p, prefix, expert, proprio);
+        let mut field = ExpertField::new(model, &p, prefix, expert, proprio).with_uncond(
+            Unconditional::of(uncond_single, uncond_prefix, uncond_proprio, w_scene),
+        );
         let mut samples = Vec::with_capacity(extra);
         let mut paths = Vec::with_capacity(extra);
         for n in &extra_noise {

@@ -323,6 +323,8 @@ struct Sample {
     tick: usize,
     bank: usize,
     flows: Vec<Flow>,
+    /// shown without its scene (`PolicyConfig::scene_dropout`)
+    drop_scene: bool,
 }
 
 /// One flow-matching draw of a sample.
@@ -516,7 +518,13 @@ pub fn train_policy_resumable(
     };
     let (normalizer, norm_actions) = match init {
         Some(i) => {
-            if i.config != *mc {
+            // scene dropout changes what is trained, not the network: a checkpoint may be
+            // fine-tuned with or without it
+            let same_network = crate::config::PolicyConfig {
+                scene_dropout: mc.scene_dropout,
+                ..i.config.clone()
+            } == *mc;
+            if !same_network {
                 return Err(PolicyError::Data(format!(
                     "the initial checkpoint's model configuration differs from the training configuration: {:?} vs {:?}",
                     i.config, mc
@@ -544,6 +552,7 @@ pub fn train_policy_resumable(
         Some(i) => {
             let mut c = i.clone();
             c.normalizer = normalizer.clone();
+            c.config = mc.clone();
             c
         }
         None => PolicyCheckpoint::init(mc, normalizer.clone(), rng)?,
@@ -698,11 +707,14 @@ pub fn train_policy_resumable(
                     }
                 })
                 .collect();
+            // drawn only when on, so that without it the stream is the same as before
+            let drop_scene = mc.scene_dropout > 0.0 && rng.gen_bool(mc.scene_dropout as f64);
             samples.push(Sample {
                 traj,
                 tick,
                 bank: wanted[traj].len(),
                 flows,
+                drop_scene,
             });
             wanted[traj].push(tick as u64);
         }
@@ -739,7 +751,14 @@ pub fn train_policy_resumable(
                         for s in group {
                             let d = &demos[s.traj];
                             let obs = &d.observations[s.tick];
-                            let inputs = encode_observation(mc, obs)?;
+                            let mut inputs = encode_observation(mc, obs)?;
+                            let empty = BankTokens::empty();
+                            let bank = if s.drop_scene {
+                                inputs.drop_scene(mc);
+                                &empty
+                            } else {
+                                &banks[s.traj][s.bank]
+                            };
                             let mut target = chunk_target(&norm_actions[s.traj], s.tick, h, m);
                             normalizer.to_model(&mut target, chunk_anchor(mc, obs));
                             let fts: Vec<FlowTarget> = s
@@ -758,7 +777,7 @@ pub fn train_policy_resumable(
                                 Some(&mut g),
                                 &mut a,
                                 &inputs,
-                                &banks[s.traj][s.bank],
+                                bank,
                                 &fts,
                             )?;
                         }

@@ -260,6 +260,30 @@ fn trained_policy_learns_and_beats_the_mean_action_baseline_on_held_out_demos() 
     );
 }
 
+/// A training run of these tests' size on two threads (the model to be filled in).
+fn short_training(
+    steps: usize,
+    batch_size: usize,
+    refresh_every_steps: usize,
+    warmup_steps: usize,
+) -> PolicyTrainConfig {
+    PolicyTrainConfig {
+        steps,
+        batch_size,
+        refresh_every_steps,
+        warmup_steps,
+        optimizer: test_optimizer(),
+        threads: 2,
+        ..Default::default()
+    }
+}
+
+/// The mean training loss of the first and of the last 20 steps.
+fn loss_at_both_ends(hist: &[f64]) -> (f64, f64) {
+    let mean = |h: &[f64]| h.iter().sum::<f64>() / h.len() as f64;
+    (mean(&hist[..20]), mean(&hist[hist.len() - 20..]))
+}
+
 fn train_and_check_against_the_mean_action(
     cumulative: &[usize],
     prediction: Prediction,
@@ -286,18 +310,11 @@ fn train_and_check_against_the_mean_action(
             ..small_config(0)
         },
         loss_weighting,
-        steps: 1000,
-        batch_size: 16,
-        refresh_every_steps: 250,
-        warmup_steps: 30,
-        optimizer: test_optimizer(),
-        threads: 2,
-        ..Default::default()
+        ..short_training(1000, 16, 250, 30)
     };
     let (ckpt, hist) =
         train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
-    let head: f64 = hist[..20].iter().sum::<f64>() / 20.0;
-    let tail: f64 = hist[hist.len() - 20..].iter().sum::<f64>() / 20.0;
+    let (head, tail) = loss_at_both_ends(&hist);
     assert!(
         tail < 0.5 * head,
         "flow loss should fall substantially: {head:.3} -> {tail:.3}"
@@ -1301,5 +1318,154 @@ fn the_policy_reads_an_entity_position_that_only_the_entity_tokens_carry() {
     assert!(
         gain > 0.5,
         "moving the apple should move the action: gain {gain:.2}"
+    );
+}
+
+#[test]
+fn scene_guidance_needs_a_checkpoint_trained_with_scene_dropout() {
+    let rt = |w: f32| PolicyRuntimeConfig {
+        detector_samples: 0,
+        scene_guidance: w,
+        ..Default::default()
+    };
+    let plain = random_policy_ckpt(&[]);
+    let msg = CheckVlaPolicy::new(plain.clone(), rt(2.0))
+        .err()
+        .expect("a scene guidance other than 1 on a checkpoint without scene dropout")
+        .to_string();
+    assert!(
+        msg.contains("scene_guidance") && msg.contains("scene_dropout"),
+        "{msg}"
+    );
+    for bad in [f32::NAN, -1.0] {
+        let mut c = plain.clone();
+        c.config.scene_dropout = 0.2;
+        assert!(CheckVlaPolicy::new(c, rt(bad)).is_err(), "scale {bad}");
+    }
+    // 1 is off, whatever the checkpoint
+    assert!(CheckVlaPolicy::new(plain, rt(1.0)).is_ok());
+}
+
+#[test]
+fn scene_guidance_zero_samples_the_scene_free_flow_and_one_is_the_plain_policy() {
+    // any weights: at w = 0 the field is the scene-free branch alone, so moving the entities
+    // leaves the chunk bit for bit; at w = 1 it is the policy's own field, bit for bit, and
+    // the entities matter; w = 2 extrapolates beyond it
+    let mut ckpt = random_policy_ckpt(&[]);
+    ckpt.config.scene_dropout = 0.2;
+    // the initialisation zeroes the blocks' residual gates, so the prefix would not reach the
+    // velocity at all: perturb every weight so that it does
+    let mut noise = ChaCha8Rng::seed_from_u64(77);
+    for v in ckpt.store.values_mut() {
+        *v += noise.gen_range(-0.05f32..0.05);
+    }
+    let rt = |w: f32, k: usize| PolicyRuntimeConfig {
+        detector_samples: 0,
+        consensus_samples: k,
+        scene_guidance: w,
+        ..Default::default()
+    };
+    let obs = synthetic_demo(6, 1).observations.remove(0);
+    let mut moved = obs.clone();
+    for e in &mut moved.entities {
+        e.p_in_base[0] += 0.3;
+        e.p_in_base[1] -= 0.2;
+    }
+    for k in [1, 3] {
+        let mut zero = CheckVlaPolicy::new(ckpt.clone(), rt(0.0, k)).unwrap();
+        let mut one = CheckVlaPolicy::new(ckpt.clone(), rt(1.0, k)).unwrap();
+        let mut two = CheckVlaPolicy::new(ckpt.clone(), rt(2.0, k)).unwrap();
+        let mut plain = CheckVlaPolicy::new(
+            PolicyCheckpoint {
+                config: PolicyConfig {
+                    scene_dropout: 0.0,
+                    ..ckpt.config.clone()
+                },
+                ..ckpt.clone()
+            },
+            rt(1.0, k),
+        )
+        .unwrap();
+        let bank = empty_bank(&zero);
+        let req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
+        let mut chunk = |p: &mut CheckVlaPolicy, o: &Observation| {
+            p.commit(o, &bank, &req, &mut ChaCha8Rng::seed_from_u64(5))
+                .unwrap()
+                .as_slice()
+                .to_vec()
+        };
+        assert_eq!(chunk(&mut zero, &obs), chunk(&mut zero, &moved), "K = {k}");
+        let c1 = chunk(&mut one, &obs);
+        assert_eq!(c1, chunk(&mut plain, &obs), "K = {k}");
+        assert_ne!(c1, chunk(&mut one, &moved), "K = {k}");
+        assert_ne!(c1, chunk(&mut zero, &obs), "K = {k}");
+        assert_ne!(c1, chunk(&mut two, &obs), "K = {k}");
+    }
+}
+
+#[test]
+fn a_policy_trained_with_scene_dropout_learns_and_its_scene_matters_more_under_guidance() {
+    // the apple's position decides the expert's action; the proprio copy of it is removed,
+    // so only the entity carries it
+    let demo = |seed| {
+        let mut d = synthetic_demo(seed, 40);
+        for o in &mut d.observations {
+            o.proprio.arm_q[..3].fill(0.0);
+        }
+        d
+    };
+    let demos: Vec<Trajectory> = (200..216).map(demo).collect();
+    let cfg = PolicyTrainConfig {
+        model: PolicyConfig {
+            scene_dropout: 0.3,
+            ..tiny_model()
+        },
+        ..short_training(400, 12, 200, 20)
+    };
+    let (ckpt, hist) =
+        train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
+    let (head, tail) = loss_at_both_ends(&hist);
+    assert!(
+        tail < 0.7 * head,
+        "flow loss should fall: {head:.3} -> {tail:.3}"
+    );
+    assert_eq!(ckpt.config.scene_dropout, 0.3, "the checkpoint records it");
+    // how far the first action moves when the apple moves, with and without guidance
+    let rt = |w: f32| PolicyRuntimeConfig {
+        detector_samples: 0,
+        noise_scale: 0.0,
+        scene_guidance: w,
+        ..Default::default()
+    };
+    let spread = |w: f32| -> f64 {
+        let mut p = CheckVlaPolicy::new(ckpt.clone(), rt(w)).unwrap();
+        let bank = empty_bank(&p);
+        let req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
+        let firsts: Vec<Vec<f32>> = (300..308)
+            .map(|s| {
+                let o = demo(s).observations.remove(0);
+                p.commit(&o, &bank, &req, &mut ChaCha8Rng::seed_from_u64(1))
+                    .unwrap()
+                    .as_slice()[..M]
+                    .to_vec()
+            })
+            .collect();
+        let mean: Vec<f64> = (0..M)
+            .map(|c| firsts.iter().map(|f| f[c] as f64).sum::<f64>() / firsts.len() as f64)
+            .collect();
+        firsts
+            .iter()
+            .map(|f| (0..M).map(|c| (f[c] as f64 - mean[c]).powi(2)).sum::<f64>())
+            .sum::<f64>()
+    };
+    let (s0, s1, s2) = (spread(0.0), spread(1.0), spread(2.0));
+    eprintln!("spread of the first action over 8 scenes: w=0 {s0:.4}, w=1 {s1:.4}, w=2 {s2:.4}");
+    assert!(
+        s0 < 1e-9,
+        "without the scene the chunk cannot follow it: {s0}"
+    );
+    assert!(
+        s1 > s0 && s2 > s1,
+        "guidance strengthens the scene's effect: {s1} -> {s2}"
     );
 }
