@@ -639,12 +639,29 @@ fn run(cli: Cli) -> Result<()> {
                 std::fs::create_dir_all(d)?;
             }
             let results = out.as_ref().map(|d| d.join("replays.jsonl"));
+            let seed = parse_seed(&seed)?;
+            if let Some(r) = &results {
+                // the replays' job ids are positions in the (task, kitchen) list, so every
+                // option that shapes it is part of what the rows depend on; the replays run
+                // the expert alone, with no checkpoint and no settings
+                let identity = serde_json::json!({
+                    "command": "perturb-study",
+                    "tasks": tasks.iter().map(|t| t.name).collect::<Vec<_>>(),
+                    "families": families.iter().map(|f| f.as_str()).collect::<Vec<_>>(),
+                    "severity": severity.as_str(),
+                    "episodes": episodes,
+                    "seed": seed,
+                    "split": format!("{split:?}"),
+                    "predicates": checkvla::kitchen::tasks::PREDICATES_VERSION,
+                });
+                checkvla::experiments::batch::claim_results(r, &identity, "")?;
+            }
             let (rows, summary) = perturbation_replays(
                 &tasks,
                 &families,
                 severity,
                 episodes,
-                parse_seed(&seed)?,
+                seed,
                 split,
                 results.as_deref(),
             )?;

@@ -26,6 +26,10 @@ fn bad_input_is_one_named_error_and_status_1() {
             &["config", "--set", "policy.mobility_smoothing_ticks=4"],
             &["policy.mobility_smoothing_ticks", "odd"],
         ),
+        (
+            &["config", "--set", "policy.scene_guidance=-1"],
+            &["policy.scene_guidance"],
+        ),
     ] {
         let out = checkvla().args(args).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
@@ -110,4 +114,61 @@ fn a_closed_stdout_ends_the_process_without_a_panic() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "{err}");
     assert_ne!(out.status.code(), Some(101), "{err}");
+}
+
+#[test]
+fn a_perturbation_study_resumes_only_under_the_options_it_was_made_with() {
+    let dir = std::env::temp_dir().join(format!("checkvla-perturb-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = dir.to_str().unwrap();
+    let study = |severity: &str| {
+        checkvla()
+            .args([
+                "perturb-study",
+                "--task",
+                "navigate-to-sink",
+                "--family",
+                "base-impulse",
+                "--episodes",
+                "1",
+                "--severity",
+                severity,
+                "--out",
+                out,
+            ])
+            .output()
+            .unwrap()
+    };
+    let first = study("medium");
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let rows = std::fs::read_to_string(dir.join("replays.jsonl")).unwrap();
+    assert!(!rows.is_empty());
+    assert!(dir.join("replays.run.json").exists());
+    // the same options resume (nothing to add), another severity is refused by name
+    let again = study("medium");
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.join("replays.jsonl")).unwrap(),
+        rows
+    );
+    let other = study("heavy");
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert_eq!(other.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("severity") && err.contains("another run"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.join("replays.jsonl")).unwrap(),
+        rows
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
