@@ -654,7 +654,9 @@ fn run(cli: Cli) -> Result<()> {
                     "split": format!("{split:?}"),
                     "predicates": checkvla::kitchen::tasks::PREDICATES_VERSION,
                 });
-                checkvla::experiments::batch::claim_results(r, &identity, "")?;
+                // no configuration file is written, so a folder without the record (made
+                // before it existed) is refused rather than resumed
+                checkvla::experiments::batch::claim_results(r, &identity, &identity.to_string())?;
             }
             let (rows, summary) = perturbation_replays(
                 &tasks,

@@ -170,5 +170,11 @@ fn a_perturbation_study_resumes_only_under_the_options_it_was_made_with() {
         std::fs::read_to_string(dir.join("replays.jsonl")).unwrap(),
         rows
     );
+    // rows without a record (a folder written before records) are not resumed either
+    std::fs::remove_file(dir.join("replays.run.json")).unwrap();
+    let old = study("medium");
+    let err = String::from_utf8_lossy(&old.stderr);
+    assert_eq!(old.status.code(), Some(1), "{err}");
+    assert!(err.contains("without a run record"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
