@@ -85,6 +85,25 @@ impl PolicyRuntimeConfig {
     fn scene_guided(&self) -> bool {
         self.scene_guidance != 1.0
     }
+
+    /// Scene guidance is a finite scale of at least 0, and other than 1 only on a policy
+    /// trained with scene dropout.
+    fn check_scene_guidance(&self, cfg: &crate::config::PolicyConfig) -> Result<(), PolicyError> {
+        let w = self.scene_guidance;
+        if !w.is_finite() || w < 0.0 {
+            return Err(PolicyError::InvalidConfig {
+                field: "scene_guidance",
+                why: "must be a finite scale of at least 0 (1: off)",
+            });
+        }
+        if self.scene_guided() && cfg.scene_dropout <= 0.0 {
+            return Err(PolicyError::InvalidConfig {
+                field: "scene_guidance",
+                why: "needs a policy trained with [policy.model] scene_dropout > 0, which this checkpoint was not (it never saw a scene-free input): use 1 or retrain",
+            });
+        }
+        Ok(())
+    }
 }
 
 /// A centred moving average of width `width` (odd; 1 or 0 leaves the chunk as it is) over the
@@ -337,20 +356,7 @@ impl PolicyWeights {
     /// Whether these weights can run under `runtime`: scene guidance needs a checkpoint
     /// trained with scene dropout.
     pub fn check_runtime(&self, runtime: &PolicyRuntimeConfig) -> Result<(), PolicyError> {
-        let w = runtime.scene_guidance;
-        if !w.is_finite() || w < 0.0 {
-            return Err(PolicyError::InvalidConfig {
-                field: "scene_guidance",
-                why: "must be a finite scale of at least 0 (1: off)",
-            });
-        }
-        if runtime.scene_guided() && self.model.cfg.scene_dropout <= 0.0 {
-            return Err(PolicyError::InvalidConfig {
-                field: "scene_guidance",
-                why: "needs a policy trained with [policy.model] scene_dropout > 0, which this checkpoint was not (it never saw a scene-free input): use 1 or retrain",
-            });
-        }
-        Ok(())
+        runtime.check_scene_guidance(&self.model.cfg)
     }
 
     pub fn new(ckpt: PolicyCheckpoint) -> Result<Self, PolicyError> {
@@ -506,15 +512,11 @@ impl CheckVlaPolicy {
         let (h, m) = (cfg.horizon, cfg.action_dim);
         let inputs = encode_observation(cfg, obs)?;
         let anchor = chunk_anchor(cfg, obs);
+        // a policy built by `from_weights` has not been checked yet
+        self.runtime.check_scene_guidance(cfg)?;
         let p = self.store.params();
         self.model
             .prefix_forward(&p, &mut self.acts.prefix, &inputs, bank)?;
-        if self.runtime.scene_guided() && self.model.cfg.scene_dropout <= 0.0 {
-            return Err(PolicyError::InvalidConfig {
-                field: "scene_guidance",
-                why: "needs a policy trained with [policy.model] scene_dropout > 0",
-            });
-        }
         // scene guidance: the same observation without its scene, and no bank
         let uncond_inputs = match &mut self.uncond_acts {
             Some(ua) => {

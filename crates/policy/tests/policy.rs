@@ -1388,7 +1388,7 @@ fn scene_guidance_zero_samples_the_scene_free_flow_and_one_is_the_plain_policy()
         .unwrap();
         let bank = empty_bank(&zero);
         let req = request(RequestKind::Fresh, vec![], 0, 0, vec![0.0; 50 * M]);
-        let mut chunk = |p: &mut CheckVlaPolicy, o: &Observation| {
+        let chunk = |p: &mut CheckVlaPolicy, o: &Observation| {
             p.commit(o, &bank, &req, &mut ChaCha8Rng::seed_from_u64(5))
                 .unwrap()
                 .as_slice()
