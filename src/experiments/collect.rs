@@ -456,13 +456,7 @@ mod tests {
             );
             assert!(d.actions.len() <= n + KNOB_FINISH_MAX_TICKS);
             assert_eq!(d.window_starts(), n);
-            let knob = |o: &checkvla_obs::Observation| {
-                o.entities
-                    .iter()
-                    .filter(|e| e.category == "stove knob")
-                    .map(|e| e.state)
-                    .fold(0.0f32, f32::max)
-            };
+            let knob = |o: &checkvla_obs::Observation| largest_state(o, "stove knob");
             let last = knob(d.observations.last().unwrap());
             assert!(
                 knob(&d.observations[n - 1]) < 0.9,
@@ -470,6 +464,15 @@ mod tests {
             );
             assert!(last > 0.9, "kitchen {k}: the turn stopped at {last}");
         }
+    }
+
+    /// The largest normalised state among the observed entities of `category` (0 if none).
+    fn largest_state(o: &checkvla_obs::Observation, category: &str) -> f32 {
+        o.entities
+            .iter()
+            .filter(|e| e.category == category)
+            .map(|e| e.state)
+            .fold(0.0f32, f32::max)
     }
 
     #[test]
@@ -519,13 +522,7 @@ mod tests {
                 }
                 _ => {
                     // the drawer goes on to its stop, past the 95 % of the predicate
-                    let drawer = |o: &checkvla_obs::Observation| {
-                        o.entities
-                            .iter()
-                            .filter(|e| e.category == "drawer handle")
-                            .map(|e| e.state)
-                            .fold(0.0f32, f32::max)
-                    };
+                    let drawer = |o: &checkvla_obs::Observation| largest_state(o, "drawer handle");
                     let (s0, s1) = (drawer(&b.observations[n]), drawer(last));
                     assert!(s1 > s0 && s1 > 0.97, "{name}: drawer {s0} -> {s1}");
                 }
