@@ -569,6 +569,13 @@ impl PolicyConfig {
     }
 }
 
+/// Default `PolicyTrainConfig::entity_dropout_keep_relevance`.
+pub const ENTITY_DROPOUT_KEEP_RELEVANCE: f32 = 0.15;
+
+fn is_default_keep_relevance(x: &f32) -> bool {
+    *x == ENTITY_DROPOUT_KEEP_RELEVANCE
+}
+
 /// A training run of [`crate::train::train_policy`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -623,6 +630,22 @@ pub struct PolicyTrainConfig {
     /// of the serialised config when 0.
     #[serde(skip_serializing_if = "is_zero_f32")]
     pub relabel_held_base_force_n: f32,
+    /// Probability with which a training sample loses each entity token whose relevance to the
+    /// language input (the larger of its cosines with the instruction and with the subtask
+    /// prompt, [`crate::encode::entity_relevance`]) is below `entity_dropout_keep_relevance`:
+    /// the distractors and the fixtures nobody named. The named object, its source and
+    /// destination and the part a subtask acts on stay, so a chunk still has what it needs,
+    /// while the kitchen around it changes from sample to sample and identifies the kitchen
+    /// less. Drawn per sample and token from the sample's own seed (thread count independent).
+    /// 0, the default, keeps every token; left out of the serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero_f64")]
+    pub entity_dropout: f64,
+    /// Least relevance of an entity token that `entity_dropout` never drops. With the hashed
+    /// text embedding a pick-and-place sentence gives its object, source and destination
+    /// 0.19-0.25 and a distractor object at most 0.04 (`examples/entity_relevance`). Left out
+    /// of the serialised config at its default.
+    #[serde(skip_serializing_if = "is_default_keep_relevance")]
+    pub entity_dropout_keep_relevance: f32,
     /// Worker threads for the per-sample forward/backward (results do not depend on it).
     pub threads: usize,
 }
@@ -707,6 +730,8 @@ impl Default for PolicyTrainConfig {
             flow_samples: 1,
             boundary_sample_prob: 0.0,
             relabel_held_base_force_n: 0.0,
+            entity_dropout: 0.0,
+            entity_dropout_keep_relevance: ENTITY_DROPOUT_KEEP_RELEVANCE,
             time_sampling: TimeSampling::Uniform,
             loss_weighting: LossWeighting::Uniform,
             threads: 2,

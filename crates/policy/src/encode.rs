@@ -45,6 +45,41 @@ impl ObsInputs {
             tail.fill(0.0);
         }
     }
+
+    /// Drops each entity token whose relevance to the language input ([`entity_relevance`] of
+    /// its row) is below `keep_relevance`, each with probability `p` drawn from `rng`, as
+    /// `PolicyTrainConfig::entity_dropout` trains. Tokens at or above it always stay. Returns
+    /// how many were dropped.
+    pub fn drop_entities(
+        &mut self,
+        cfg: &PolicyConfig,
+        p: f64,
+        keep_relevance: f32,
+        rng: &mut impl rand::Rng,
+    ) -> usize {
+        let ed = entity_dim(cfg);
+        let mut kept = Vec::with_capacity(self.entities.len());
+        for row in self.entities.chunks_exact(ed) {
+            if entity_relevance(row) < keep_relevance && rng.gen_bool(p) {
+                continue;
+            }
+            kept.extend_from_slice(row);
+        }
+        let dropped = self.n_entities - kept.len() / ed;
+        self.entities = kept;
+        self.n_entities -= dropped;
+        dropped
+    }
+}
+
+/// Column of an entity row holding its relevance to the instruction (the cosine between the
+/// hashed embeddings of its category and of the instruction); the subtask prompt's follows.
+pub const ENTITY_INSTRUCTION_RELEVANCE: usize = 14;
+
+/// The relevance of the entity whose row is `row` to the language input: the larger of its
+/// cosines with the instruction and with the subtask prompt.
+pub fn entity_relevance(row: &[f32]) -> f32 {
+    row[ENTITY_INSTRUCTION_RELEVANCE].max(row[ENTITY_INSTRUCTION_RELEVANCE + 1])
 }
 
 /// Position coordinates with Fourier features (`PolicyConfig::position_frequencies`): the
@@ -1430,5 +1465,93 @@ mod tests {
         assert!(!json.contains("host_frame"));
         let back: PolicyConfig = serde_json::from_str(&json).unwrap();
         assert!(!back.host_frame);
+    }
+
+    #[test]
+    fn entity_dropout_drops_only_unnamed_tokens_at_its_rate_and_reads_the_relevance_columns() {
+        use rand::SeedableRng;
+        let mut obs = hand_at_040_010_090(vec![
+            ent(EntityKind::Object, "cup"),
+            ent(EntityKind::FixturePart, "counter"),
+            ent(EntityKind::FixturePart, "sink"),
+            ent(EntityKind::Object, "plate"),
+            ent(EntityKind::FixturePart, "stove knob"),
+            ent(EntityKind::FixturePart, "microwave button"),
+        ]);
+        obs.instruction = "pick the cup from the counter and place it in the sink".into();
+        obs.subtask = obs.instruction.clone();
+        let cfg = PolicyConfig {
+            proprio_dim: obs.proprio.to_vec().len(),
+            text_dim: 256,
+            ..Default::default()
+        };
+        let x = encode_observation(&cfg, &obs).unwrap();
+        let ed = entity_dim(&cfg);
+        // the relevance read from a row is the cosine of its category with the language input
+        let (iv, sv) = (
+            text::embed_cached(&obs.instruction, cfg.text_dim),
+            text::embed_cached(&obs.subtask, cfg.text_dim),
+        );
+        let rel: Vec<f32> = x.entities.chunks_exact(ed).map(entity_relevance).collect();
+        for (e, &r) in obs.entities.iter().zip(&rel) {
+            let c = text::embed_cached(&e.category, cfg.text_dim);
+            assert_eq!(
+                r,
+                text::dot(&c, &iv).max(text::dot(&c, &sv)),
+                "{}",
+                e.category
+            );
+        }
+        let keep = crate::config::ENTITY_DROPOUT_KEEP_RELEVANCE;
+        let named: Vec<bool> = rel.iter().map(|&r| r >= keep).collect();
+        assert_eq!(
+            named,
+            [true, true, true, false, false, false],
+            "the object, its source and destination are named, the rest not: {rel:?}"
+        );
+        // over many draws: named tokens always stay, the others go at the rate asked for
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (mut dropped, draws) = ([0usize; 6], 2000);
+        for _ in 0..draws {
+            let mut y = x.clone();
+            let n = y.drop_entities(&cfg, 0.3, keep, &mut rng);
+            assert_eq!(y.n_entities, 6 - n);
+            assert_eq!(y.entities.len(), y.n_entities * ed);
+            let rows: Vec<&[f32]> = y.entities.chunks_exact(ed).collect();
+            for (i, r) in x.entities.chunks_exact(ed).enumerate() {
+                // rows are distinct (their categories differ), so presence identifies them
+                if !rows.contains(&r) {
+                    dropped[i] += 1;
+                }
+            }
+            // the kept rows keep their order
+            let order: Vec<usize> = rows
+                .iter()
+                .map(|r| x.entities.chunks_exact(ed).position(|q| q == *r).unwrap())
+                .collect();
+            assert!(order.windows(2).all(|w| w[0] < w[1]), "{order:?}");
+        }
+        for i in 0..6 {
+            let rate = dropped[i] as f64 / draws as f64;
+            if named[i] {
+                assert_eq!(dropped[i], 0, "{}", obs.entities[i].category);
+            } else {
+                assert!(
+                    (rate - 0.3).abs() < 0.05,
+                    "{}: {rate}",
+                    obs.entities[i].category
+                );
+            }
+        }
+        // text, proprio and the named rows are untouched; a threshold above every relevance
+        // with p close to 1 leaves nothing, one below every relevance leaves everything
+        let mut y = x.clone();
+        y.drop_entities(&cfg, 0.3, keep, &mut rng);
+        assert_eq!((&y.text, &y.proprio), (&x.text, &x.proprio));
+        let mut none = x.clone();
+        assert_eq!(none.drop_entities(&cfg, 0.999_999, 2.0, &mut rng), 6);
+        let mut all = x.clone();
+        assert_eq!(all.drop_entities(&cfg, 0.999_999, -2.0, &mut rng), 0);
+        assert_eq!(all, x);
     }
 }

@@ -13,6 +13,7 @@ use checkvla_memory::{
 use checkvla_nn::{AdamW, ParamStore};
 use checkvla_obs::Trajectory;
 use rand::Rng;
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
@@ -325,6 +326,8 @@ struct Sample {
     flows: Vec<Flow>,
     /// shown without its scene (`PolicyConfig::scene_dropout`)
     drop_scene: bool,
+    /// the seed of its entity dropout (`PolicyTrainConfig::entity_dropout`), when on
+    drop_entities: Option<u64>,
 }
 
 /// One flow-matching draw of a sample.
@@ -509,6 +512,18 @@ pub fn train_policy_resumable(
         return Err(PolicyError::InvalidConfig {
             field: "relabel_held_base_force_n",
             why: "must be a finite force of at least 0 N (0: off)",
+        });
+    }
+    if !(0.0..1.0).contains(&cfg.entity_dropout) {
+        return Err(PolicyError::InvalidConfig {
+            field: "entity_dropout",
+            why: "must lie in [0, 1): the chance that a sample loses each unnamed entity token (e.g. 0.5; 0: off)",
+        });
+    }
+    if !cfg.entity_dropout_keep_relevance.is_finite() {
+        return Err(PolicyError::InvalidConfig {
+            field: "entity_dropout_keep_relevance",
+            why: "must be a finite relevance (a cosine, e.g. 0.15)",
         });
     }
     let relabeled = training_actions(demos, cfg);
@@ -709,12 +724,14 @@ pub fn train_policy_resumable(
                 .collect();
             // drawn only when on, so that without it the stream is the same as before
             let drop_scene = mc.scene_dropout > 0.0 && rng.gen_bool(mc.scene_dropout as f64);
+            let drop_entities = (cfg.entity_dropout > 0.0).then(|| rng.gen::<u64>());
             samples.push(Sample {
                 traj,
                 tick,
                 bank: wanted[traj].len(),
                 flows,
                 drop_scene,
+                drop_entities,
             });
             wanted[traj].push(tick as u64);
         }
@@ -752,6 +769,14 @@ pub fn train_policy_resumable(
                             let d = &demos[s.traj];
                             let obs = &d.observations[s.tick];
                             let mut inputs = encode_observation(mc, obs)?;
+                            if let Some(seed) = s.drop_entities {
+                                inputs.drop_entities(
+                                    mc,
+                                    cfg.entity_dropout,
+                                    cfg.entity_dropout_keep_relevance,
+                                    &mut ChaCha8Rng::seed_from_u64(seed),
+                                );
+                            }
                             let empty = BankTokens::empty();
                             let bank = if s.drop_scene {
                                 inputs.drop_scene(mc);

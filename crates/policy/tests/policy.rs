@@ -945,6 +945,78 @@ fn a_boundary_sample_rate_outside_zero_one_is_refused_naming_the_key() {
 }
 
 #[test]
+fn entity_dropout_trains_the_same_on_any_thread_count_learns_and_is_checked_by_name() {
+    use checkvla_policy::text::{dot, embed_cached};
+    let demos: Vec<Trajectory> = (0..4).map(|s| synthetic_demo(60 + s, 40)).collect();
+    let model = PolicyConfig {
+        text_dim: 64,
+        proprio_dim: proprio_dim(),
+        ..tiny_model()
+    };
+    // a threshold between the named apple and the distractor cup
+    let o = &demos[0].observations[0];
+    let rel = |cat: &str| {
+        let c = embed_cached(cat, model.text_dim);
+        dot(&c, &embed_cached(&o.instruction, model.text_dim))
+            .max(dot(&c, &embed_cached(&o.subtask, model.text_dim)))
+    };
+    let (apple, cup) = (rel("apple"), rel("cup"));
+    assert!(apple > cup + 0.05, "apple {apple}, cup {cup}");
+    let cfg = |p: f64, threads: usize| PolicyTrainConfig {
+        model: model.clone(),
+        entity_dropout: p,
+        entity_dropout_keep_relevance: 0.5 * (apple + cup),
+        threads,
+        ..short_training(60, 4, 20, 5)
+    };
+    let train =
+        |c: &PolicyTrainConfig| train_policy(&demos, c, |_| {}, &mut ChaCha8Rng::seed_from_u64(4));
+    let (one, h_one) = train(&cfg(0.5, 1)).unwrap();
+    let (two, h_two) = train(&cfg(0.5, 2)).unwrap();
+    assert_eq!(h_one, h_two, "the drops come from each sample's own seed");
+    assert_eq!(one.store.values(), two.store.values());
+    let (first, last) = loss_at_both_ends(&h_one);
+    assert!(
+        last < 0.8 * first,
+        "loss falls with the dropout: {first} -> {last}"
+    );
+    let (off, _) = train(&cfg(0.0, 2)).unwrap();
+    assert_ne!(
+        off.store.values(),
+        one.store.values(),
+        "the cup was dropped"
+    );
+    // a threshold above the apple drops it too: another run again
+    let (all, _) = train(&PolicyTrainConfig {
+        entity_dropout_keep_relevance: apple + 1.0,
+        ..cfg(0.5, 2)
+    })
+    .unwrap();
+    assert_ne!(all.store.values(), one.store.values());
+    for (p, keep) in [(-0.1, 0.15), (1.0, 0.15), (f64::NAN, 0.15), (0.5, f32::NAN)] {
+        let err = train(&PolicyTrainConfig {
+            entity_dropout_keep_relevance: keep,
+            ..cfg(p, 2)
+        })
+        .unwrap_err()
+        .to_string();
+        let field = if keep.is_nan() {
+            "entity_dropout_keep_relevance"
+        } else {
+            "entity_dropout"
+        };
+        assert!(err.contains(field), "{p}, {keep}: {err}");
+    }
+    // off by default, and then absent from the serialised configuration, as is the default
+    // threshold; a policy trained with it records both
+    let json = serde_json::to_string(&PolicyTrainConfig::default()).unwrap();
+    assert!(!json.contains("entity_dropout"), "{json}");
+    let on = serde_json::to_string(&cfg(0.5, 2)).unwrap();
+    assert!(on.contains("\"entity_dropout\":0.5"), "{on}");
+    assert!(on.contains("entity_dropout_keep_relevance"), "{on}");
+}
+
+#[test]
 fn held_base_relabelling_trains_on_the_bases_own_motion_and_refuses_a_bad_force() {
     // the fingers press on something (5 N, nothing held) at every tick and the odometry never
     // moves: relabelled, every base command but each demonstration's last is 0
