@@ -1543,8 +1543,8 @@ mod tests {
                 );
             }
         }
-        // text, proprio and the named rows are untouched; a threshold above every relevance
-        // with p close to 1 leaves nothing, one below every relevance leaves everything
+        // text and proprio are untouched; a threshold above every relevance with p close to
+        // 1 leaves no token, one below every relevance leaves every token
         let mut y = x.clone();
         y.drop_entities(&cfg, 0.3, keep, &mut rng);
         assert_eq!((&y.text, &y.proprio), (&x.text, &x.proprio));
