@@ -632,6 +632,19 @@ mod tests {
         }
     }
 
+    /// `obs` encoded with the full preset's 256-wide text embedding, whose relevances separate
+    /// named from unnamed categories; the configuration and the entity row width beside it.
+    fn encoded_with_wide_text(obs: &Observation) -> (PolicyConfig, ObsInputs, usize) {
+        let cfg = PolicyConfig {
+            proprio_dim: obs.proprio.to_vec().len(),
+            text_dim: 256,
+            ..Default::default()
+        };
+        let x = encode_observation(&cfg, obs).unwrap();
+        let ed = entity_dim(&cfg);
+        (cfg, x, ed)
+    }
+
     /// "pick the cup" with the hand at (0.4, 0.1, 0.9) in the base frame.
     fn hand_at_040_010_090(entities: Vec<Entity>) -> Observation {
         Observation {
@@ -781,14 +794,8 @@ mod tests {
             wrist_depth: None,
             range_scan: None,
         };
-        let cfg = PolicyConfig {
-            proprio_dim: obs.proprio.to_vec().len(),
-            text_dim: 256,
-            ..Default::default()
-        };
-        let x = encode_observation(&cfg, &obs).unwrap();
-        let ed = entity_dim(&cfg);
-        let rel = |i: usize, k: usize| x.entities[i * ed + 14 + k];
+        let (_, x, ed) = encoded_with_wide_text(&obs);
+        let rel = |i: usize, k: usize| x.entities[i * ed + ENTITY_INSTRUCTION_RELEVANCE + k];
         // subtask relevance: the handle of the named fixture, not the cup or the button
         assert!(rel(0, 1) > 0.3, "drawer handle: {}", rel(0, 1));
         assert!(rel(0, 1) > rel(1, 1) + 0.25 && rel(0, 1) > rel(2, 1) + 0.25);
@@ -1480,13 +1487,7 @@ mod tests {
         ]);
         obs.instruction = "pick the cup from the counter and place it in the sink".into();
         obs.subtask = obs.instruction.clone();
-        let cfg = PolicyConfig {
-            proprio_dim: obs.proprio.to_vec().len(),
-            text_dim: 256,
-            ..Default::default()
-        };
-        let x = encode_observation(&cfg, &obs).unwrap();
-        let ed = entity_dim(&cfg);
+        let (cfg, x, ed) = encoded_with_wide_text(&obs);
         // the relevance read from a row is the cosine of its category with the language input
         let (iv, sv) = (
             text::embed_cached(&obs.instruction, cfg.text_dim),
