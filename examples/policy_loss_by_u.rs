@@ -4,12 +4,18 @@
 //! skipped as in training.
 //! A second line per task splits the u < 0.1 loss by the window's start tick (25-tick buckets,
 //! sample counts in brackets): which phase of a demonstration the observation fails to pin down.
+//! A third line splits the u < 0.1 error by action channel: each channel's squared error of
+//! the clean chunk the network implies (x̂ = y + (1 − u) v), in the flow model's space (after
+//! the checkpoint's running sums and anchors), over the channel's spread around the mean chunk
+//! of the same windows (the error of a policy that ignores the observation): 0 is a perfect
+//! fit, 1 no better than the mean chunk. The velocity loss averages all channels, so one
+//! channel that is fitted poorly hides among constant ones.
 //! `cargo run --release --example policy_loss_by_u -- ASSETS_DIR DEMOS_DIR TASK [TASK...]`
 //! reads each task's first 12 demonstrations, or 12 from index `LOSS_SKIP` (an environment
 //! variable): with `collect --demos 140 --kitchens 140` the demonstrations from 70 on are in
 //! kitchens a policy collected with the default 70 has not seen.
 use checkvla::experiments::assets::AssetPaths;
-use checkvla_policy::encode::encode_observation;
+use checkvla_policy::encode::{chunk_anchor, encode_observation};
 use checkvla_policy::model::FlowTarget;
 use checkvla_policy::{chunk_target, BankTokens};
 use rand::Rng;
@@ -35,6 +41,9 @@ fn main() -> anyhow::Result<()> {
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(0);
+        // u < 0.1: per-channel clean-chunk squared error, and the targets for their spread
+        let mut channel_err = vec![0.0f64; m];
+        let mut targets: Vec<Vec<f32>> = Vec::new();
         for d in demos.iter().skip(skip).take(12) {
             let len = d.actions.len().min(d.observations.len());
             let normed: Vec<Vec<f32>> = d.actions[..len]
@@ -50,7 +59,9 @@ fn main() -> anyhow::Result<()> {
                     continue;
                 }
                 let inputs = encode_observation(&cfg, &d.observations[t])?;
-                let target = chunk_target(&normed, t, h, m);
+                let mut target = chunk_target(&normed, t, h, m);
+                ckpt.normalizer
+                    .to_model(&mut target, chunk_anchor(&cfg, &d.observations[t]));
                 for (b, (s, c)) in sum.iter_mut().zip(n.iter_mut()).enumerate() {
                     let u = (b as f32 + rng.gen_range(0.0f32..1.0)) / BINS as f32;
                     let noise: Vec<f32> = (0..h * m).map(|_| normal(&mut rng)).collect();
@@ -66,6 +77,20 @@ fn main() -> anyhow::Result<()> {
                     *s += l;
                     *c += 1;
                     if b == 0 {
+                        let x = FlowTarget {
+                            weight: (1.0 - u).max(0.05).powi(2),
+                            ..ft
+                        };
+                        model.flow_loss_by_channel(
+                            &p,
+                            None,
+                            &mut acts,
+                            &inputs,
+                            &BankTokens::empty(),
+                            &[x],
+                            Some(&mut channel_err),
+                        )?;
+                        targets.push(target.clone());
                         let e = by_tick.entry(t / 25).or_default();
                         e.0 += l;
                         e.1 += 1;
@@ -88,6 +113,31 @@ fn main() -> anyhow::Result<()> {
             "{:<28} u < 0.1 by window start tick: {}",
             "",
             ticks.join(", ")
+        );
+        // each channel's spread around the mean chunk (per position) of the same windows
+        let nw = targets.len().max(1) as f64;
+        let mut spread = vec![0.0f64; m];
+        for i in 0..h * m {
+            let mean = targets.iter().map(|t| t[i] as f64).sum::<f64>() / nw;
+            spread[i % m] += targets
+                .iter()
+                .map(|t| (t[i] as f64 - mean).powi(2))
+                .sum::<f64>()
+                / (nw * h as f64);
+        }
+        let names = checkvla_obs::action::NAMES;
+        let per: Vec<String> = (0..m)
+            .map(|c| {
+                let name = names.get(c).copied().unwrap_or("?");
+                let (e, sp) = (channel_err[c] / nw, spread[c]);
+                format!("{name} {e:.3}/{sp:.3}={:.2}", e / sp.max(1e-9))
+            })
+            .collect();
+        println!(
+            "{:<28} u < 0.1 clean-chunk error / spread per channel ({} windows): {}",
+            "",
+            targets.len(),
+            per.join(", ")
         );
     }
     Ok(())

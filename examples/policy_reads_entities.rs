@@ -98,7 +98,8 @@ fn main() -> anyhow::Result<()> {
     let seed: u64 = std::env::var("SEED").map_or(Ok(1), |s| s.parse())?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let t0 = std::time::Instant::now();
-    let (ckpt, losses) = checkvla_policy::train_policy(train, &cfg, |_| {}, &mut rng)?;
+    let (ckpt, history) = checkvla_policy::train_policy(train, &cfg, |_| {}, &mut rng)?;
+    let losses = &history.loss;
     let tail = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     println!(
         "trained {steps} steps on {} demonstrations in {:.0} s: loss {:.3} (first 100) -> {:.3} (last 100)",

@@ -287,7 +287,8 @@ enum Command {
         #[command(flatten)]
         model: ModelArgs,
     },
-    /// Plot a loss curve (a JSON array of per-step losses, as `train` writes) to PNG.
+    /// Plot a loss curve (a JSON array of per-step losses, as `train` writes) to PNG, or a
+    /// per-channel loss log (`policy_channel_loss.json`) with one line per channel.
     PlotLoss {
         #[arg(long)]
         input: PathBuf,
@@ -1017,9 +1018,19 @@ fn run(cli: Cli) -> Result<()> {
         Command::PlotLoss { input, out, title } => {
             let text = std::fs::read_to_string(&input)
                 .with_context(|| format!("reading {}", input.display()))?;
-            let losses: Vec<f64> = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not a JSON array of losses", input.display()))?;
-            checkvla::experiments::pipeline::write_loss_plot(&out, &title, &losses)?;
+            use checkvla::experiments::pipeline::{write_loss_plot, ChannelLossLog};
+            if let Ok(log) = serde_json::from_str::<ChannelLossLog>(&text) {
+                log.write_plot(&out, &title)?;
+            } else {
+                let losses: Vec<f64> = serde_json::from_str(&text).with_context(|| {
+                    format!(
+                        "{} is neither a JSON array of losses (policy_loss.json) nor a \
+                         per-channel loss log (policy_channel_loss.json)",
+                        input.display()
+                    )
+                })?;
+                write_loss_plot(&out, &title, &losses)?;
+            }
             println!("wrote {}", out.display());
         }
         Command::Kitchen { seed, out, spec } => {

@@ -49,6 +49,22 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     )
     .unwrap();
     assert_eq!(losses.len(), preset.policy.steps + preset.anneal.steps);
+    // the per-channel log covers both phases too, named, with its plot
+    let ck = anneal.root.join("checkpoints");
+    let channels = checkvla::experiments::pipeline::ChannelLossLog::read(&ck).unwrap();
+    assert_eq!(channels.channels.len(), checkvla_obs::action::DIM);
+    assert_eq!(channels.channels[8], "gripper");
+    assert_eq!(
+        channels.end_steps.last(),
+        Some(&(preset.policy.steps + preset.anneal.steps))
+    );
+    assert_eq!(channels.mean_loss.len(), channels.end_steps.len());
+    assert!(channels
+        .mean_loss
+        .iter()
+        .flatten()
+        .all(|l| l.is_finite() && *l >= 0.0));
+    assert!(ck.join("policy_channel_loss.png").exists());
     assert_eq!(m.handover_demonstrations.len(), 1);
     assert!(m.handover_demonstrations[0].contains_key("press-microwave-button"));
     let handover = checkvla::dataset::read_all(&dir.join("work/handover-r1")).unwrap();

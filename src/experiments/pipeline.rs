@@ -259,7 +259,7 @@ pub fn train_policy_stage(
     let mut bar = stage_progress("train policy", cfg.steps);
     let started = std::time::Instant::now();
     let mut round_prep_s = 0.0;
-    let (mut ckpt, losses) = checkvla_policy::train_policy_resumable(
+    let (mut ckpt, history) = checkvla_policy::train_policy_resumable(
         &demos,
         cfg,
         init,
@@ -293,6 +293,7 @@ pub fn train_policy_stage(
     let path = out.policy();
     std::fs::create_dir_all(path.parent().unwrap())?;
     let hash = ckpt.save(&path)?;
+    let losses = history.loss.clone();
     std::fs::write(
         out.root.join("checkpoints/policy_loss.json"),
         serde_json::to_string(&losses)?,
@@ -301,6 +302,11 @@ pub fn train_policy_stage(
         &out.root.join("checkpoints/policy_loss.png"),
         "policy flow-matching loss",
         &losses,
+    )?;
+    let channels = ChannelLossLog::of(&history, CHANNEL_LOSS_WINDOW);
+    channels.write(
+        &out.root.join("checkpoints"),
+        "policy flow-matching loss per channel",
     )?;
     // where the training time went (wall clock; not part of the checkpoint or its hash); a
     // resumed run times this process only, rather than mix two runs' clocks
@@ -370,8 +376,99 @@ pub fn select_tasks(demos: Vec<Trajectory>, tasks: &[&str]) -> Result<Vec<Trajec
     Ok(kept)
 }
 
+/// Steps per point of `policy_channel_loss.json`.
+pub const CHANNEL_LOSS_WINDOW: usize = 100;
+
+/// `checkpoints/policy_channel_loss.json`: each action channel's training loss (its weighted
+/// squared velocity error, averaged over positions and the batch; an expert's term of the
+/// total loss is the mean of its channels'), averaged over windows of `window_steps` steps.
+/// Plotted beside it as `policy_channel_loss.png`, one line per channel.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChannelLossLog {
+    /// The channels' names (crates/obs `action::NAMES` for the kitchen's 10 channels).
+    pub channels: Vec<String>,
+    pub window_steps: usize,
+    /// Each window's last step, counted from 1.
+    pub end_steps: Vec<usize>,
+    /// Per window, one mean loss per channel.
+    pub mean_loss: Vec<Vec<f64>>,
+}
+
+impl ChannelLossLog {
+    pub fn of(history: &checkvla_policy::LossHistory, window: usize) -> ChannelLossLog {
+        let names = checkvla_obs::action::NAMES;
+        let (end_steps, mean_loss) = history.channel_window_means(window).into_iter().unzip();
+        ChannelLossLog {
+            channels: (0..history.channels)
+                .map(|c| match names.get(c) {
+                    Some(n) if history.channels == names.len() => n.to_string(),
+                    _ => format!("channel {c}"),
+                })
+                .collect(),
+            window_steps: window,
+            end_steps,
+            mean_loss,
+        }
+    }
+
+    pub fn read(dir: &Path) -> Result<ChannelLossLog> {
+        let path = dir.join("policy_channel_loss.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+    }
+
+    /// Writes the JSON and its plot into `dir`.
+    pub fn write(&self, dir: &Path, title: &str) -> Result<()> {
+        std::fs::write(
+            dir.join("policy_channel_loss.json"),
+            serde_json::to_string_pretty(self)?,
+        )?;
+        self.write_plot(&dir.join("policy_channel_loss.png"), title)
+    }
+
+    /// One line per channel, to the PNG `path`.
+    pub fn write_plot(&self, path: &Path, title: &str) -> Result<()> {
+        let curves: Vec<(String, Vec<[f64; 2]>)> = self
+            .channels
+            .iter()
+            .enumerate()
+            .map(|(c, name)| {
+                let pts = self
+                    .end_steps
+                    .iter()
+                    .zip(&self.mean_loss)
+                    .map(|(&s, l)| [s as f64, l[c]])
+                    .collect();
+                (name.clone(), pts)
+            })
+            .collect();
+        let plot = crate::report::plot::loss_curves_plot(
+            &format!("{title} (mean of {} steps)", self.window_steps),
+            &curves,
+        );
+        crate::report::plot::write_line_plot(path, &plot)
+    }
+
+    /// `self` followed by `next` (a second phase), its steps counted on from `offset`.
+    fn then(mut self, next: ChannelLossLog, offset: usize) -> Result<ChannelLossLog> {
+        if next.channels != self.channels {
+            anyhow::bail!(
+                "the two phases log different channels: {:?} and {:?}",
+                self.channels,
+                next.channels
+            );
+        }
+        self.end_steps
+            .extend(next.end_steps.iter().map(|s| s + offset));
+        self.mean_loss.extend(next.mean_loss);
+        Ok(self)
+    }
+}
+
 /// After a second training phase into `second` from the policy in `first`: `second`'s loss
-/// curve and plot show both phases back to back, and its timing file lists both phases.
+/// curves and plots show both phases back to back, and its timing file lists both phases.
 pub fn join_phase_logs(first: &AssetPaths, second: &AssetPaths) -> Result<()> {
     let read = |dir: &AssetPaths, name: &str| -> Result<serde_json::Value> {
         let path = dir.root.join("checkpoints").join(name);
@@ -392,6 +489,14 @@ pub fn join_phase_logs(first: &AssetPaths, second: &AssetPaths) -> Result<()> {
         &format!("policy flow-matching loss (second phase from step {phase1})"),
         &losses,
     )?;
+    // a first phase trained before the per-channel log has none: the second's stays alone
+    match ChannelLossLog::read(&first.root.join("checkpoints")) {
+        Ok(log) => log.then(ChannelLossLog::read(&ck)?, phase1)?.write(
+            &ck,
+            &format!("policy flow-matching loss per channel (second phase from step {phase1})"),
+        )?,
+        Err(e) => eprintln!("the per-channel loss log covers the second phase only: {e:#}"),
+    }
     let (t1, t2) = (
         read(first, "policy_timing.json")?,
         read(second, "policy_timing.json")?,

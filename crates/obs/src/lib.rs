@@ -165,6 +165,19 @@ pub mod action {
     pub const ROLL_STEP_RAD: f32 = 0.3;
     pub const TORSO_STEP_M: f32 = 0.03;
     pub const GRIPPER: usize = 8;
+    /// Short names of the channels, in order (for logs and plots).
+    pub const NAMES: [&str; DIM] = [
+        "base forward",
+        "base lateral",
+        "base yaw",
+        "hand dx",
+        "hand dy",
+        "hand dz",
+        "hand pitch",
+        "wrist roll",
+        "gripper",
+        "torso",
+    ];
     /// control period, s
     pub const DT_S: f32 = 0.1;
 

@@ -114,8 +114,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "{} steps in {:.0} s: flow loss {:.3} (first 20) -> {:.3} (last 20); first-tick RMS error on training demonstrations {:.3} against the label's spread {:.3}",
         cfg.steps,
         t0.elapsed().as_secs_f64(),
-        mean(&hist[..20.min(hist.len())]),
-        mean(&hist[hist.len().saturating_sub(20)..]),
+        mean(&hist.loss[..20.min(hist.len())]),
+        mean(&hist.loss[hist.len().saturating_sub(20)..]),
         (err / n).sqrt(),
         (spread / n).sqrt()
     );

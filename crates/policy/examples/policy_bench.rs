@@ -199,7 +199,7 @@ fn main() {
             (tc.steps * tc.batch_size) as f64 / dt,
             tc.steps,
             tc.batch_size,
-            hist.last().copied().unwrap_or(f64::NAN)
+            hist.last().unwrap_or(f64::NAN)
         );
     }
 }

@@ -63,7 +63,7 @@ pub use sampler::{
 };
 pub use train::{
     chunk_target, fit_normalizer, normalized_actions, train_policy, train_policy_from,
-    train_policy_resumable, training_actions, SaveState, TrainProgress,
+    train_policy_resumable, training_actions, LossHistory, SaveState, TrainProgress,
 };
 
 /// Everything this crate can fail with; none of it panics on bad input.

@@ -977,13 +977,35 @@ impl PolicyModel {
     pub fn flow_loss_multi<T: Scalar>(
         &self,
         p: &Params<'_, T>,
-        mut g: Option<&mut Grads<'_, T>>,
+        g: Option<&mut Grads<'_, T>>,
         acts: &mut ModelActs<T>,
         inputs: &ObsInputs,
         bank: &BankTokens,
         targets: &[FlowTarget<'_>],
     ) -> Result<f64, PolicyError> {
+        self.flow_loss_by_channel(p, g, acts, inputs, bank, targets, None)
+    }
+
+    /// [`Self::flow_loss_multi`], which also adds each action channel's share to `channels`
+    /// (length M) when given: per target, the channel's weighted squared velocity error
+    /// averaged over its loss-bearing positions. An expert's term of the loss is the mean of
+    /// its channels' values, so the returned loss equals Σ_e mean_{m ∈ e} channels[m] (up to
+    /// rounding) when `channels` starts at zero.
+    #[allow(clippy::too_many_arguments)]
+    pub fn flow_loss_by_channel<T: Scalar>(
+        &self,
+        p: &Params<'_, T>,
+        mut g: Option<&mut Grads<'_, T>>,
+        acts: &mut ModelActs<T>,
+        inputs: &ObsInputs,
+        bank: &BankTokens,
+        targets: &[FlowTarget<'_>],
+        mut channels: Option<&mut [f64]>,
+    ) -> Result<f64, PolicyError> {
         let cfg = &self.cfg;
+        if channels.as_ref().is_some_and(|c| c.len() != cfg.action_dim) {
+            return Err(PolicyError::InputShape);
+        }
         let (h, m) = (cfg.horizon, cfg.action_dim);
         if targets.is_empty()
             || targets
@@ -1035,6 +1057,9 @@ impl PolicyModel {
                         let d = v[i].to_f64() - target;
                         loss += weight * d * d / n;
                         dv[i] = T::from_f64(2.0 * weight * d / n);
+                        if let Some(c) = channels.as_deref_mut() {
+                            c[ch] += weight * d * d / (h - clean_rows) as f64;
+                        }
                     }
                 }
             }

@@ -8,8 +8,8 @@
 //! configuration without the thread count, the demonstrations' identities and actions, the
 //! initial checkpoint, the generator's state at entry), and a run refuses a state with another
 //! fingerprint. Serialised as `CVLATRN1`, a little-endian u64 header length, a JSON header,
-//! then the f32 weights, first moments, second moments and (if any) EMA, and the f64 loss
-//! history. Like the rest of the crate it does no IO: the caller stores the bytes.
+//! then the f32 weights, first moments, second moments and (if any) EMA, the f64 loss
+//! history and the f32 per-channel loss history. Like the rest of the crate it does no IO: the caller stores the bytes.
 
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -18,9 +18,12 @@ use checkvla_obs::Trajectory;
 
 use crate::checkpoint::PolicyCheckpoint;
 use crate::config::PolicyTrainConfig;
+use crate::train::LossHistory;
 use crate::PolicyError;
 
-const MAGIC: &[u8; 8] = b"CVLATRN1";
+const MAGIC: &[u8; 8] = b"CVLATRN2";
+/// The format before the per-channel loss history.
+const MAGIC_V1: &[u8; 8] = b"CVLATRN1";
 
 /// A training run saved at the start of a round (see the module docs).
 #[derive(Clone, Debug, PartialEq)]
@@ -30,7 +33,7 @@ pub struct TrainState {
     pub(crate) m: Vec<f32>,
     pub(crate) v: Vec<f32>,
     pub(crate) ema: Option<Vec<f32>>,
-    pub(crate) history: Vec<f64>,
+    pub(crate) history: LossHistory,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -44,6 +47,8 @@ pub(crate) struct Header {
     pub n_params: usize,
     pub ema: bool,
     pub history_len: usize,
+    /// action channels per step of the per-channel history
+    pub channels: usize,
 }
 
 /// A ChaCha8 generator's exact position.
@@ -101,6 +106,7 @@ impl TrainState {
         let header = serde_json::to_vec(&self.header).expect("header serialises");
         let floats = self.values.len() + self.m.len() + self.v.len();
         let floats = floats + self.ema.as_ref().map_or(0, Vec::len);
+        let floats = floats + self.history.channel_loss.len();
         let mut out = Vec::with_capacity(16 + header.len() + 4 * floats + 8 * self.history.len());
         out.extend_from_slice(MAGIC);
         out.extend_from_slice(&(header.len() as u64).to_le_bytes());
@@ -111,13 +117,21 @@ impl TrainState {
         for x in self.ema.iter().flatten() {
             out.extend_from_slice(&x.to_le_bytes());
         }
-        for x in &self.history {
+        for x in &self.history.loss {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+        for x in &self.history.channel_loss {
             out.extend_from_slice(&x.to_le_bytes());
         }
         out
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<TrainState, PolicyError> {
+        if bytes.len() >= 8 && &bytes[..8] == MAGIC_V1 {
+            return Err(bad(
+                "it was written by an earlier checkvla, before the per-channel loss history".into(),
+            ));
+        }
         if bytes.len() < 16 || &bytes[..8] != MAGIC {
             return Err(bad("not a checkvla policy training state".into()));
         }
@@ -136,7 +150,15 @@ impl TrainState {
         let arrays = if header.ema { 4 } else { 3 };
         let want = n
             .checked_mul(4 * arrays)
-            .and_then(|b| b.checked_add(header.history_len.checked_mul(8)?));
+            .and_then(|b| b.checked_add(header.history_len.checked_mul(8)?))
+            .and_then(|b| {
+                b.checked_add(
+                    header
+                        .history_len
+                        .checked_mul(header.channels)?
+                        .checked_mul(4)?,
+                )
+            });
         if want != Some(body.len()) {
             return Err(bad(format!(
                 "{} bytes of tensors and history, the header describes {}",
@@ -152,10 +174,18 @@ impl TrainState {
         };
         let (values, m, v) = (f32s(0), f32s(1), f32s(2));
         let ema = header.ema.then(|| f32s(3));
-        let history = body[4 * n * arrays..]
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-            .collect();
+        let (loss, channel_loss) = body[4 * n * arrays..].split_at(8 * header.history_len);
+        let history = LossHistory {
+            loss: loss
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+            channels: header.channels,
+            channel_loss: channel_loss
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        };
         Ok(TrainState {
             header,
             values,

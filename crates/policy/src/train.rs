@@ -52,6 +52,76 @@ pub struct TrainProgress {
     pub refresh_s: f64,
 }
 
+/// What a policy training run logs per optimiser step: the batch's mean loss and its split
+/// over the action channels, so a channel that the network fits poorly shows even where the
+/// total, averaged over every channel, has flattened.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct LossHistory {
+    /// Mean flow-matching loss of each step's batch.
+    pub loss: Vec<f64>,
+    /// Action channels per step in `channel_loss` (M).
+    pub channels: usize,
+    /// Each step's per-channel loss, `channels` values per step, step after step: the
+    /// channel's weighted squared velocity error averaged over its positions
+    /// ([`PolicyModel::flow_loss_by_channel`]) and over the batch's flow draws. An expert's
+    /// term of `loss` is the mean of its channels' values.
+    pub channel_loss: Vec<f32>,
+}
+
+impl LossHistory {
+    fn new(channels: usize, steps: usize) -> LossHistory {
+        LossHistory {
+            loss: Vec::with_capacity(steps),
+            channels,
+            channel_loss: Vec::with_capacity(steps * channels),
+        }
+    }
+
+    /// Steps logged.
+    pub fn len(&self) -> usize {
+        self.loss.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.loss.is_empty()
+    }
+
+    /// The last step's loss.
+    pub fn last(&self) -> Option<f64> {
+        self.loss.last().copied()
+    }
+
+    /// Step `i`'s per-channel losses.
+    pub fn step_channels(&self, i: usize) -> &[f32] {
+        &self.channel_loss[i * self.channels..(i + 1) * self.channels]
+    }
+
+    /// Each channel's mean loss over consecutive windows of `window` steps (the last one may
+    /// be shorter): `(the window's last step, counted from 1, per-channel means)`.
+    pub fn channel_window_means(&self, window: usize) -> Vec<(usize, Vec<f64>)> {
+        let window = window.max(1);
+        (0..self.len())
+            .step_by(window)
+            .map(|start| {
+                let end = (start + window).min(self.len());
+                let mut mean = vec![0.0; self.channels];
+                for i in start..end {
+                    for (m, &x) in mean.iter_mut().zip(self.step_channels(i)) {
+                        *m += x as f64;
+                    }
+                }
+                mean.iter_mut().for_each(|m| *m /= (end - start) as f64);
+                (end, mean)
+            })
+            .collect()
+    }
+
+    fn push(&mut self, loss: f64, channels: &[f64]) {
+        self.loss.push(loss);
+        self.channel_loss.extend(channels.iter().map(|&x| x as f32));
+    }
+}
+
 /// The chunk target A_t = actions[t..t+H], `(H, M)` row-major; positions past the end of the
 /// episode repeat the last executed action (the robot holds its final command).
 pub fn chunk_target(actions: &[Vec<f32>], t: usize, horizon: usize, action_dim: usize) -> Vec<f32> {
@@ -369,7 +439,7 @@ fn draw_window<R: Rng + ?Sized>(
 }
 
 /// Trains a policy on `demos` by conditional flow matching. Returns the checkpoint and the
-/// per-step mean loss. Deterministic given `rng` (independent of `cfg.threads`).
+/// per-step loss, in total and per action channel. Deterministic given `rng` (independent of `cfg.threads`).
 ///
 /// Per round of `refresh_every_steps` steps: features F_t are recomputed with the current
 /// weights at every demo tick the banks can read (the filter's pause candidates, see
@@ -384,7 +454,7 @@ pub fn train_policy(
     cfg: &PolicyTrainConfig,
     progress: impl FnMut(&TrainProgress),
     rng: &mut ChaCha8Rng,
-) -> Result<(PolicyCheckpoint, Vec<f64>), PolicyError> {
+) -> Result<(PolicyCheckpoint, LossHistory), PolicyError> {
     train_policy_from(demos, cfg, None, progress, rng)
 }
 
@@ -397,7 +467,7 @@ pub fn train_policy_from(
     init: Option<&PolicyCheckpoint>,
     progress: impl FnMut(&TrainProgress),
     rng: &mut ChaCha8Rng,
-) -> Result<(PolicyCheckpoint, Vec<f64>), PolicyError> {
+) -> Result<(PolicyCheckpoint, LossHistory), PolicyError> {
     train_policy_resumable(demos, cfg, init, None, None, progress, rng)
 }
 
@@ -418,7 +488,7 @@ pub fn train_policy_resumable(
     mut save: Option<SaveState<'_>>,
     mut progress: impl FnMut(&TrainProgress),
     rng: &mut ChaCha8Rng,
-) -> Result<(PolicyCheckpoint, Vec<f64>), PolicyError> {
+) -> Result<(PolicyCheckpoint, LossHistory), PolicyError> {
     let fingerprint = (from.is_some() || save.is_some())
         .then(|| crate::resume::fingerprint(demos, cfg, init, rng));
     if let (Some(f), Some(s)) = (&fingerprint, &from) {
@@ -589,7 +659,7 @@ pub fn train_policy_resumable(
     let mut slabs: Vec<Vec<f32>> = (0..cfg.batch_size.div_ceil(GRAD_GROUP))
         .map(|_| ckpt.store.new_grad_slab())
         .collect();
-    let mut history = Vec::with_capacity(cfg.steps);
+    let mut history = LossHistory::new(m, cfg.steps);
     // (trajectory, tick) pairs whose chunk window holds only on-label actions
     let windows: Vec<(usize, usize)> = demos
         .iter()
@@ -653,6 +723,12 @@ pub fn train_policy_resumable(
         opt.restore(s.header.adam_t, &s.m, &s.v)
             .map_err(PolicyError::Resume)?;
         ema = s.ema;
+        if s.history.channels != m {
+            return Err(PolicyError::Resume(format!(
+                "the saved training state logs {} action channels, the model has {m}",
+                s.history.channels
+            )));
+        }
         history = s.history;
         step = s.header.step;
         refresh_s = s.header.refresh_s;
@@ -673,6 +749,7 @@ pub fn train_policy_resumable(
                         n_params: ckpt.store.n_params(),
                         ema: ema.is_some(),
                         history_len: history.len(),
+                        channels: history.channels,
                     },
                     values: ckpt.store.values().to_vec(),
                     m: m.to_vec(),
@@ -755,7 +832,7 @@ pub fn train_policy_resumable(
             let store = &ckpt.store;
             let groups = batch.chunks(GRAD_GROUP);
             let n_groups = groups.len();
-            let losses: Vec<Result<f64, PolicyError>> = pool.install(|| {
+            let losses: Vec<Result<(f64, Vec<f64>), PolicyError>> = pool.install(|| {
                 slabs[..n_groups]
                     .par_iter_mut()
                     .zip(groups.collect::<Vec<_>>().into_par_iter())
@@ -764,7 +841,7 @@ pub fn train_policy_resumable(
                         let mut a = acts[i].lock().expect("acts lock");
                         slab.fill(0.0);
                         let (p, mut g) = store.split_with(slab);
-                        let mut loss = 0.0;
+                        let (mut loss, mut channels) = (0.0, vec![0.0; m]);
                         for s in group {
                             let d = &demos[s.traj];
                             let obs = &d.observations[s.tick];
@@ -797,25 +874,30 @@ pub fn train_policy_resumable(
                                     weight: cfg.loss_weighting.weight(f.u as f64) as f32,
                                 })
                                 .collect();
-                            loss += model.flow_loss_multi(
+                            loss += model.flow_loss_by_channel(
                                 &p,
                                 Some(&mut g),
                                 &mut a,
                                 &inputs,
                                 bank,
                                 &fts,
+                                Some(&mut channels),
                             )?;
                         }
-                        Ok(loss)
+                        Ok((loss, channels))
                     })
                     .collect()
             });
-            let mut loss = 0.0;
+            // summed in group order: the same result on any pool
+            let (mut loss, mut channels) = (0.0, vec![0.0; m]);
             for l in losses {
-                loss += l?;
+                let (l, c) = l?;
+                loss += l;
+                channels.iter_mut().zip(c).for_each(|(a, b)| *a += b);
             }
             let terms = batch.len() * cfg.flow_samples;
             loss /= terms as f64;
+            channels.iter_mut().for_each(|c| *c /= terms as f64);
             if !loss.is_finite() {
                 return Err(PolicyError::NonFiniteOutput);
             }
@@ -855,7 +937,7 @@ pub fn train_policy_resumable(
                         })
                 });
             }
-            history.push(loss);
+            history.push(loss, &channels);
             step += 1;
             progress(&TrainProgress {
                 step,

@@ -284,6 +284,34 @@ fn loss_at_both_ends(hist: &[f64]) -> (f64, f64) {
     (mean(&hist[..20]), mean(&hist[hist.len() - 20..]))
 }
 
+/// The per-channel log: each step's loss is the sum over the two experts of the mean of their
+/// channels' losses, and every channel's loss falls over the run.
+fn per_channel_losses_add_up_and_fall(hist: &checkvla_policy::LossHistory, mobility: usize) {
+    assert_eq!(hist.channels, M);
+    assert_eq!(hist.channel_loss.len(), hist.len() * M);
+    for (i, &loss) in hist.loss.iter().enumerate() {
+        let c = hist.step_channels(i);
+        let mean = |x: &[f32]| x.iter().map(|&v| v as f64).sum::<f64>() / x.len() as f64;
+        let sum = mean(&c[..mobility]) + mean(&c[mobility..]);
+        assert!(
+            (sum - loss).abs() <= 1e-5 * loss.max(1.0),
+            "step {i}: the channels add up to {sum}, the loss is {loss}"
+        );
+    }
+    let windows = hist.channel_window_means(20);
+    let (first, last) = (&windows[0].1, &windows[windows.len() - 1].1);
+    assert_eq!(windows[0].0, 20);
+    assert_eq!(windows[windows.len() - 1].0, hist.len());
+    for c in 0..M {
+        assert!(
+            last[c] < 0.8 * first[c],
+            "channel {c}'s loss should fall: {:.3} -> {:.3}",
+            first[c],
+            last[c]
+        );
+    }
+}
+
 fn train_and_check_against_the_mean_action(
     cumulative: &[usize],
     prediction: Prediction,
@@ -314,11 +342,12 @@ fn train_and_check_against_the_mean_action(
     };
     let (ckpt, hist) =
         train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
-    let (head, tail) = loss_at_both_ends(&hist);
+    let (head, tail) = loss_at_both_ends(&hist.loss);
     assert!(
         tail < 0.5 * head,
         "flow loss should fall substantially: {head:.3} -> {tail:.3}"
     );
+    per_channel_losses_add_up_and_fall(&hist, cfg.model.mobility_channels);
 
     // mean-action baseline fitted on the training demos
     let all: Vec<f32> = demos
@@ -806,6 +835,15 @@ fn a_resumed_training_ends_bit_identical_to_the_uninterrupted_one() {
     ] {
         assert!(TrainState::from_bytes(bad).is_err());
     }
+    // a state in the format before the per-channel log names why it cannot be read
+    let mut old = s.clone();
+    old[..8].copy_from_slice(b"CVLATRN1");
+    let err = TrainState::from_bytes(&old).unwrap_err().to_string();
+    assert!(err.contains("per-channel"), "{err}");
+    // the restored history carries the per-channel log too
+    let h = &h_whole;
+    assert_eq!(h.channels, M);
+    assert_eq!(h.channel_loss.len(), 9 * M);
 }
 
 #[test]
@@ -901,10 +939,10 @@ fn fine_tuning_starts_from_the_initial_weights_and_refuses_another_model() {
     let mean = |h: &[f64]| h.iter().sum::<f64>() / h.len() as f64;
     // the fine-tune begins where the first run ended, not at an untrained model's loss
     assert!(
-        mean(&h1) < 0.7 * mean(&h0[..10]),
+        mean(&h1.loss) < 0.7 * mean(&h0.loss[..10]),
         "fine-tune {:.3} vs fresh start {:.3}",
-        mean(&h1),
-        mean(&h0[..10])
+        mean(&h1.loss),
+        mean(&h0.loss[..10])
     );
     assert_eq!(tuned.normalizer, first.normalizer);
     assert_ne!(tuned.store.values(), first.store.values());
@@ -975,7 +1013,7 @@ fn entity_dropout_trains_the_same_on_any_thread_count_learns_and_is_checked_by_n
     let (two, h_two) = train(&cfg(0.5, 2)).unwrap();
     assert_eq!(h_one, h_two, "the drops come from each sample's own seed");
     assert_eq!(one.store.values(), two.store.values());
-    let (first, last) = loss_at_both_ends(&h_one);
+    let (first, last) = loss_at_both_ends(&h_one.loss);
     assert!(
         last < 0.8 * first,
         "loss falls with the dropout: {first} -> {last}"
@@ -1377,8 +1415,8 @@ fn the_policy_reads_an_entity_position_that_only_the_entity_tokens_carry() {
     let gain = gains[gains.len() / 2];
     eprintln!(
         "loss {:.3} -> {:.3}; held-out RMS {:.3} against the target's spread {:.3}; median gain {gain:+.2} over {}",
-        hist[..20].iter().sum::<f64>() / 20.0,
-        hist[hist.len() - 20..].iter().sum::<f64>() / 20.0,
+        hist.loss[..20].iter().sum::<f64>() / 20.0,
+        hist.loss[hist.len() - 20..].iter().sum::<f64>() / 20.0,
         (err / held_out.len() as f64).sqrt(),
         (spread / held_out.len() as f64).sqrt(),
         gains.len()
@@ -1496,7 +1534,7 @@ fn a_policy_trained_with_scene_dropout_learns_and_its_scene_matters_more_under_g
     };
     let (ckpt, hist) =
         train_policy(&demos, &cfg, |_| {}, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
-    let (head, tail) = loss_at_both_ends(&hist);
+    let (head, tail) = loss_at_both_ends(&hist.loss);
     assert!(
         tail < 0.7 * head,
         "flow loss should fall: {head:.3} -> {tail:.3}"
