@@ -5,7 +5,8 @@
 //! the policy's for the rest. `none` replaces nothing; `expert` runs the expert alone. Each
 //! variant runs the same episodes with the same noise. Success and grasps are split by the task
 //! object's category, since a top-down grasp turns the wrist to a box's, a loaf's or a straw's
-//! axis and to nothing for round objects.
+//! axis and to nothing for round objects; each episode's line also says where the object
+//! ended and how far the wrist rolled (rad, summed over ticks) while it was held.
 //! `cargo run --release --example policy_channel_oracle -- ASSETS_DIR TASK EPISODES VARIANT...`
 //! with each VARIANT `none`, `expert` or a comma list of channel indices (`7`, `3,4,5`).
 mod common;
@@ -49,7 +50,7 @@ fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
     anyhow::ensure!(
         a.len() >= 5,
-        "arguments: ASSETS_DIR TASK EPISODES VARIANT... (none, expert, or channels such as 7 or 3,4,5)"
+        "arguments: ASSETS_DIR TASK EPISODES VARIANT... (none, expert, or channels: 7, 3,4,5)"
     );
     let paths = AssetPaths::new(std::path::Path::new(&a[1]));
     let task = &a[2];
@@ -92,6 +93,8 @@ fn main() -> anyhow::Result<()> {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(s.episode_seed);
             let mut chunk = Vec::new();
             let mut grasped = false;
+            // how far the wrist rolled while the object was held, rad
+            let mut held_roll = 0.0f64;
             while env.status == Status::Running {
                 let ex = expert.act(&env).to_vec();
                 let act: Vec<f32> = match variant {
@@ -108,19 +111,33 @@ fn main() -> anyhow::Result<()> {
                         act
                     }
                 };
+                let roll = env.targets.wrist_roll;
                 env.step(&act)?;
-                grasped |= !obj.is_empty() && env.grasped(&obj);
+                let held = !obj.is_empty() && env.grasped(&obj);
+                if held {
+                    held_roll += (env.targets.wrist_roll - roll).abs();
+                }
+                grasped |= held;
             }
             let ok = env.status == Status::Success;
+            let at_end = if obj.is_empty() {
+                "-".to_string()
+            } else {
+                env.object_whereabouts(&obj)
+            };
             let e = table[vi].entry(cat.clone()).or_default();
             e[0] += 1;
             e[1] += ok as usize;
             e[2] += grasped as usize;
-            line += &format!("  {name}: {}{} ({cat})", ok as u8, if grasped { "g" } else { " " });
+            line += &format!(
+                "  {name}: {}{} ({cat}, {at_end}, rolled {held_roll:.2} held)",
+                ok as u8,
+                if grasped { "g" } else { " " }
+            );
         }
         println!("{line}");
     }
-    println!("{task}, {n} test episodes: successes / grasped of episodes, by the object's category");
+    println!("{task}, {n} test episodes: successes / grasped / episodes, by the object's category");
     for ((name, _), t) in variants.iter().zip(&table) {
         let (mut ep, mut ok, mut g) = (0, 0, 0);
         let cats: Vec<String> = t

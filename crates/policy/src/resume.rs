@@ -7,9 +7,11 @@
 //! The state carries a fingerprint of what the run was started with (the training
 //! configuration without the thread count, the demonstrations' identities and actions, the
 //! initial checkpoint, the generator's state at entry), and a run refuses a state with another
-//! fingerprint. Serialised as `CVLATRN1`, a little-endian u64 header length, a JSON header,
+//! fingerprint. Serialised as `CVLATRN2`, a little-endian u64 header length, a JSON header,
 //! then the f32 weights, first moments, second moments and (if any) EMA, the f64 loss
-//! history and the f32 per-channel loss history. Like the rest of the crate it does no IO: the caller stores the bytes.
+//! history and the f32 per-channel loss history (`CVLATRN1`, the format before the
+//! per-channel history, is refused by name). Like the rest of the crate it does no IO: the
+//! caller stores the bytes.
 
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};

@@ -439,7 +439,8 @@ fn draw_window<R: Rng + ?Sized>(
 }
 
 /// Trains a policy on `demos` by conditional flow matching. Returns the checkpoint and the
-/// per-step loss, in total and per action channel. Deterministic given `rng` (independent of `cfg.threads`).
+/// per-step loss, in total and per action channel. Deterministic given `rng` (independent of
+/// `cfg.threads`).
 ///
 /// Per round of `refresh_every_steps` steps: features F_t are recomputed with the current
 /// weights at every demo tick the banks can read (the filter's pause candidates, see
