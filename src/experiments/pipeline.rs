@@ -444,10 +444,21 @@ impl ChannelLossLog {
                 (name.clone(), pts)
             })
             .collect();
-        let plot = crate::report::plot::loss_curves_plot(
-            &format!("{title} (mean of {} steps)", self.window_steps),
-            &curves,
-        );
+        let mut plot = crate::report::plot::loss_curves_plot(title, &curves);
+        plot.x_label = format!("step (means of {} steps)", self.window_steps);
+        // the mobility expert's channels dashed, so the palette's colours can repeat
+        let mobility = checkvla_obs::action::MOBILITY;
+        let kitchen = self.channels.len() == checkvla_obs::action::DIM;
+        let palette = crate::report::plot::PALETTE;
+        for (c, series) in plot.series.iter_mut().enumerate() {
+            let dashed = kitchen && mobility.contains(&c);
+            let colour = match kitchen && !dashed {
+                true => c - mobility.end,
+                false => c,
+            };
+            series.dashed = dashed;
+            series.color = Some(palette[colour % palette.len()]);
+        }
         crate::report::plot::write_line_plot(path, &plot)
     }
 
@@ -493,7 +504,7 @@ pub fn join_phase_logs(first: &AssetPaths, second: &AssetPaths) -> Result<()> {
     match ChannelLossLog::read(&first.root.join("checkpoints")) {
         Ok(log) => log.then(ChannelLossLog::read(&ck)?, phase1)?.write(
             &ck,
-            &format!("policy flow-matching loss per channel (second phase from step {phase1})"),
+            &format!("policy loss per channel (phase 2 from {phase1})"),
         )?,
         Err(e) => eprintln!("the per-channel loss log covers the second phase only: {e:#}"),
     }
