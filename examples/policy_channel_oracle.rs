@@ -6,7 +6,8 @@
 //! variant runs the same episodes with the same noise. Success and grasps are split by the task
 //! object's category, since a top-down grasp turns the wrist to a box's, a loaf's or a straw's
 //! axis and to nothing for round objects; each episode's line also says where the object
-//! ended and how far the wrist rolled (rad, summed over ticks) while it was held.
+//! ended, the wrist roll (rad) when it was first held, and how far the wrist rolled (summed
+//! over ticks) while it was held.
 //! `cargo run --release --example policy_channel_oracle -- ASSETS_DIR TASK EPISODES VARIANT...`
 //! with each VARIANT `none`, `expert` or a comma list of channel indices (`7`, `3,4,5`).
 mod common;
@@ -95,6 +96,8 @@ fn main() -> anyhow::Result<()> {
             let mut grasped = false;
             // how far the wrist rolled while the object was held, rad
             let mut held_roll = 0.0f64;
+            // the wrist roll target when the object was first held, rad
+            let mut roll_at_grasp = f64::NAN;
             while env.status == Status::Running {
                 let ex = expert.act(&env).to_vec();
                 let act: Vec<f32> = match variant {
@@ -115,6 +118,9 @@ fn main() -> anyhow::Result<()> {
                 env.step(&act)?;
                 let held = !obj.is_empty() && env.grasped(&obj);
                 if held {
+                    if roll_at_grasp.is_nan() {
+                        roll_at_grasp = env.targets.wrist_roll;
+                    }
                     held_roll += (env.targets.wrist_roll - roll).abs();
                 }
                 grasped |= held;
@@ -130,7 +136,7 @@ fn main() -> anyhow::Result<()> {
             e[1] += ok as usize;
             e[2] += grasped as usize;
             line += &format!(
-                "  {name}: {}{} ({cat}, {at_end}, rolled {held_roll:.2} held)",
+                "  {name}: {}{} ({cat}, {at_end}, roll {roll_at_grasp:+.2} at grasp, {held_roll:.2} held)",
                 ok as u8,
                 if grasped { "g" } else { " " }
             );

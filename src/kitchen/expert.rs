@@ -4,7 +4,7 @@
 //! their own slips and regressions. DART-style noise is injected by [`Expert::act_noisy`].
 //! Not a policy: it reads simulator state the policy never sees.
 
-use std::f64::consts::{FRAC_PI_2, PI};
+use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
 use std::sync::Arc;
 
 use anyhow::Result;
@@ -223,8 +223,15 @@ fn wrap(a: f64) -> f64 {
 }
 
 /// wrap into [−π/2, π/2) (a gripper opening is symmetric under a half turn)
-fn wrap_half(a: f64) -> f64 {
-    (a + FRAC_PI_2).rem_euclid(PI) - FRAC_PI_2
+/// `a` modulo π, in [−π/4, 3π/4): the turn of a symmetric top-down gripper's opening. A round
+/// object's opening stands a quarter turn (π/2 minus the object's bearing) from a hand that
+/// points ahead, so taken in [−π/2, π/2) its sign flipped with the side the object
+/// stood on, and the demonstrations rolled the wrist +π/2 or −π/2 for nearly the same scene:
+/// a policy trained on them learnt the mean of the two, no roll at all. Here the quarter
+/// turn lies mid-range and always goes one way; the range ends where boxes, loaves and straws
+/// of some yaws still fall, which no rule avoids.
+fn wrap_grasp_turn(a: f64) -> f64 {
+    (a + FRAC_PI_4).rem_euclid(PI) - FRAC_PI_4
 }
 
 fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -1291,10 +1298,12 @@ impl Expert {
     }
 
     /// Wrist roll target that turns the (downward) gripper's opening to heading `open_yaw`.
+    /// The opening is symmetric, so two rolls π apart serve; the turn is taken in
+    /// [`wrap_grasp_turn`]'s range, which puts a quarter turn, the usual one, on one side.
     fn topdown_roll(&self, env: &KitchenEnv, open_yaw: f64) -> f64 {
         let m = env.data.site_xmat(env.world.robot.ee_site);
         let cur = m[4].atan2(m[1]);
-        let err = wrap_half(open_yaw - cur);
+        let err = wrap_grasp_turn(open_yaw - cur);
         let q = env.data.qpos()[env.world.robot.arm[4].qadr];
         let mut r = q - err;
         if r > 2.9 {
@@ -3180,6 +3189,29 @@ mod tests {
 
     fn world(seed: u64) -> Arc<KitchenWorld> {
         Arc::new(KitchenWorld::build(seed).expect("kitchen builds"))
+    }
+
+    #[test]
+    fn a_round_objects_quarter_turn_goes_the_same_way_from_either_side() {
+        // a round object's opening stands π/2 minus its bearing from a hand pointing ahead
+        let turns: Vec<f64> = (-14..=14)
+            .map(|i| wrap_grasp_turn(FRAC_PI_2 - 0.05 * i as f64))
+            .collect();
+        assert!(turns.iter().all(|&t| t > 0.8 && t < 2.4), "{turns:?}");
+        // continuous across the bearing 0, where the range [−π/2, π/2) flips the sign
+        for w in turns.windows(2) {
+            assert!((w[0] - w[1]).abs() < 0.051, "{w:?}");
+        }
+        let half = |a: f64| (a + FRAC_PI_2).rem_euclid(PI) - FRAC_PI_2;
+        assert!(half(FRAC_PI_2 + 0.05) < 0.0 && half(FRAC_PI_2 - 0.05) > 0.0);
+        // the same opening modulo π, in [−π/4, 3π/4)
+        for i in -40..40 {
+            let a = 0.1 * i as f64;
+            let t = wrap_grasp_turn(a);
+            assert!((-FRAC_PI_4..3.0 * FRAC_PI_4).contains(&t), "{a} -> {t}");
+            let k = (a - t) / PI;
+            assert!((k - k.round()).abs() < 1e-9, "{a} -> {t}");
+        }
     }
 
     #[test]
