@@ -304,10 +304,7 @@ pub fn train_policy_stage(
         &losses,
     )?;
     let channels = ChannelLossLog::of(&history, CHANNEL_LOSS_WINDOW);
-    channels.write(
-        &out.root.join("checkpoints"),
-        "policy flow-matching loss per channel",
-    )?;
+    channels.write(&out.root.join("checkpoints"), "policy loss per channel")?;
     // where the training time went (wall clock; not part of the checkpoint or its hash); a
     // resumed run times this process only, rather than mix two runs' clocks
     let mut timing = serde_json::json!({
@@ -439,7 +436,8 @@ impl ChannelLossLog {
                     .end_steps
                     .iter()
                     .zip(&self.mean_loss)
-                    .map(|(&s, l)| [s as f64, l[c]])
+                    // a hand-edited log with short rows plots gaps, not a panic
+                    .map(|(&s, l)| [s as f64, l.get(c).copied().unwrap_or(f64::NAN)])
                     .collect();
                 (name.clone(), pts)
             })

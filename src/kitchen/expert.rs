@@ -222,7 +222,6 @@ fn wrap(a: f64) -> f64 {
     (a + PI).rem_euclid(t) - PI
 }
 
-/// wrap into [−π/2, π/2) (a gripper opening is symmetric under a half turn)
 /// `a` modulo π, in [−π/4, 3π/4): the turn of a symmetric top-down gripper's opening. A round
 /// object's opening stands a quarter turn (π/2 minus the object's bearing) from a hand that
 /// points ahead, so taken in [−π/2, π/2) its sign flipped with the side the object
