@@ -11,13 +11,10 @@
 //! `cargo run --release --example policy_after_expert -- ASSETS_DIR TASK EPISODES [EXPERT_TICKS]`
 mod common;
 
-use checkvla::experiments::assets::AssetPaths;
-use checkvla::experiments::run::{episode_specs, WorldCache};
+use checkvla::experiments::run::WorldCache;
 use checkvla::kitchen::env::{KitchenEnv, Status};
 use checkvla::kitchen::expert::{Expert, ExpertConfig};
 use checkvla::kitchen::tasks::WorldView;
-use checkvla_control::ExecutionMode;
-use checkvla_policy::{CheckVlaPolicy, PolicyRuntimeConfig};
 use rand::SeedableRng;
 
 #[derive(Default, Debug)]
@@ -58,29 +55,13 @@ fn main() -> anyhow::Result<()> {
         a.len() >= 4,
         "arguments: ASSETS_DIR TASK EPISODES [EXPERT_TICKS]"
     );
-    let paths = AssetPaths::new(std::path::Path::new(&a[1]));
     let task = &a[2];
     let n: usize = a[3].parse()?;
     let expert_ticks: u64 = a.get(4).map_or(Ok(0), |v| v.parse())?;
-    let (ckpt, _) = checkvla::experiments::assets::load_policy(&paths)?;
-    let runtime = PolicyRuntimeConfig {
-        detector_samples: 0,
-        consensus_samples: checkvla::settings::Settings::default()
-            .policy
-            .consensus_samples,
-        ..Default::default()
-    };
-    let mut pol = CheckVlaPolicy::new(ckpt, runtime)?;
+    let mut pol = common::consensus_policy(&a[1])?;
     let (h, m) = (pol.config().horizon, pol.config().action_dim);
     let def = checkvla::kitchen::tasks::task(task)?;
-    let specs = episode_specs(
-        task,
-        ExecutionMode::OpenLoop,
-        n,
-        0,
-        None,
-        checkvla::kitchen::Split::Test,
-    )?;
+    let specs = common::test_episodes(task, n)?;
     let cache = WorldCache::default();
     let (mut ok, mut held) = ([0usize; 2], [0usize; 2]);
     let env_cfg = checkvla::settings::Settings::default().env;

@@ -14,13 +14,10 @@ mod common;
 
 use std::collections::BTreeMap;
 
-use checkvla::experiments::assets::AssetPaths;
-use checkvla::experiments::run::{episode_specs, WorldCache};
+use checkvla::experiments::run::WorldCache;
 use checkvla::kitchen::env::{KitchenEnv, Status};
 use checkvla::kitchen::expert::{Expert, ExpertConfig};
 use checkvla::kitchen::tasks::WorldView;
-use checkvla_control::ExecutionMode;
-use checkvla_policy::{CheckVlaPolicy, PolicyRuntimeConfig};
 use rand::SeedableRng;
 
 enum Variant {
@@ -53,32 +50,16 @@ fn main() -> anyhow::Result<()> {
         a.len() >= 5,
         "arguments: ASSETS_DIR TASK EPISODES VARIANT... (none, expert, or channels: 7, 3,4,5)"
     );
-    let paths = AssetPaths::new(std::path::Path::new(&a[1]));
     let task = &a[2];
     let n: usize = a[3].parse()?;
-    let (ckpt, _) = checkvla::experiments::assets::load_policy(&paths)?;
-    let runtime = PolicyRuntimeConfig {
-        detector_samples: 0,
-        consensus_samples: checkvla::settings::Settings::default()
-            .policy
-            .consensus_samples,
-        ..Default::default()
-    };
-    let mut pol = CheckVlaPolicy::new(ckpt, runtime)?;
+    let mut pol = common::consensus_policy(&a[1])?;
     let (h, m) = (pol.config().horizon, pol.config().action_dim);
     let variants: Vec<(String, Variant)> = a[4..]
         .iter()
         .map(|v| Ok((v.clone(), parse(v, m)?)))
         .collect::<anyhow::Result<_>>()?;
     let def = checkvla::kitchen::tasks::task(task)?;
-    let specs = episode_specs(
-        task,
-        ExecutionMode::OpenLoop,
-        n,
-        0,
-        None,
-        checkvla::kitchen::Split::Test,
-    )?;
+    let specs = common::test_episodes(task, n)?;
     let cache = WorldCache::default();
     let env_cfg = checkvla::settings::Settings::default().env;
     // variant -> category -> (episodes, successes, grasped)

@@ -34,6 +34,36 @@ pub fn instruction_object_near(obs: &checkvla_obs::Observation, point: [f32; 3])
         .map(|(i, _)| i)
 }
 
+/// The policy of the assets folder `dir` as the diagnostics run it: no detector draws, the
+/// default consensus draws.
+pub fn consensus_policy(dir: &str) -> anyhow::Result<checkvla_policy::CheckVlaPolicy> {
+    let paths = checkvla::experiments::assets::AssetPaths::new(std::path::Path::new(dir));
+    let (ckpt, _) = checkvla::experiments::assets::load_policy(&paths)?;
+    let runtime = checkvla_policy::PolicyRuntimeConfig {
+        detector_samples: 0,
+        consensus_samples: checkvla::settings::Settings::default()
+            .policy
+            .consensus_samples,
+        ..Default::default()
+    };
+    Ok(checkvla_policy::CheckVlaPolicy::new(ckpt, runtime)?)
+}
+
+/// The first `n` open-loop test-split episodes of `task`, as `evaluate` runs them.
+pub fn test_episodes(
+    task: &str,
+    n: usize,
+) -> anyhow::Result<Vec<checkvla::experiments::episode::EpisodeSpec>> {
+    checkvla::experiments::run::episode_specs(
+        task,
+        checkvla_control::ExecutionMode::OpenLoop,
+        n,
+        0,
+        None,
+        checkvla::kitchen::Split::Test,
+    )
+}
+
 /// One unguided open-loop chunk of `pol` for `obs` (10 Euler steps, empty keyframe bank), as
 /// the diagnostics call the policy.
 pub fn open_loop_chunk(
