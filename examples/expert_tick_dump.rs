@@ -2,7 +2,9 @@
 //! hand pitch, cabinet door opening, task object and the robot's contacts. `JOINTS=1` adds arm
 //! joints, servo targets and the gripper opening; `PADS=1` lists each pad contact in the ee
 //! frame with its normal; `BASE=1` adds the tick's base command (forward, lateral, yaw) and
-//! the base velocity measured after it, base frame. `cargo run --release --example expert_tick_dump -- TASK KITCHEN SEED`
+//! the base velocity measured after it, base frame; `OPEN=1` the gripper opening's heading in the
+//! base frame (the ee site's y axis) as measured and as the arm's joints give it, and the
+//! wrist roll target. `cargo run --release --example expert_tick_dump -- TASK KITCHEN SEED`
 use checkvla::kitchen::env::{EnvConfig, KitchenEnv, Status};
 use checkvla::kitchen::expert::{Expert, ExpertConfig};
 use checkvla::kitchen::tasks::WorldView;
@@ -85,6 +87,28 @@ fn main() -> anyhow::Result<()> {
                 env.targets.ee_in_base[1],
                 env.targets.ee_in_base[2],
                 env.gripper_opening()
+            );
+        }
+        if std::env::var_os("OPEN").is_some() {
+            // the opening heading (the ee site's y axis) in the base frame, as measured, and as
+            // the arm's joints give it (shoulder yaw q0, hand pitch P, wrist roll q4)
+            let r = env.data.site_xmat(world.robot.ee_site);
+            let measured = r[4].atan2(r[1]) - b.yaw_rad;
+            let pr = env.observe().proprio;
+            let (q0, q4, p) = (
+                pr.arm_q[0] as f64,
+                pr.wrist_roll as f64,
+                pr.hand_pitch as f64,
+            );
+            let from_joints = q0 + q4.cos().atan2(-q4.sin() * p.sin());
+            let w = |a: f64| {
+                (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+            };
+            s += &format!(
+                " open {:+.3} joints {:+.3} (q0 {q0:+.2} q4 {q4:+.2} roll cmd {:+.2})",
+                w(measured),
+                w(from_joints),
+                env.targets.wrist_roll
             );
         }
         let m = &world.model;

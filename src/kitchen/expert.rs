@@ -130,8 +130,9 @@ struct Mem {
     base_goal: Option<Pose2>,
     /// approach heading of the hand in the world (side mode, drawers, doors, knob, button)
     approach_yaw: f64,
-    /// desired gripper opening heading in the world (top-down)
-    open_yaw: f64,
+    /// desired gripper opening heading in the world (top-down); None: a round object, whose
+    /// opening stands across the base's heading of the tick ([`opening_yaw`])
+    open_yaw: Option<f64>,
     /// object centre at planning time
     obj_at_plan: [f64; 3],
     /// grasp point of the ee in the world
@@ -222,13 +223,13 @@ fn wrap(a: f64) -> f64 {
     (a + PI).rem_euclid(t) - PI
 }
 
-/// `a` modulo π, in [−π/4, 3π/4): the turn of a symmetric top-down gripper's opening. A round
-/// object's opening stands a quarter turn (π/2 minus the object's bearing) from a hand that
-/// points ahead, so taken in [−π/2, π/2) its sign flipped with the side the object
-/// stood on, and the demonstrations rolled the wrist +π/2 or −π/2 for nearly the same scene:
-/// a policy trained on them learnt the mean of the two, no roll at all. Here the quarter
-/// turn lies mid-range and always goes one way; the range ends where boxes, loaves and straws
-/// of some yaws still fall, which no rule avoids.
+/// `a` modulo π, in [−π/4, 3π/4): the turn of a symmetric top-down gripper's opening. Taken
+/// in [−π/2, π/2), a quarter turn's sign flipped with a few degrees of the object's yaw (or,
+/// when round objects' openings were frozen at the plan, of the base's heading then), and the
+/// demonstrations rolled the wrist +π/2 or −π/2 for nearly the same scene: a policy trained on
+/// them learnt the mean of the two, no roll at all. Here a quarter turn lies mid-range and
+/// always goes one way; the range ends where boxes, loaves and straws of some yaws still fall,
+/// which no rule avoids.
 fn wrap_grasp_turn(a: f64) -> f64 {
     (a + FRAC_PI_4).rem_euclid(PI) - FRAC_PI_4
 }
@@ -980,7 +981,12 @@ impl Expert {
                     GraspMode::Side => add(gp, scale(heading(self.mem.approach_yaw), -0.13)),
                 };
                 let roll = match mode {
-                    GraspMode::TopDown => self.topdown_roll(env, self.mem.open_yaw),
+                    GraspMode::TopDown => self.topdown_roll(
+                        env,
+                        self.mem
+                            .open_yaw
+                            .unwrap_or(env.base_pose().yaw_rad + FRAC_PI_2),
+                    ),
                     GraspMode::Side => 0.0,
                 };
                 let torso = torso_for(mode, gp[2] + 0.1);
@@ -2798,21 +2804,25 @@ fn place_pose(env: &KitchenEnv, region: &str, spot: [f64; 3], mode: GraspMode) -
     (facing_pose(env, st, spot, reach, ms), face)
 }
 
-/// Opening heading for a top-down grasp: across the narrow horizontal side of boxes, across
-/// the straw; anything for round objects (keep the current arm heading).
-fn opening_yaw(env: &KitchenEnv, body: crate::mujoco::BodyId, shape: &Shape) -> f64 {
+/// Opening heading (world) for a top-down grasp: across the narrow horizontal side of boxes,
+/// across the straw; None for round objects (across the base's heading of the tick).
+fn opening_yaw(env: &KitchenEnv, body: crate::mujoco::BodyId, shape: &Shape) -> Option<f64> {
     let m = env.data.xmat(body);
     let x_yaw = m[3].atan2(m[0]);
     match shape {
-        Shape::Box { half_size_m } => {
-            if half_size_m[0] < half_size_m[1] {
-                x_yaw
-            } else {
-                x_yaw + FRAC_PI_2
-            }
-        }
-        Shape::Capsule { .. } => x_yaw + FRAC_PI_2,
-        _ => env.base_pose().yaw_rad + FRAC_PI_2,
+        Shape::Box { half_size_m } => Some(if half_size_m[0] < half_size_m[1] {
+            x_yaw
+        } else {
+            x_yaw + FRAC_PI_2
+        }),
+        Shape::Capsule { .. } => Some(x_yaw + FRAC_PI_2),
+        // a sphere or an upright cylinder: any opening serves, so the one across the base's
+        // heading of each tick (a wrist not rolled when the hand points ahead). Frozen at the
+        // plan, as it once was, it stood across the heading the base had before its drive to
+        // the stance, and the wrist rolled by however far that drive had turned the base
+        // (0 or a quarter turn in the demonstrations): a roll no observation at the grasp
+        // tells
+        _ => None,
     }
 }
 
@@ -3191,8 +3201,8 @@ mod tests {
     }
 
     #[test]
-    fn a_round_objects_quarter_turn_goes_the_same_way_from_either_side() {
-        // a round object's opening stands π/2 minus its bearing from a hand pointing ahead
+    fn a_quarter_turn_goes_the_same_way_from_either_side() {
+        // an opening a quarter turn, give or take, from a hand pointing ahead
         let turns: Vec<f64> = (-14..=14)
             .map(|i| wrap_grasp_turn(FRAC_PI_2 - 0.05 * i as f64))
             .collect();
@@ -3329,6 +3339,40 @@ mod tests {
             n_lifts >= 1 && n_lifts <= n_grasps,
             "{n_lifts} lifts, {n_grasps} grasps"
         );
+    }
+
+    #[test]
+    fn a_round_objects_grasp_does_not_roll_the_wrist_however_far_the_drive_turned_the_base() {
+        // kitchen 3, episode 1: an apple, the base turns about 0.8 rad on its way to the stance;
+        // with the opening frozen across the heading of the plan the wrist rolled −1.54 rad
+        let w = world(3);
+        let t = tasks::task("pick-counter-to-sink").unwrap();
+        let mut env = KitchenEnv::new(Arc::clone(&w), &t, 1, EnvConfig::default()).unwrap();
+        let obj = env.task.object.clone().unwrap();
+        let spec = w.spec.objects.iter().find(|o| o.name == obj).unwrap();
+        assert!(
+            matches!(spec.shape, Shape::Sphere { .. }),
+            "{:?}",
+            spec.shape
+        );
+        let mut ex = Expert::new(ExpertConfig::default());
+        let yaw0 = env.base_pose().yaw_rad;
+        let mut at_grasp = None;
+        while env.status == Status::Running {
+            let a = ex.act(&env);
+            env.step(&a).unwrap();
+            if at_grasp.is_none() && env.grasped(&obj) {
+                at_grasp = Some((env.base_pose().yaw_rad, env.targets.wrist_roll));
+            }
+        }
+        assert_eq!(env.status, Status::Success);
+        let (yaw, roll) = at_grasp.expect("grasped");
+        assert!(
+            wrap(yaw - yaw0).abs() > 0.5,
+            "the drive turned {}",
+            wrap(yaw - yaw0)
+        );
+        assert!(roll.abs() < 0.15, "wrist roll {roll} at the grasp");
     }
 
     #[test]
