@@ -3376,6 +3376,52 @@ mod tests {
     }
 
     #[test]
+    fn the_policys_roll_anchor_reads_the_experts_grasp_roll_off_the_observation() {
+        // `encode::roll_anchor` gives the turn from the observation alone (the arm's joints,
+        // the object's yaw and extents); at the first tick of the reach its roll target is
+        // the one the expert grasps with, boxes and loaves turned, round objects not
+        let cfg = checkvla_policy::PolicyConfig {
+            roll_anchor_reach_m: 0.9,
+            ..Default::default()
+        };
+        let t = tasks::task("pick-counter-to-sink").unwrap();
+        let mut shapes = Vec::new();
+        for kitchen in 1..=8 {
+            let w = world(kitchen);
+            let mut env = KitchenEnv::new(Arc::clone(&w), &t, 1, EnvConfig::default()).unwrap();
+            let obj = env.task.object.clone().unwrap();
+            let spec = w.spec.objects.iter().find(|o| o.name == obj).unwrap();
+            let mut ex = Expert::new(ExpertConfig::default());
+            let mut predicted = None;
+            let mut at_grasp = None;
+            while env.status == Status::Running && at_grasp.is_none() {
+                let obs = env.observe();
+                if predicted.is_none() && ex.stage() == Stage::PreGrasp {
+                    let turn =
+                        checkvla_policy::encode::roll_anchor(&cfg, &obs).unwrap_or_else(|| {
+                            panic!("kitchen {kitchen}: no roll anchor at the stance")
+                        });
+                    predicted = Some(obs.proprio.wrist_roll as f64 + turn as f64);
+                }
+                let a = ex.act(&env);
+                env.step(&a).unwrap();
+                if env.grasped(&obj) {
+                    at_grasp = Some(env.targets.wrist_roll);
+                }
+            }
+            let (p, g) = (predicted.expect("a reach"), at_grasp.expect("a grasp"));
+            assert!(
+                (p - g).abs() < 0.1,
+                "kitchen {kitchen} {:?}: anchor {p:+.3}, grasp {g:+.3}",
+                spec.shape
+            );
+            shapes.push((spec.shape, g));
+        }
+        let turned = shapes.iter().filter(|(_, g)| g.abs() > 0.3).count();
+        assert!(turned >= 1, "no grasp turned the wrist: {shapes:?}");
+    }
+
+    #[test]
     fn a_stance_jitter_moves_the_grasp_across_the_hands_reach_and_the_expert_still_grasps() {
         // where the object stands in the base frame (x, y) as the hand starts to close: exact
         // stances put it at nearly the same spot every time, jittered ones spread it over

@@ -62,6 +62,7 @@ fn representation_matches(config: &PolicyConfig, n: &ActionNormalizer) -> bool {
         && n.chunk_frame == config.mobility_frame.chunk_frame()
         && n.anchor == config.anchor()
         && n.hand == config.hand_anchor()
+        && n.roll == config.roll_anchor()
 }
 
 impl PolicyCheckpoint {
@@ -80,7 +81,7 @@ impl PolicyCheckpoint {
         if !representation_matches(config, &normalizer) {
             return Err(PolicyError::InvalidConfig {
                 field: "normalizer",
-                why: "its cumulative channels (and one scale per chunk position), chunk frame and anchors must match the model's cumulative_channels, mobility_frame, mobility_anchor_m, hand_anchor_reach_m, hand_anchor_feedback, hand_anchor_wait_drive and hand_anchor_torso",
+                why: "its cumulative channels (and one scale per chunk position), chunk frame and anchors must match the model's cumulative_channels, mobility_frame, mobility_anchor_m, hand_anchor_reach_m, hand_anchor_feedback, hand_anchor_wait_drive, hand_anchor_torso and roll_anchor_reach_m",
             });
         }
         let mut store = ParamStore::new();
@@ -155,12 +156,13 @@ impl PolicyCheckpoint {
         }
         if !representation_matches(&sc.config, &sc.normalizer) {
             return Err(side(format!(
-                "the normaliser's cumulative channels {:?} ({} scales), chunk frame {:?}, anchor {:?} and hand anchor {:?} do not match the model's cumulative_channels {:?} (H = {}), mobility_frame {:?}, mobility_anchor_m {}, hand_anchor_reach_m {}, hand_anchor_feedback {}, hand_anchor_wait_drive {} and hand_anchor_torso {}",
+                "the normaliser's cumulative channels {:?} ({} scales), chunk frame {:?}, anchor {:?}, hand anchor {:?} and roll anchor {:?} do not match the model's cumulative_channels {:?} (H = {}), mobility_frame {:?}, mobility_anchor_m {}, hand_anchor_reach_m {}, hand_anchor_feedback {}, hand_anchor_wait_drive {}, hand_anchor_torso {} and roll_anchor_reach_m {}",
                 sc.normalizer.cumulative,
                 sc.normalizer.cumulative_scale.len(),
                 sc.normalizer.chunk_frame,
                 sc.normalizer.anchor,
                 sc.normalizer.hand,
+                sc.normalizer.roll,
                 sc.config.cumulative_channels,
                 sc.config.horizon,
                 sc.config.mobility_frame,
@@ -168,7 +170,8 @@ impl PolicyCheckpoint {
                 sc.config.hand_anchor_reach_m,
                 sc.config.hand_anchor_feedback,
                 sc.config.hand_anchor_wait_drive,
-                sc.config.hand_anchor_torso
+                sc.config.hand_anchor_torso,
+                sc.config.roll_anchor_reach_m
             )));
         }
         if !sc.feature_mean.is_empty() && sc.feature_mean.len() != sc.config.feature_len() {

@@ -184,6 +184,19 @@ pub struct PolicyConfig {
     /// config when empty.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub hand_anchor_place: Vec<String>,
+    /// Turn-anchored wrist roll: while the gripper holds nothing, points down (hand pitch
+    /// below −π/4, a top-down grasp), the base stands still and the subtask's object (as for
+    /// `hand_anchor_reach_m`, with the same bearing gate) stands within this horizontal
+    /// distance of the base centre, the flow model sees the wrist roll's commands (channel 7,
+    /// per tick) minus a turn at the full roll rate by the angle that brings the opening
+    /// across the object (`encode::roll_anchor`: a box's or loaf's narrow side, across a
+    /// straw, across the base's heading for round objects, from the object's yaw and extents
+    /// and the arm's joints, as the expert turns it), stopping there (`normalize::RollAnchor`).
+    /// The turn's size and sign then enter exactly instead of being a short burst that the
+    /// network has to read off the object's yaw. The channel must stay per tick (not in
+    /// `cumulative_channels`). 0: off. Left out of the serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero_f32")]
+    pub roll_anchor_reach_m: f32,
     /// Probability that a training sample is shown without its scene: no entity tokens and
     /// an empty keyframe bank, the instruction, proprioception and odometry kept. The network
     /// then also learns the scene-free chunk of each prompt, the unconditional branch that
@@ -335,6 +348,7 @@ impl Default for PolicyConfig {
             hand_anchor_wait_drive: false,
             hand_anchor_torso: false,
             hand_anchor_place: Vec::new(),
+            roll_anchor_reach_m: 0.0,
             scene_dropout: 0.0,
         }
     }
@@ -370,6 +384,10 @@ impl PolicyConfig {
                 .with_wait_drive(self.hand_anchor_wait_drive)
                 .with_torso(self.hand_anchor_torso)
         })
+    }
+    /// The normaliser's roll anchor for this configuration (`roll_anchor_reach_m`).
+    pub fn roll_anchor(&self) -> Option<crate::normalize::RollAnchor> {
+        (self.roll_anchor_reach_m > 0.0).then(crate::normalize::RollAnchor::wrist)
     }
     /// Length of the pooled feature F_t: pooled_tokens × d_model.
     pub fn feature_len(&self) -> usize {
@@ -501,6 +519,25 @@ impl PolicyConfig {
             return bad(
                 "hand_anchor_torso",
                 "needs the torso channel 9 per tick (not in cumulative_channels)",
+            );
+        }
+        if !(self.roll_anchor_reach_m.is_finite()
+            && (0.0..=MAX_HAND_ANCHOR_REACH_M).contains(&self.roll_anchor_reach_m))
+        {
+            return bad(
+                "roll_anchor_reach_m",
+                "a distance in [0, 2] m from the base centre (e.g. 0.9; 0: off)",
+            );
+        }
+        if self.roll_anchor_reach_m > 0.0
+            && (self.action_dim != checkvla_obs::action::DIM
+                || self
+                    .cumulative_channels
+                    .contains(&crate::normalize::RollAnchor::wrist().channel))
+        {
+            return bad(
+                "roll_anchor_reach_m",
+                "needs the environment's action layout with the wrist roll's channel 7 per tick (not in cumulative_channels)",
             );
         }
         // the keys that refine the hand anchor need it on

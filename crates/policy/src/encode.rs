@@ -477,12 +477,101 @@ pub const HAND_ANCHOR_MAX_BASE_SPEED_MPS: f32 = 0.1;
 /// anchor, rad (about 57°; the expert's pick stances face the object).
 pub const HAND_ANCHOR_MAX_BEARING_RAD: f32 = 1.0;
 
-/// Every anchor of a chunk that starts at `obs`: [`mobility_anchor`] and [`hand_anchor`].
+/// Every anchor of a chunk that starts at `obs`: [`mobility_anchor`], [`hand_anchor`] and
+/// [`roll_anchor`].
 pub fn chunk_anchor(cfg: &PolicyConfig, obs: &Observation) -> ChunkAnchor {
     ChunkAnchor {
         base: mobility_anchor(cfg, obs),
         hand: hand_anchor(cfg, obs),
+        roll: roll_anchor(cfg, obs),
     }
+}
+
+/// Highest hand pitch at which a chunk's start gets a roll anchor, rad: the hand points down
+/// (−π/2 in a top-down grasp), so its roll turns the opening in the horizontal plane.
+pub const ROLL_ANCHOR_MAX_PITCH_RAD: f32 = -std::f32::consts::FRAC_PI_4;
+
+/// The wrist turn of a chunk that starts at `obs` (`PolicyConfig::roll_anchor_reach_m`), rad:
+/// how far the wrist roll must still turn for a downward gripper's opening to stand across the
+/// object it reaches for ([`wrist_turn`]). None when the option is off, while the gripper
+/// holds an object, while the hand does not point down (pitch above
+/// [`ROLL_ANCHOR_MAX_PITCH_RAD`]: a side grasp, which the expert makes unrolled), and with the
+/// gates of [`hand_anchor`]'s object: the base driving faster than
+/// [`HAND_ANCHOR_MAX_BASE_SPEED_MPS`], no object relevant enough, the object beyond the reach
+/// or more than [`HAND_ANCHOR_MAX_BEARING_RAD`] off the base's heading.
+pub fn roll_anchor(cfg: &PolicyConfig, obs: &Observation) -> Option<f32> {
+    let reach = cfg.roll_anchor_reach_m;
+    let p = &obs.proprio;
+    if reach <= 0.0
+        || p.base_vel[0].hypot(p.base_vel[1]) > HAND_ANCHOR_MAX_BASE_SPEED_MPS
+        || p.hand_pitch > ROLL_ANCHOR_MAX_PITCH_RAD
+        || obs.entities.iter().any(|e| e.in_gripper)
+    {
+        return None;
+    }
+    let shoulder_yaw = *p.arm_q.first()?;
+    let object = most_relevant(
+        cfg,
+        obs,
+        &obs.subtask,
+        EntityKind::Object,
+        crate::config::ANCHOR_MIN_OBJECT_RELEVANCE,
+    )?;
+    let o = object.p_in_base;
+    if o[0].hypot(o[1]) > reach || o[1].atan2(o[0]).abs() > HAND_ANCHOR_MAX_BEARING_RAD {
+        return None;
+    }
+    let turn = wrist_turn(
+        opening_heading(shoulder_yaw, p.hand_pitch, p.wrist_roll),
+        grasp_opening(object),
+        p.wrist_roll,
+    );
+    turn.is_finite().then_some(turn)
+}
+
+/// Heading in the base frame of the gripper's opening (the direction the fingers close along)
+/// for the arm's shoulder yaw, hand pitch and wrist roll, rad: the arm is a yaw–pitch–pitch–
+/// pitch–roll chain whose hand, pitched by P about its lateral axis and rolled by r about its
+/// own, has its opening along (−sin r sin P, cos r) in the shoulder's frame. With the hand
+/// pointing down (P = −π/2) that is the shoulder yaw plus π/2 minus the roll.
+pub fn opening_heading(shoulder_yaw: f32, hand_pitch: f32, wrist_roll: f32) -> f32 {
+    let (s, c) = wrist_roll.sin_cos();
+    shoulder_yaw + c.atan2(-s * hand_pitch.sin())
+}
+
+/// Where a top-down grasp of `object` wants the gripper's opening, heading in the base frame,
+/// rad (modulo π): across the narrow horizontal side of a box or loaf, across a straw (whose
+/// length is its first extent), across the base's heading for a round object (equal
+/// horizontal extents), as the scripted expert grasps them.
+pub fn grasp_opening(object: &Entity) -> f32 {
+    let [hx, hy, _] = object.half_size;
+    if (hx - hy).abs() <= ROUND_EXTENT_TOLERANCE_M {
+        std::f32::consts::FRAC_PI_2
+    } else if hx < hy {
+        object.yaw_in_base
+    } else {
+        object.yaw_in_base + std::f32::consts::FRAC_PI_2
+    }
+}
+
+/// Largest difference of an object's two horizontal half-extents for it to count as round, m.
+const ROUND_EXTENT_TOLERANCE_M: f32 = 1e-4;
+
+/// The wrist roll's change that turns an opening at heading `current` to `wanted` (both base
+/// frame, rad), from the roll `roll`: the opening is symmetric, so the turn is taken modulo π
+/// in [−π/4, 3π/4) as the expert takes it, and a target roll beyond ±2.9 rad (the joint's
+/// ±3 range) turns the other way by π. The roll's sign is opposite the opening's (a roll of
+/// +r turns a downward opening by −r).
+pub fn wrist_turn(current: f32, wanted: f32, roll: f32) -> f32 {
+    use std::f32::consts::{FRAC_PI_4, PI};
+    let err = (wanted - current + FRAC_PI_4).rem_euclid(PI) - FRAC_PI_4;
+    let mut target = roll - err;
+    if target > 2.9 {
+        target -= PI;
+    } else if target < -2.9 {
+        target += PI;
+    }
+    target - roll
 }
 
 /// The place clause of a pick-and-place prompt: the words after its last "place it" ("in the

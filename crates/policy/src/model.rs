@@ -1249,6 +1249,7 @@ pub(crate) mod tests {
             hand_anchor_wait_drive: false,
             hand_anchor_torso: false,
             hand_anchor_place: Vec::new(),
+            roll_anchor_reach_m: 0.0,
             position_frequencies: 0,
             hide_odometry: false,
             target_slots: 0,

@@ -44,6 +44,13 @@
 //! `HandAnchor::wait_drive` the path's hand waits while the chunk's own base commands drive
 //! (its step scaled by `drive_wait_gain` of that tick's base command), as the expert drives to
 //! its stance before it reaches; both maps read the same base commands, so they stay inverses.
+//!
+//! Optionally (`roll`), the wrist roll's per-tick commands are modelled relative to a turn of
+//! the wrist by the angle the caller computes from the observation (`encode::roll_anchor`: the
+//! turn that brings a downward gripper's opening across the object it reaches for): the
+//! command at position h less the path's, a turn at the full roll rate that stops on the angle.
+//! The path reads nothing of the chunk, so both maps are exact inverses; the channel stays per
+//! tick.
 
 use serde::{Deserialize, Serialize};
 
@@ -93,11 +100,16 @@ pub struct HandTarget {
 pub struct ChunkAnchor {
     pub base: Option<Anchor>,
     pub hand: Option<HandTarget>,
+    /// the wrist turn still to make, rad (`encode::roll_anchor`)
+    pub roll: Option<f32>,
 }
 
 impl From<Option<Anchor>> for ChunkAnchor {
     fn from(base: Option<Anchor>) -> ChunkAnchor {
-        ChunkAnchor { base, hand: None }
+        ChunkAnchor {
+            base,
+            ..ChunkAnchor::default()
+        }
     }
 }
 
@@ -283,6 +295,44 @@ impl HandAnchor {
     }
 }
 
+/// Channel and scale of the roll-anchored wrist commands (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RollAnchor {
+    /// the wrist roll's per-tick channel (not cumulative)
+    pub channel: usize,
+    /// radians the wrist turns per tick at a command of 1 (environment units)
+    pub rad_per_unit_tick: f32,
+}
+
+impl RollAnchor {
+    /// The action layout of `checkvla_obs::action`: channel 7 at `ROLL_STEP_RAD` rad per tick.
+    pub fn wrist() -> RollAnchor {
+        RollAnchor {
+            channel: 7,
+            rad_per_unit_tick: checkvla_obs::action::ROLL_STEP_RAD,
+        }
+    }
+
+    /// The path's roll command (environment units) at each of `n` positions for a turn of
+    /// `turn` rad: the full rate (±1) until the last step, which lands on the angle, then 0.
+    pub fn path_commands(&self, turn: f32, n: usize) -> Vec<f32> {
+        let d = self.rad_per_unit_tick as f64;
+        let mut left = turn as f64;
+        (0..n)
+            .map(|_| {
+                if left.abs() <= d {
+                    // the landing step, after which nothing is left (not a rounding residue)
+                    std::mem::replace(&mut left, 0.0) as f32 / d as f32
+                } else {
+                    let step = left.signum();
+                    left -= step * d;
+                    step as f32
+                }
+            })
+            .collect()
+    }
+}
+
 /// Channels and scale of the chunk-frame rotation (see the module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ChunkFrame {
@@ -328,6 +378,9 @@ pub struct ActionNormalizer {
     /// End-effector steps modelled relative to a reach toward a hand target (None: not).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hand: Option<HandAnchor>,
+    /// Wrist roll commands modelled relative to a turn by an anchor angle (None: not).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub roll: Option<RollAnchor>,
 }
 
 impl ActionNormalizer {
@@ -358,6 +411,7 @@ impl ActionNormalizer {
             chunk_frame: None,
             anchor: None,
             hand: None,
+            roll: None,
         }
     }
 
@@ -382,6 +436,27 @@ impl ActionNormalizer {
     pub fn with_hand_anchor(mut self, hand: Option<HandAnchor>) -> ActionNormalizer {
         self.hand = hand;
         self
+    }
+
+    /// Models the wrist roll's commands relative to a turn by the angle that
+    /// [`Self::to_model`] and [`Self::from_model`] are given (see the module docs); the channel
+    /// must not be cumulative.
+    pub fn with_roll_anchor(mut self, roll: Option<RollAnchor>) -> ActionNormalizer {
+        self.roll = roll;
+        self
+    }
+
+    /// Adds `sign` × the roll anchor path's commands to the normalised per-tick rows of `chunk`.
+    fn shift_roll(&self, chunk: &mut [f32], turn: Option<f32>, sign: f32) {
+        let (Some(spec), Some(turn)) = (self.roll, turn) else {
+            return;
+        };
+        let m = self.mean.len();
+        let c = spec.channel;
+        let path = spec.path_commands(turn, chunk.len() / m.max(1));
+        for (row, step) in chunk.chunks_exact_mut(m).zip(path) {
+            row[c] += sign * step / self.std[c];
+        }
     }
 
     /// Adds `sign` × the hand anchor path's commands to the normalised per-tick rows of
@@ -515,6 +590,7 @@ impl ActionNormalizer {
             chunk_frame: None,
             anchor: None,
             hand: None,
+            roll: None,
         }
     }
 
@@ -522,7 +598,12 @@ impl ActionNormalizer {
     /// works in, in place. `anchor`: the anchors of the chunk's observation (an anchor pose
     /// alone converts too), each read only by a normaliser with that anchor.
     pub fn to_model(&self, chunk: &mut [f32], anchor: impl Into<ChunkAnchor>) {
-        let ChunkAnchor { base: anchor, hand } = anchor.into();
+        let ChunkAnchor {
+            base: anchor,
+            hand,
+            roll,
+        } = anchor.into();
+        self.shift_roll(chunk, roll, -1.0);
         self.shift_hand(chunk, hand, -1.0);
         self.rotate(chunk, 1.0);
         let m = self.mean.len();
@@ -539,7 +620,11 @@ impl ActionNormalizer {
 
     /// Inverse of [`Self::to_model`] with the same anchor, in place.
     pub fn from_model(&self, chunk: &mut [f32], anchor: impl Into<ChunkAnchor>) {
-        let ChunkAnchor { base: anchor, hand } = anchor.into();
+        let ChunkAnchor {
+            base: anchor,
+            hand,
+            roll,
+        } = anchor.into();
         self.shift_anchor(chunk, anchor, 1.0);
         let m = self.mean.len();
         let rows = chunk.len() / m.max(1);
@@ -553,6 +638,7 @@ impl ActionNormalizer {
         }
         self.rotate(chunk, -1.0);
         self.shift_hand(chunk, hand, 1.0);
+        self.shift_roll(chunk, roll, 1.0);
     }
 
     pub fn action_dim(&self) -> usize {
@@ -851,6 +937,7 @@ mod tests {
         let anchor = ChunkAnchor {
             base: None,
             hand: Some(target),
+            roll: None,
         };
         n.to_model(&mut z, anchor);
         let mut zero = vec![0.0f32; m];
@@ -921,6 +1008,7 @@ mod tests {
                     object,
                     hand: [0.35, 0.05, 0.9],
                 }),
+                roll: None,
             };
             let mut w = y.clone();
             n.to_model(&mut w, a);
@@ -955,6 +1043,7 @@ mod tests {
         let anchor = ChunkAnchor {
             base: None,
             hand: Some(target),
+            roll: None,
         };
         // a chunk whose residual is zero everywhere but for the first six positions, where a
         // guided prefix holds the hand still (its model-space value is the still command less
@@ -1061,6 +1150,7 @@ mod tests {
             let anchor = ChunkAnchor {
                 base: None,
                 hand: Some(target),
+                roll: None,
             };
             // the base drives in the first two rows and creeps after (a gain between 0 and 1)
             let y: Vec<f32> = (0..h * m)
@@ -1081,6 +1171,75 @@ mod tests {
         assert!(json.contains("wait_drive"), "{json}");
         let back: HandAnchor = serde_json::from_str(&json).unwrap();
         assert!(back.wait_drive);
+    }
+
+    #[test]
+    fn a_roll_anchor_makes_a_full_rate_turn_to_its_angle_zero_and_both_maps_stay_inverses() {
+        let spec = RollAnchor::wrist();
+        let d = spec.rad_per_unit_tick;
+        // 1.4 rad at 0.3 rad per tick: four full-rate ticks, one of 0.2 rad, then none
+        let path = spec.path_commands(1.4, 8);
+        let want = [1.0, 1.0, 1.0, 1.0, 0.2 / d, 0.0, 0.0, 0.0];
+        for (p, w) in path.iter().zip(want) {
+            assert!((p - w).abs() < 1e-5, "{path:?}");
+        }
+        assert!((path.iter().sum::<f32>() * d - 1.4).abs() < 1e-5);
+        // the other way, and a turn shorter than a tick
+        let back = spec.path_commands(-0.5, 3);
+        assert!((back[0] + 1.0).abs() < 1e-6 && (back[1] + 0.2 / d).abs() < 1e-5);
+        assert_eq!(back[2], 0.0);
+        assert!((spec.path_commands(0.1, 2)[0] - 0.1 / d).abs() < 1e-5);
+        // a chunk (M = 10, H = 8) whose roll turns like the path: in the model's space the
+        // roll channel is what it would be with no turn at all
+        let (h, m) = (8, 10);
+        let n = ActionNormalizer {
+            mean: vec![0.0, 0.0, 0.0, 0.1, -0.05, 0.02, 0.0, 0.1, 0.3, 0.0],
+            std: vec![0.5, 0.5, 0.4, 0.3, 0.35, 0.25, 0.2, 0.4, 0.9, 0.1],
+            ..ActionNormalizer::identity(m)
+        }
+        .with_roll_anchor(Some(spec));
+        let anchor = ChunkAnchor {
+            roll: Some(1.4),
+            ..ChunkAnchor::default()
+        };
+        let mut y: Vec<f32> = (0..h * m)
+            .map(|i| ((i * 7) % 11) as f32 * 0.2 - 1.0)
+            .collect();
+        for (row, p) in y.chunks_exact_mut(m).zip(&path) {
+            row[7] = (p - n.mean[7]) / n.std[7];
+        }
+        let mut z = y.clone();
+        n.to_model(&mut z, anchor);
+        for (row, orig) in z.chunks_exact(m).zip(y.chunks_exact(m)) {
+            assert!((row[7] + n.mean[7] / n.std[7]).abs() < 1e-5, "{row:?}");
+            // the other channels are untouched
+            for c in (0..m).filter(|&c| c != 7) {
+                assert_eq!(row[c], orig[c]);
+            }
+        }
+        // no angle (or no anchor in the normaliser): the identity on the roll channel
+        let mut plain = y.clone();
+        n.to_model(&mut plain, ChunkAnchor::default());
+        assert_eq!(plain, y);
+        let mut off = y.clone();
+        ActionNormalizer {
+            roll: None,
+            ..n.clone()
+        }
+        .to_model(&mut off, anchor);
+        assert_eq!(off, y);
+        // exact inverses on prefixes too
+        assert_hand_maps_invert_on_prefixes(&n, &y, m, anchor, &[h, 5, 1], |_| true);
+        let json = serde_json::to_string(&n).unwrap();
+        let back: ActionNormalizer = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.roll, Some(spec));
+        // a normaliser written without the key reads as one without the anchor
+        let old = serde_json::to_string(&ActionNormalizer::identity(m)).unwrap();
+        assert!(!old.contains("roll"), "{old}");
+        assert_eq!(
+            serde_json::from_str::<ActionNormalizer>(&old).unwrap().roll,
+            None
+        );
     }
 
     #[test]
@@ -1133,6 +1292,7 @@ mod tests {
             let anchor = ChunkAnchor {
                 base: None,
                 hand: Some(target),
+                roll: None,
             };
             let y: Vec<f32> = (0..h * m)
                 .map(|i| ((i * 7) % 11) as f32 * 0.2 - 1.0)

@@ -187,7 +187,9 @@ pub fn fit_normalizer(
             .with_cumulative(&mc.cumulative_channels, h, windows)
             .with_anchor(mc.anchor());
     }
-    let normalizer = normalizer.with_hand_anchor(mc.hand_anchor());
+    let normalizer = normalizer
+        .with_hand_anchor(mc.hand_anchor())
+        .with_roll_anchor(mc.roll_anchor());
     (normalizer, norm_actions)
 }
 

@@ -726,6 +726,61 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
             .to_string();
         assert!(msg.contains(key), "{msg}");
     }
+    // a model with a roll anchor whose normaliser has none, and the other way: refused at
+    // init and at load, naming the key
+    let rolling = PolicyConfig {
+        roll_anchor_reach_m: 0.9,
+        ..cfg.clone()
+    };
+    let msg = PolicyCheckpoint::init(
+        &rolling,
+        ActionNormalizer::identity(M),
+        &mut ChaCha8Rng::seed_from_u64(3),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(msg.contains("roll_anchor_reach_m"), "{msg}");
+    let with_roll = PolicyCheckpoint::init(
+        &rolling,
+        ActionNormalizer::identity(M).with_roll_anchor(rolling.roll_anchor()),
+        &mut ChaCha8Rng::seed_from_u64(3),
+    )
+    .unwrap();
+    let (w, sidecar) = with_roll.to_bytes();
+    assert!(PolicyCheckpoint::from_bytes(&w, &sidecar, "test").is_ok());
+    let edited = sidecar.replacen(
+        "\"roll_anchor_reach_m\": 0.9",
+        "\"roll_anchor_reach_m\": 0.0",
+        1,
+    );
+    assert_ne!(edited, sidecar);
+    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("roll anchor") && msg.contains("roll_anchor_reach_m"),
+        "{msg}"
+    );
+    // and the key is validated: a negative reach, or the roll summed over the chunk
+    for (bad, field) in [
+        (
+            PolicyConfig {
+                roll_anchor_reach_m: -0.5,
+                ..cfg.clone()
+            },
+            "roll_anchor_reach_m",
+        ),
+        (
+            PolicyConfig {
+                cumulative_channels: vec![0, 1, 2, 7],
+                ..rolling.clone()
+            },
+            "roll_anchor_reach_m",
+        ),
+    ] {
+        let msg = bad.validate().unwrap_err().to_string();
+        assert!(msg.contains(field), "{msg}");
+    }
 }
 
 #[test]
