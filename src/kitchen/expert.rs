@@ -4,7 +4,7 @@
 //! their own slips and regressions. DART-style noise is injected by [`Expert::act_noisy`].
 //! Not a policy: it reads simulator state the policy never sees.
 
-use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+use std::f64::consts::{FRAC_PI_2, PI};
 use std::sync::Arc;
 
 use anyhow::Result;
@@ -221,17 +221,6 @@ fn std_normal(rng: &mut ChaCha8Rng) -> f64 {
 fn wrap(a: f64) -> f64 {
     let t = std::f64::consts::TAU;
     (a + PI).rem_euclid(t) - PI
-}
-
-/// `a` modulo π, in [−π/4, 3π/4): the turn of a symmetric top-down gripper's opening. Taken
-/// in [−π/2, π/2), a quarter turn's sign flipped with a few degrees of the object's yaw (or,
-/// when round objects' openings were frozen at the plan, of the base's heading then), and the
-/// demonstrations rolled the wrist +π/2 or −π/2 for nearly the same scene: a policy trained on
-/// them learnt the mean of the two, no roll at all. Here a quarter turn lies mid-range and
-/// always goes one way; the range ends where boxes, loaves and straws of some yaws still fall,
-/// which no rule avoids.
-fn wrap_grasp_turn(a: f64) -> f64 {
-    (a + FRAC_PI_4).rem_euclid(PI) - FRAC_PI_4
 }
 
 fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -1304,19 +1293,12 @@ impl Expert {
 
     /// Wrist roll target that turns the (downward) gripper's opening to heading `open_yaw`.
     /// The opening is symmetric, so two rolls π apart serve; the turn is taken in
-    /// [`wrap_grasp_turn`]'s range, which puts a quarter turn, the usual one, on one side.
+    /// [`checkvla_obs::wrap_grasp_turn`]'s range, which puts a quarter turn, the usual one, on one side.
     fn topdown_roll(&self, env: &KitchenEnv, open_yaw: f64) -> f64 {
         let m = env.data.site_xmat(env.world.robot.ee_site);
         let cur = m[4].atan2(m[1]);
-        let err = wrap_grasp_turn(open_yaw - cur);
         let q = env.data.qpos()[env.world.robot.arm[4].qadr];
-        let mut r = q - err;
-        if r > 2.9 {
-            r -= PI;
-        } else if r < -2.9 {
-            r += PI;
-        }
-        r
+        checkvla_obs::grasp_roll_target(cur, open_yaw, q)
     }
 
     // ---- drawers ---------------------------------------------------------------------------------
@@ -3195,6 +3177,8 @@ mod tests {
     use super::*;
     use crate::kitchen::perturb::{Family, Onset, Perturbation, Severity};
     use crate::kitchen::tasks::{self, Predicate};
+    use checkvla_obs::wrap_grasp_turn;
+    use std::f64::consts::FRAC_PI_4;
 
     fn world(seed: u64) -> Arc<KitchenWorld> {
         Arc::new(KitchenWorld::build(seed).expect("kitchen builds"))

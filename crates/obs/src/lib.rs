@@ -187,6 +187,35 @@ pub mod action {
     }
 }
 
+/// `a` modulo π, in [−π/4, 3π/4): the turn of a symmetric top-down gripper's opening. Taken
+/// in [−π/2, π/2), a quarter turn's sign flipped with a few degrees of the object's yaw (or,
+/// when round objects' openings were frozen at the plan, of the base's heading then), and the
+/// demonstrations rolled the wrist +π/2 or −π/2 for nearly the same scene: a policy trained on
+/// them learnt the mean of the two, no roll at all. Here a quarter turn lies mid-range and
+/// always goes one way; the range ends where boxes, loaves and straws of some yaws still fall,
+/// which no rule avoids.
+pub fn wrap_grasp_turn(a: f64) -> f64 {
+    use std::f64::consts::{FRAC_PI_4, PI};
+    (a + FRAC_PI_4).rem_euclid(PI) - FRAC_PI_4
+}
+
+/// The wrist roll target that turns a downward gripper's opening from heading `current` to
+/// `wanted` (rad, one frame), from the roll `roll`: the turn is [`wrap_grasp_turn`]'s, and a
+/// target beyond ±2.9 rad (the joint's ±3 range) turns the other way by π. A roll of +r turns
+/// a downward opening by −r. The scripted expert rolls to it; the policy's roll anchor
+/// (`checkvla_policy::encode::roll_anchor`) computes it from the observation.
+pub fn grasp_roll_target(current: f64, wanted: f64, roll: f64) -> f64 {
+    use std::f64::consts::PI;
+    let r = roll - wrap_grasp_turn(wanted - current);
+    if r > 2.9 {
+        r - PI
+    } else if r < -2.9 {
+        r + PI
+    } else {
+        r
+    }
+}
+
 /// The nominal proprioceptive rollout ŝ_{t+1} = f(ŝ_t, a_t): a deterministic integrator of the
 /// commanded action assuming every command is tracked exactly (no contact, no limits except the
 /// gripper's [0, 1]). The world model conditions on it; it is not a simulator.

@@ -491,13 +491,17 @@ impl PolicyConfig {
                 "needs the environment's action layout, the base's running sums (cumulative_channels holding 0, 1 and 2) and mobility_frame = \"chunk\", where those sums are where the base will be",
             );
         }
-        if !(self.hand_anchor_reach_m.is_finite()
-            && (0.0..=MAX_HAND_ANCHOR_REACH_M).contains(&self.hand_anchor_reach_m))
-        {
-            return bad(
-                "hand_anchor_reach_m",
-                "a distance in [0, 2] m from the base centre (e.g. 0.9; 0: off)",
-            );
+        // the anchors' reaches: a distance from the base centre, 0 for off
+        for (reach, field) in [
+            (self.hand_anchor_reach_m, "hand_anchor_reach_m"),
+            (self.roll_anchor_reach_m, "roll_anchor_reach_m"),
+        ] {
+            if !(reach.is_finite() && (0.0..=MAX_HAND_ANCHOR_REACH_M).contains(&reach)) {
+                return bad(
+                    field,
+                    "a distance in [0, 2] m from the base centre (e.g. 0.9; 0: off)",
+                );
+            }
         }
         if self.hand_anchor_reach_m > 0.0
             && (self.action_dim != checkvla_obs::action::DIM
@@ -519,14 +523,6 @@ impl PolicyConfig {
             return bad(
                 "hand_anchor_torso",
                 "needs the torso channel 9 per tick (not in cumulative_channels)",
-            );
-        }
-        if !(self.roll_anchor_reach_m.is_finite()
-            && (0.0..=MAX_HAND_ANCHOR_REACH_M).contains(&self.roll_anchor_reach_m))
-        {
-            return bad(
-                "roll_anchor_reach_m",
-                "a distance in [0, 2] m from the base centre (e.g. 0.9; 0: off)",
             );
         }
         if self.roll_anchor_reach_m > 0.0

@@ -558,20 +558,11 @@ pub fn grasp_opening(object: &Entity) -> f32 {
 const ROUND_EXTENT_TOLERANCE_M: f32 = 1e-4;
 
 /// The wrist roll's change that turns an opening at heading `current` to `wanted` (both base
-/// frame, rad), from the roll `roll`: the opening is symmetric, so the turn is taken modulo π
-/// in [−π/4, 3π/4) as the expert takes it, and a target roll beyond ±2.9 rad (the joint's
-/// ±3 range) turns the other way by π. The roll's sign is opposite the opening's (a roll of
-/// +r turns a downward opening by −r).
+/// frame, rad), from the roll `roll`: to [`checkvla_obs::grasp_roll_target`], the expert's
+/// roll target.
 pub fn wrist_turn(current: f32, wanted: f32, roll: f32) -> f32 {
-    use std::f32::consts::{FRAC_PI_4, PI};
-    let err = (wanted - current + FRAC_PI_4).rem_euclid(PI) - FRAC_PI_4;
-    let mut target = roll - err;
-    if target > 2.9 {
-        target -= PI;
-    } else if target < -2.9 {
-        target += PI;
-    }
-    target - roll
+    (checkvla_obs::grasp_roll_target(current as f64, wanted as f64, roll as f64) - roll as f64)
+        as f32
 }
 
 /// The place clause of a pick-and-place prompt: the words after its last "place it" ("in the

@@ -577,6 +577,36 @@ fn same_rng_seed_gives_the_same_chunk_and_scores() {
     assert_eq!(f.len(), policy.config().pooled_tokens * policy.token_dim());
 }
 
+/// `model` has an anchor whose reach is the key `key` = 0.9 and `with` is a normaliser with that
+/// anchor: the model is refused at init with a plain normaliser and accepted with `with`, and
+/// its checkpoint loads, but is refused at load once the sidecar's key reads 0, the message
+/// naming `noun` and the key. Returns the checkpoint's weights and sidecar.
+fn assert_anchor_mismatch_refused(
+    model: &PolicyConfig,
+    with: ActionNormalizer,
+    key: &str,
+    noun: &str,
+) -> (Vec<u8>, String) {
+    let msg = PolicyCheckpoint::init(
+        model,
+        ActionNormalizer::identity(M),
+        &mut ChaCha8Rng::seed_from_u64(3),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(msg.contains(key), "{msg}");
+    let anchored = PolicyCheckpoint::init(model, with, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
+    let (w, sidecar) = anchored.to_bytes();
+    assert!(PolicyCheckpoint::from_bytes(&w, &sidecar, "test").is_ok());
+    let edited = sidecar.replacen(&format!("\"{key}\": 0.9"), &format!("\"{key}\": 0.0"), 1);
+    assert_ne!(edited, sidecar);
+    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains(noun) && msg.contains(key), "{msg}");
+    (w, sidecar)
+}
+
 #[test]
 fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
     let cfg = small_config(proprio_dim());
@@ -659,34 +689,11 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
         hand_anchor_reach_m: 0.9,
         ..cfg.clone()
     };
-    let msg = PolicyCheckpoint::init(
-        &reaching,
-        ActionNormalizer::identity(M),
-        &mut ChaCha8Rng::seed_from_u64(3),
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(msg.contains("hand_anchor_reach_m"), "{msg}");
-    let with_hand = PolicyCheckpoint::init(
+    let (w, sidecar) = assert_anchor_mismatch_refused(
         &reaching,
         ActionNormalizer::identity(M).with_hand_anchor(reaching.hand_anchor()),
-        &mut ChaCha8Rng::seed_from_u64(3),
-    )
-    .unwrap();
-    let (w, sidecar) = with_hand.to_bytes();
-    assert!(PolicyCheckpoint::from_bytes(&w, &sidecar, "test").is_ok());
-    let edited = sidecar.replacen(
-        "\"hand_anchor_reach_m\": 0.9",
-        "\"hand_anchor_reach_m\": 0.0",
-        1,
-    );
-    assert_ne!(edited, sidecar);
-    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
-        .unwrap_err()
-        .to_string();
-    assert!(
-        msg.contains("hand anchor") && msg.contains("hand_anchor_reach_m"),
-        "{msg}"
+        "hand_anchor_reach_m",
+        "hand anchor",
     );
     // a plain open-path normaliser under a model that asks for the feedback path, for a path
     // that waits while the base drives, or for one the torso carries: refused at init and at load, naming the key
@@ -732,34 +739,11 @@ fn checkpoint_round_trips_and_wrong_shapes_are_refused_naming_the_tensor() {
         roll_anchor_reach_m: 0.9,
         ..cfg.clone()
     };
-    let msg = PolicyCheckpoint::init(
-        &rolling,
-        ActionNormalizer::identity(M),
-        &mut ChaCha8Rng::seed_from_u64(3),
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(msg.contains("roll_anchor_reach_m"), "{msg}");
-    let with_roll = PolicyCheckpoint::init(
+    assert_anchor_mismatch_refused(
         &rolling,
         ActionNormalizer::identity(M).with_roll_anchor(rolling.roll_anchor()),
-        &mut ChaCha8Rng::seed_from_u64(3),
-    )
-    .unwrap();
-    let (w, sidecar) = with_roll.to_bytes();
-    assert!(PolicyCheckpoint::from_bytes(&w, &sidecar, "test").is_ok());
-    let edited = sidecar.replacen(
-        "\"roll_anchor_reach_m\": 0.9",
-        "\"roll_anchor_reach_m\": 0.0",
-        1,
-    );
-    assert_ne!(edited, sidecar);
-    let msg = PolicyCheckpoint::from_bytes(&w, &edited, "test")
-        .unwrap_err()
-        .to_string();
-    assert!(
-        msg.contains("roll anchor") && msg.contains("roll_anchor_reach_m"),
-        "{msg}"
+        "roll_anchor_reach_m",
+        "roll anchor",
     );
     // and the key is validated: a negative reach, or the roll summed over the chunk
     for (bad, field) in [
