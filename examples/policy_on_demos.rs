@@ -3,8 +3,8 @@
 //! kitchens), several sampler seeds each. Separates "cannot reproduce what it was trained on"
 //! from "does not generalise to new kitchens", and says where a failure starts:
 //! - per sampler seed: success and end tick;
-//! - where the hand is, relative to the nearest visible object, the tick the gripper is first
-//!   commanded closed (expert and policy);
+//! - where the hand is, relative to the nearest visible object and in the base frame, the tick
+//!   the gripper is first commanded closed (expert and policy);
 //! - the base at tick 49 (end of the first chunk) minus where the expert's episode ended, and
 //!   minus where the expert's base was at tick 49 (in the expert's heading frame);
 //! - the first chunk's vertical hand travel over 25 ticks (ee dz + torso), minus the
@@ -34,7 +34,8 @@ fn vertical_travel(chunk: &[f32], m: usize, ticks: usize) -> f32 {
         .sum()
 }
 
-/// Tick, and nearest visible object minus end effector (base frame, cm).
+/// Tick, nearest visible object minus end effector (base frame, cm), and the end effector
+/// (base frame, m).
 fn grasp_offset(env: &KitchenEnv) -> String {
     let o = env.observe();
     let ee = o.proprio.ee_in_base;
@@ -49,11 +50,14 @@ fn grasp_offset(env: &KitchenEnv) -> String {
         });
     match near {
         Some(v) => format!(
-            "t{} ({:+.0},{:+.0},{:+.0}) cm",
+            "t{} ({:+.0},{:+.0},{:+.0}) cm, hand at ({:.2},{:+.2},{:.2}) m",
             env.tick,
             v[0] * 100.0,
             v[1] * 100.0,
-            v[2] * 100.0
+            v[2] * 100.0,
+            ee[0],
+            ee[1],
+            ee[2]
         ),
         None => format!("t{} no object seen", env.tick),
     }
