@@ -25,6 +25,10 @@ use checkvla_policy::{BankTokens, CheckVlaPolicy, ChunkRequest, PolicyRuntimeCon
 use rand::SeedableRng;
 
 const VERTICAL_TICKS: usize = 25;
+/// A gripper command below this counts as a close. The expert's first action is all zeros
+/// (the gripper's half-open target) and a policy reproduces it to within noise, so the sign
+/// alone would read a tick-0 row of −0.01 as a close.
+const CLOSE_BELOW: f32 = -0.5;
 
 fn vertical_travel(chunk: &[f32], m: usize, ticks: usize) -> f32 {
     chunk
@@ -143,7 +147,7 @@ fn main() -> anyhow::Result<()> {
             if env.tick == 49 {
                 expert49 = Some(env.base_pose());
             }
-            if expert_close == "never" && act[action::GRIPPER] < 0.0 {
+            if expert_close == "never" && act[action::GRIPPER] < CLOSE_BELOW {
                 expert_close = grasp_offset(&env);
             }
             env.step(act)?;
@@ -193,7 +197,7 @@ fn main() -> anyhow::Result<()> {
                     }
                 }
                 let act = &chunk[j * m..(j + 1) * m];
-                if close == "never" && act[action::GRIPPER] < 0.0 {
+                if close == "never" && act[action::GRIPPER] < CLOSE_BELOW {
                     close = grasp_offset(&env);
                 }
                 env.step(act)?;
