@@ -216,8 +216,8 @@ pub const ANCHOR_MIN_RELEVANCE: f32 = 0.3;
 pub const ANCHOR_MIN_OBJECT_RELEVANCE: f32 = 0.1;
 /// Largest `PolicyConfig::mobility_anchor_m`.
 pub const MAX_MOBILITY_ANCHOR_M: f32 = 2.0;
-/// Largest `PolicyConfig::hand_anchor_reach_m`.
-pub const MAX_HAND_ANCHOR_REACH_M: f32 = 2.0;
+/// Largest `PolicyConfig::hand_anchor_reach_m` and `roll_anchor_reach_m`.
+pub const MAX_ANCHOR_REACH_M: f32 = 2.0;
 
 /// Farthest an entity may be from a fixture region's box for the region to be its host
 /// (`PolicyConfig::host_frame`, `encode::host_of`), m.
@@ -496,7 +496,7 @@ impl PolicyConfig {
             (self.hand_anchor_reach_m, "hand_anchor_reach_m"),
             (self.roll_anchor_reach_m, "roll_anchor_reach_m"),
         ] {
-            if !(reach.is_finite() && (0.0..=MAX_HAND_ANCHOR_REACH_M).contains(&reach)) {
+            if !(reach.is_finite() && (0.0..=MAX_ANCHOR_REACH_M).contains(&reach)) {
                 return bad(
                     field,
                     "a distance in [0, 2] m from the base centre (e.g. 0.9; 0: off)",
