@@ -65,10 +65,14 @@ pub struct ControlConfig {
     pub lambda_replan: ChannelRates,
     /// λ for regular transitions and periodic replans (e = 0, w0 = 1).
     pub lambda_regular: ChannelRates,
-    /// Regular-transition guidance: at a chunk boundary the next chunk is guided toward the
-    /// last executed action held over the chunk (w0 = 1, `lambda_regular`), the paper's
-    /// "+ regular-transition guidance". false: the boundary commits an unguided chunk, the
-    /// paper's plain open-loop backbone.
+    /// The hold-last extension of the regular-transition guidance. false (the default, the
+    /// paper's rule that W is zero beyond the end of the remaining reference actions): a chunk
+    /// that has run to its end leaves no reference, so the chunk drawn at its boundary is
+    /// unguided; periodic replans and boundary rewrites, which have an old suffix left, are
+    /// guided toward it with `lambda_regular` either way. true: at such a boundary the next
+    /// chunk is guided toward the last executed action held over the whole chunk (w0 = 1,
+    /// `lambda_regular` from position 0), the loop's default before; it costs open-loop success
+    /// (README "Configuration").
     pub regular_transition_guidance: bool,
     /// Entry-scale floor w_min of w0(e) = w_min + (1 − w_min) exp(−β e).
     pub w_min: f32,
@@ -99,7 +103,7 @@ impl Default for ControlConfig {
                 mobility: 0.10,
                 manipulation: 0.15,
             },
-            regular_transition_guidance: true,
+            regular_transition_guidance: false,
             w_min: 0.0,
             beta: 1.38,
             rewrite_rule: RewriteRule::GuidedSuffix,

@@ -664,8 +664,10 @@ where
             (Some(last), RequestKind::RegularTransition)
                 if self.cfg.regular_transition_guidance =>
             {
-                // Hold-last reference: the last executed action repeated over H, w0 = 1,
-                // regular decay from h = 0, so a_new,0 is pulled onto the last command.
+                // Hold-last extension (off by default): the last executed action repeated
+                // over H, w0 = 1, regular decay from h = 0, so a_new,0 is pulled onto the last
+                // command. Off, the chunk has run to its end and W = 0 beyond the (empty)
+                // remaining reference: the boundary's chunk is unguided.
                 let h = self.cfg.chunk_len;
                 req.reference = last.repeat(h);
                 req.reference_len = h;
