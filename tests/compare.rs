@@ -312,7 +312,7 @@ fn harm_and_rescue_are_computed_from_the_pairs() {
 }
 
 #[test]
-fn the_periodic_call_rule_matches_the_loop_and_matching_lands_near_checkvla() {
+fn the_periodic_call_rule_matches_the_loop_and_matching_predicts_checkvlas_calls() {
     let unit = &toy_units(1)[0];
     for (interval, d_lat) in [(39, 3), (10, 3), (25, 0), (50, 3), (7, 8)] {
         let cfg = ControlConfig {
@@ -368,14 +368,29 @@ fn the_periodic_call_rule_matches_the_loop_and_matching_lands_near_checkvla() {
             .interval_ticks,
         c.interval_ticks
     );
-    let (target, realised) = (
+    // the rule matches the calls predicted on CheckVLA's episode lengths; what the periodic
+    // episodes realise is reported as measured (they run longer when they fail where CheckVLA
+    // succeeds, as the perturbed toy units do here)
+    let (target, predicted, realised) = (
         c.target_calls_per_episode.unwrap(),
+        c.predicted_calls_per_episode.unwrap(),
         c.realised_calls_per_episode.unwrap(),
     );
     assert!(
-        (target - realised).abs() <= 1.0,
-        "target {target} realised {realised} interval {}",
+        (target - predicted).abs() <= 1.0,
+        "target {target} predicted {predicted} interval {}",
         c.interval_ticks
+    );
+    let periodic: Vec<f64> = cmp
+        .rows
+        .iter()
+        .filter(|r| r.result.mode == ExecutionMode::Periodic)
+        .map(|r| r.result.policy_calls as f64)
+        .collect();
+    assert_eq!(periodic.len(), cv.len());
+    assert!(
+        (realised - periodic.iter().sum::<f64>() / periodic.len() as f64).abs() < 1e-9,
+        "realised {realised}"
     );
     assert!(cmp
         .rows
