@@ -7,7 +7,9 @@
 //! task object, or else the handle of the first subgoal's articulation) with the hand's
 //! offset from it (base frame) and where the base stood then, the hand's offset at the first
 //! tick the gripper was commanded closed, whether the task object was visible at tick 0, and
-//! the first subgoal's articulation state at the end.
+//! the first subgoal's articulation state at the end. EXPERT_TICKS may also be `subgoal:K`: the
+//! expert drives until the task's K-th subgoal (from 0) is the current one, so a composite's
+//! later stage starts from the state the expert left.
 //! `cargo run --release --example policy_after_expert -- ASSETS_DIR TASK EPISODES [EXPERT_TICKS]`
 mod common;
 
@@ -57,7 +59,14 @@ fn main() -> anyhow::Result<()> {
     );
     let task = &a[2];
     let n: usize = a[3].parse()?;
-    let expert_ticks: u64 = a.get(4).map_or(Ok(0), |v| v.parse())?;
+    // the expert drives until this tick, or until this subgoal is the current one
+    let (expert_ticks, expert_subgoal): (u64, Option<usize>) = match a.get(4) {
+        None => (0, None),
+        Some(v) => match v.strip_prefix("subgoal:") {
+            Some(k) => (0, Some(k.parse()?)),
+            None => (v.parse()?, None),
+        },
+    };
     let mut pol = common::consensus_policy(&a[1])?;
     let (h, m) = (pol.config().horizon, pol.config().action_dim);
     let def = checkvla::kitchen::tasks::task(task)?;
@@ -83,10 +92,18 @@ fn main() -> anyhow::Result<()> {
                 min_d: f64::INFINITY,
                 ..Default::default()
             };
+            let mut took_over: Option<u64> = None;
             while env.status == Status::Running {
                 let ex = expert.act(&env).to_vec();
-                let act: Vec<f32> = if use_policy && env.tick >= expert_ticks {
-                    let j = (env.tick - expert_ticks) as usize % h;
+                if took_over.is_none()
+                    && env.tick >= expert_ticks
+                    && expert_subgoal
+                        .is_none_or(|k| env.task_state.current().is_none_or(|c| c >= k))
+                {
+                    took_over = Some(env.tick);
+                }
+                let act: Vec<f32> = if let Some(t0) = took_over.filter(|_| use_policy) {
+                    let j = (env.tick - t0) as usize % h;
                     if j == 0 {
                         chunk = common::open_loop_chunk(&mut pol, &env.observe(), &mut rng)?;
                     }
@@ -140,7 +157,8 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!(
-        "{task}, {n} test episodes, the expert driving the first {expert_ticks} ticks: policy {} successes ({} held the object), expert alone {} ({})",
+        "{task}, {n} test episodes, the expert driving {}: policy {} successes ({} held the object), expert alone {} ({})",
+        expert_subgoal.map_or(format!("the first {expert_ticks} ticks"), |k| format!("until subgoal {k}")),
         ok[0], held[0], ok[1], held[1]
     );
     Ok(())
