@@ -151,6 +151,9 @@ enum Command {
         /// of H = 50) before the arm moves
         #[arg(long)]
         sync_stances: bool,
+        /// when a composite's next subgoal begins, hold still until the next chunk boundary
+        #[arg(long)]
+        sync_subgoals: bool,
         /// of equivalent articulations (any knob of the stove), act on the one nearest the
         /// base (default: the stove's first knob)
         #[arg(long)]
@@ -194,6 +197,10 @@ enum Command {
         /// moves, so every reach starts with a fresh policy call in open-loop execution
         #[arg(long)]
         sync_stances: bool,
+        /// when a composite's next subgoal begins, hold still until the next chunk boundary,
+        /// so every stage starts with a fresh policy call in open-loop execution
+        #[arg(long)]
+        sync_subgoals: bool,
         /// of equivalent articulations (any knob of the stove), the expert acts on the one
         /// nearest its base (default: the stove's first knob)
         #[arg(long)]
@@ -552,6 +559,7 @@ fn run(cli: Cli) -> Result<()> {
             noise,
             stance_jitter,
             sync_stances,
+            sync_subgoals,
             nearest_knob,
             json,
         } => {
@@ -575,6 +583,11 @@ fn run(cli: Cli) -> Result<()> {
                         ..Default::default()
                     }
                     .stance_sync_period(),
+                    subgoal_sync_period: checkvla::experiments::collect::CollectConfig {
+                        sync_subgoals,
+                        ..Default::default()
+                    }
+                    .subgoal_sync_period(),
                     nearest_articulation: nearest_knob,
                     ..ExpertConfig::default()
                 },
@@ -711,6 +724,7 @@ fn run(cli: Cli) -> Result<()> {
             continue_ticks,
             stance_jitter,
             sync_stances,
+            sync_subgoals,
             nearest_knob,
             kitchens,
             config,
@@ -727,6 +741,7 @@ fn run(cli: Cli) -> Result<()> {
                 continue_ticks,
                 stance_jitter_m: stance_jitter,
                 sync_stances,
+                sync_subgoals,
                 nearest_knob,
                 ..Default::default()
             };

@@ -66,6 +66,11 @@ pub struct CollectConfig {
     /// moves. false leaves the demonstrations and the serialised config unchanged.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub sync_stances: bool,
+    /// Chunk-synchronised stage switches (`ExpertConfig::subgoal_sync_period` = `chunk_len`):
+    /// when a composite's next subgoal begins, the expert holds still until the next chunk
+    /// boundary. false leaves the demonstrations and the serialised config unchanged.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub sync_subgoals: bool,
     /// Of a subgoal's equivalent articulations (any knob of the stove), the expert acts on the
     /// one nearest its base (`ExpertConfig::nearest_articulation`). false leaves the
     /// demonstrations (the stove's first knob) and the serialised config unchanged.
@@ -91,6 +96,7 @@ impl Default for CollectConfig {
             continue_ticks: 0,
             stance_jitter_m: 0.0,
             sync_stances: false,
+            sync_subgoals: false,
             nearest_knob: false,
         }
     }
@@ -101,6 +107,16 @@ impl CollectConfig {
     /// `sync_stances`, else 0.
     pub fn stance_sync_period(&self) -> u64 {
         if self.sync_stances {
+            self.chunk_len as u64
+        } else {
+            0
+        }
+    }
+
+    /// `ExpertConfig::subgoal_sync_period` of these settings: the chunk length with
+    /// `sync_subgoals`, else 0.
+    pub fn subgoal_sync_period(&self) -> u64 {
+        if self.sync_subgoals {
             self.chunk_len as u64
         } else {
             0
@@ -133,6 +149,7 @@ pub fn demonstrate(
         stance_jitter_m: cfg.stance_jitter_m,
         stance_seed: episode_seed,
         stance_sync_period: cfg.stance_sync_period(),
+        subgoal_sync_period: cfg.subgoal_sync_period(),
         nearest_articulation: cfg.nearest_knob,
         ..ExpertConfig::default()
     });

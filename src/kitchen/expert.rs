@@ -42,6 +42,12 @@ pub struct ExpertConfig {
     /// chunk length H), from a fresh observation of where the base actually stands. 0 (the
     /// default) goes on at once.
     pub stance_sync_period: u64,
+    /// Chunk-synchronised stage switches: with a period P > 0, when a subgoal after the first
+    /// becomes the current one at a tick that is not a multiple of P, the expert holds still
+    /// (no base or arm motion, the gripper kept) until the next multiple of
+    /// P, so in open-loop execution every stage of a composite starts with a fresh policy call
+    /// under its own subtask prompt. 0 (the default) goes on at once.
+    pub subgoal_sync_period: u64,
     /// Of the articulations that satisfy a subgoal ("turn on the stove": any of its knobs),
     /// act on the one nearest the base when the routine starts ([`choose_articulation`]).
     /// false (the default) acts on the bound one, the station's first (the stove's +y-most
@@ -59,6 +65,7 @@ impl Default for ExpertConfig {
             stance_seed: 0,
             nearest_articulation: false,
             stance_sync_period: 0,
+            subgoal_sync_period: 0,
         }
     }
 }
@@ -209,6 +216,9 @@ pub struct Expert {
     at_stance: bool,
     /// the base pose at the latest synchronised tick (the latest chunk boundary)
     boundary_pose: Option<Pose2>,
+    /// hold still before this tick: a stage switch waiting for the next synchronised tick
+    /// ([`ExpertConfig::subgoal_sync_period`])
+    hold_until: u64,
 }
 
 /// A standard normal draw (Box-Muller), from `rng` only.
@@ -300,6 +310,7 @@ impl Expert {
             reopen: None,
             at_stance: false,
             boundary_pose: None,
+            hold_until: 0,
         }
     }
 
@@ -421,6 +432,11 @@ impl Expert {
         }
         let cur = env.task_state.current();
         if cur != self.subgoal {
+            let q = self.cfg.subgoal_sync_period;
+            if q > 0 && cur.is_some_and(|i| i > 0) && self.subgoal.is_some_and(|i| Some(i) < cur) {
+                // a later stage begins: wait for the next chunk boundary
+                self.hold_until = env.tick.div_ceil(q) * q;
+            }
             self.subgoal = cur;
             self.reopen = None;
             self.retries = 0;
@@ -432,6 +448,9 @@ impl Expert {
         let Some(i) = cur else {
             return self.hold(env);
         };
+        if env.tick < self.hold_until {
+            return self.hold(env);
+        }
         self.act_subgoal(env, i)
     }
 
@@ -3454,6 +3473,55 @@ mod tests {
             "{jittered:?}"
         );
         assert!(check_stance_jitter(0.2).is_err() && check_stance_jitter(-0.01).is_err());
+    }
+
+    #[test]
+    fn synchronised_stage_switches_hold_still_until_a_chunk_boundary_and_the_expert_still_finishes()
+    {
+        // with subgoal_sync_period = 50, from the tick a later subgoal becomes the current one
+        // up to the next multiple of 50 the expert commands no base or arm motion; without it
+        // it moves on at once
+        let w = world(3);
+        let run = |task: &str, period: u64, seed: u64| {
+            let t = tasks::task(task).unwrap();
+            let mut env = KitchenEnv::new(Arc::clone(&w), &t, seed, EnvConfig::default()).unwrap();
+            let mut ex = Expert::new(ExpertConfig {
+                subgoal_sync_period: period,
+                ..ExpertConfig::default()
+            });
+            let mut cur = env.task_state.current();
+            // per forward switch off a boundary: did anything move before the boundary?
+            let mut windows: Vec<(u64, bool)> = Vec::new();
+            while env.status == Status::Running {
+                let now = env.task_state.current();
+                if now > cur && now.is_some() && env.tick % 50 != 0 {
+                    windows.push((env.tick, false));
+                }
+                cur = now;
+                let a = ex.act(&env);
+                if let Some(w) = windows.last_mut() {
+                    // the switch's tick up to (not including) the next boundary
+                    if env.tick < w.0.div_ceil(50) * 50 {
+                        let moved = a
+                            .iter()
+                            .enumerate()
+                            .any(|(c, v)| c != action::GRIPPER && *v != 0.0);
+                        w.1 |= moved;
+                    }
+                }
+                env.step(&a).unwrap();
+            }
+            (env.status, windows)
+        };
+        for task in ["close-drawer-and-cabinet", "start-cooking"] {
+            let (s0, w0) = run(task, 0, 0);
+            let (s1, w1) = run(task, 50, 0);
+            assert_eq!(s0, Status::Success, "{task}");
+            assert_eq!(s1, Status::Success, "{task}: synchronised stage switches");
+            assert!(!w1.is_empty(), "{task}: no stage switch off a boundary");
+            assert!(w1.iter().all(|&(_, moved)| !moved), "{task}: {w1:?}");
+            assert!(w0.iter().any(|&(_, moved)| moved), "{task}: {w0:?}");
+        }
     }
 
     #[test]
