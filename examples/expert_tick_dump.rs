@@ -15,8 +15,11 @@ mod common;
 fn main() -> anyhow::Result<()> {
     let (task, world, seed) = common::task_kitchen_seed()?;
     let mut env = KitchenEnv::new(Arc::clone(&world), &task, seed, EnvConfig::default())?;
+    // SYNC=P: chunk-synchronised stage switches with period P (`collect --sync-subgoals`)
+    let sync: u64 = std::env::var("SYNC").map_or(Ok(0), |v| v.parse())?;
     let mut ex = Expert::new(ExpertConfig {
         trace: true,
+        subgoal_sync_period: sync,
         ..ExpertConfig::default()
     });
     let mut rng =
