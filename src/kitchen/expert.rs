@@ -43,10 +43,10 @@ pub struct ExpertConfig {
     /// default) goes on at once.
     pub stance_sync_period: u64,
     /// Chunk-synchronised stage switches: with a period P > 0, when a subgoal after the first
-    /// becomes the current one at a tick that is not a multiple of P, the expert holds still
-    /// (no base or arm motion, the gripper kept) until the next multiple of
-    /// P, so in open-loop execution every stage of a composite starts with a fresh policy call
-    /// under its own subtask prompt. 0 (the default) goes on at once.
+    /// becomes the current one (again, after a regression, too) at a tick that is not a
+    /// multiple of P, the expert holds still (no base or arm motion, the gripper kept) until
+    /// the next multiple of P, so in open-loop execution every stage of a composite starts
+    /// with a fresh policy call under its own subtask prompt. 0 (the default) goes on at once.
     pub subgoal_sync_period: u64,
     /// Of the articulations that satisfy a subgoal ("turn on the stove": any of its knobs),
     /// act on the one nearest the base when the routine starts ([`choose_articulation`]).
