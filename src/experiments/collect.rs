@@ -106,17 +106,18 @@ impl CollectConfig {
     /// `ExpertConfig::stance_sync_period` of these settings: the chunk length with
     /// `sync_stances`, else 0.
     pub fn stance_sync_period(&self) -> u64 {
-        if self.sync_stances {
-            self.chunk_len as u64
-        } else {
-            0
-        }
+        self.chunk_period(self.sync_stances)
     }
 
     /// `ExpertConfig::subgoal_sync_period` of these settings: the chunk length with
     /// `sync_subgoals`, else 0.
     pub fn subgoal_sync_period(&self) -> u64 {
-        if self.sync_subgoals {
+        self.chunk_period(self.sync_subgoals)
+    }
+
+    /// The chunk length when `on`, else 0 (a synchronisation period that is off).
+    fn chunk_period(&self, on: bool) -> u64 {
+        if on {
             self.chunk_len as u64
         } else {
             0

@@ -433,7 +433,7 @@ impl Expert {
         let cur = env.task_state.current();
         if cur != self.subgoal {
             let q = self.cfg.subgoal_sync_period;
-            if q > 0 && cur.is_some_and(|i| i > 0) && self.subgoal.is_some_and(|i| Some(i) < cur) {
+            if q > 0 && self.subgoal.is_some_and(|i| Some(i) < cur) {
                 // a later stage begins: wait for the next chunk boundary
                 self.hold_until = env.tick.div_ceil(q) * q;
             }

@@ -12,8 +12,8 @@ use std::time::Instant;
 use checkvla_obs::{Entity, EntityKind, Observation, Proprio, Seen, Trajectory};
 use checkvla_policy::policy::ChunkRequest;
 use checkvla_policy::{
-    train_policy, ActionNormalizer, BankTokens, CheckVlaPolicy, PolicyCheckpoint, PolicyConfig,
-    PolicyRuntimeConfig, PolicyTrainConfig,
+    train_policy, BankTokens, CheckVlaPolicy, PolicyCheckpoint, PolicyConfig, PolicyRuntimeConfig,
+    PolicyTrainConfig,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -87,22 +87,15 @@ fn main() {
     println!("d_model {} d_ff {}", cfg.d_model, cfg.d_ff);
     // a normaliser of the configuration's form (its running sums and anchors), fitted on
     // synthetic action rows: the timing does not depend on its statistics
-    let normalizer = if cfg.cumulative_channels.is_empty()
-        && cfg.hand_anchor().is_none()
-        && cfg.roll_anchor().is_none()
-        && cfg.mobility_frame.chunk_frame().is_none()
-    {
-        ActionNormalizer::identity(cfg.action_dim)
-    } else {
-        let rows: Vec<Vec<f32>> = (0..4 * cfg.horizon)
-            .map(|t| {
-                (0..cfg.action_dim)
-                    .map(|c| ((t * 7 + c * 13) % 17) as f32 / 8.5 - 1.0)
-                    .collect()
-            })
-            .collect();
-        checkvla_policy::train::fit_normalizer(&cfg, 1e-3, &[&rows[..]], &[rows.len()]).0
-    };
+    let rows: Vec<Vec<f32>> = (0..4 * cfg.horizon)
+        .map(|t| {
+            (0..cfg.action_dim)
+                .map(|c| ((t * 7 + c * 13) % 17) as f32 / 8.5 - 1.0)
+                .collect()
+        })
+        .collect();
+    let normalizer =
+        checkvla_policy::train::fit_normalizer(&cfg, 1e-3, &[&rows[..]], &[rows.len()]).0;
     let ckpt = PolicyCheckpoint::init(&cfg, normalizer, &mut rng).unwrap();
     println!("parameters: {}", ckpt.n_params());
     let mut groups = std::collections::BTreeMap::<String, usize>::new();
