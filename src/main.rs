@@ -151,7 +151,8 @@ enum Command {
         /// of H = 50) before the arm moves
         #[arg(long)]
         sync_stances: bool,
-        /// when a composite's next subgoal begins, hold still until the next chunk boundary
+        /// when a composite's next subgoal begins, free the hand and hold still until the
+        /// next chunk boundary
         #[arg(long)]
         sync_subgoals: bool,
         /// of equivalent articulations (any knob of the stove), act on the one nearest the
@@ -197,8 +198,9 @@ enum Command {
         /// moves, so every reach starts with a fresh policy call in open-loop execution
         #[arg(long)]
         sync_stances: bool,
-        /// when a composite's next subgoal begins, hold still until the next chunk boundary,
-        /// so every stage starts with a fresh policy call in open-loop execution
+        /// when a composite's next subgoal begins, free the hand and hold still until the
+        /// next chunk boundary, so every stage starts with a fresh policy call in open-loop
+        /// execution
         #[arg(long)]
         sync_subgoals: bool,
         /// of equivalent articulations (any knob of the stove), the expert acts on the one

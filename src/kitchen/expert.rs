@@ -44,9 +44,11 @@ pub struct ExpertConfig {
     pub stance_sync_period: u64,
     /// Chunk-synchronised stage switches: with a period P > 0, when a subgoal after the first
     /// becomes the current one (again, after a regression, too) at a tick that is not a
-    /// multiple of P, the expert holds still (no base or arm motion, the gripper kept) until
-    /// the next multiple of P, so in open-loop execution every stage of a composite starts
-    /// with a fresh policy call under its own subtask prompt. 0 (the default) goes on at once.
+    /// multiple of P, the new subgoal's routine goes past its first stage (the hand freed:
+    /// opened and backed off the fixture it was on) only from the next multiple of P, so in
+    /// open-loop execution every stage of a composite starts with a fresh policy call under
+    /// its own subtask prompt. Once the hand is free the expert holds still (no base or arm
+    /// motion, the gripper kept) up to that tick. 0 (the default) goes on at once.
     pub subgoal_sync_period: u64,
     /// Of the articulations that satisfy a subgoal ("turn on the stove": any of its knobs),
     /// act on the one nearest the base when the routine starts ([`choose_articulation`]).
@@ -219,6 +221,8 @@ pub struct Expert {
     /// hold still before this tick: a stage switch waiting for the next synchronised tick
     /// ([`ExpertConfig::subgoal_sync_period`])
     hold_until: u64,
+    /// before `hold_until`: the new subgoal's routine is still freeing the hand
+    clearing: bool,
 }
 
 /// A standard normal draw (Box-Muller), from `rng` only.
@@ -311,6 +315,7 @@ impl Expert {
             at_stance: false,
             boundary_pose: None,
             hold_until: 0,
+            clearing: false,
         }
     }
 
@@ -431,16 +436,19 @@ impl Expert {
             self.boundary_pose = Some(env.base_pose());
         }
         let cur = env.task_state.current();
+        let prev = self.subgoal;
         if cur != self.subgoal {
             let q = self.cfg.subgoal_sync_period;
-            if q > 0 && self.subgoal.is_some_and(|i| Some(i) < cur) {
-                // a later stage begins: wait for the next chunk boundary
-                self.hold_until = env.tick.div_ceil(q) * q;
-            }
             self.subgoal = cur;
-            self.reopen = None;
-            self.retries = 0;
-            self.restart();
+            self.begin_subgoal();
+            self.clearing = false;
+            self.hold_until = 0;
+            if q > 0 && prev.is_some_and(|i| Some(i) < cur) {
+                // a later stage begins at the next chunk boundary; until then only its
+                // routine's first stage runs (the hand freed), then the expert holds
+                self.hold_until = env.tick.div_ceil(q) * q;
+                self.clearing = env.tick < self.hold_until;
+            }
             if self.cfg.trace {
                 eprintln!("[expert] tick {} subgoal {:?}", env.tick, cur);
             }
@@ -449,9 +457,26 @@ impl Expert {
             return self.hold(env);
         };
         if env.tick < self.hold_until {
+            if self.clearing {
+                let a = self.act_subgoal(env, i);
+                if self.stage == Stage::Clear {
+                    return a;
+                }
+                // the hand is free: the routine starts over at the boundary, from what the
+                // robot then observes
+                self.clearing = false;
+                self.begin_subgoal();
+            }
             return self.hold(env);
         }
         self.act_subgoal(env, i)
+    }
+
+    /// A new current subgoal's routine, from its first stage.
+    fn begin_subgoal(&mut self) {
+        self.reopen = None;
+        self.retries = 0;
+        self.restart();
     }
 
     /// After the task has succeeded: what the last subgoal's controller does next. The
@@ -3476,11 +3501,12 @@ mod tests {
     }
 
     #[test]
-    fn synchronised_stage_switches_hold_still_until_a_chunk_boundary_and_the_expert_still_finishes()
-    {
+    fn synchronised_stage_switches_start_each_stage_at_a_chunk_boundary_and_the_expert_still_finishes(
+    ) {
         // with subgoal_sync_period = 50, from the tick a later subgoal becomes the current one
-        // up to the next multiple of 50 the expert commands no base or arm motion; without it
-        // it moves on at once
+        // up to the next multiple of 50 (or an earlier change of subgoal) its routine stays in
+        // its first stage (the hand freed) and ends the window standing still; without it the
+        // routine goes past its first stage at once
         let w = world(3);
         let run = |task: &str, period: u64, seed: u64| {
             let t = tasks::task(task).unwrap();
@@ -3490,38 +3516,49 @@ mod tests {
                 ..ExpertConfig::default()
             });
             let mut cur = env.task_state.current();
-            // per forward switch off a boundary: did anything move before the boundary?
-            let mut windows: Vec<(u64, bool)> = Vec::new();
+            // per forward switch off a boundary: (switch tick, window end, left the first
+            // stage in the window?, moved at the window's last tick?)
+            let mut windows: Vec<(u64, u64, bool, bool)> = Vec::new();
             while env.status == Status::Running {
                 let now = env.task_state.current();
-                if now > cur && now.is_some() && env.tick % 50 != 0 {
-                    windows.push((env.tick, false));
+                if now != cur {
+                    if let Some(w) = windows.last_mut() {
+                        w.1 = w.1.min(env.tick);
+                    }
+                    if now > cur && now.is_some() && env.tick % 50 != 0 {
+                        windows.push((env.tick, env.tick.div_ceil(50) * 50, false, false));
+                    }
                 }
                 cur = now;
                 let a = ex.act(&env);
-                if let Some(w) = windows.last_mut() {
-                    // the switch's tick up to (not including) the next boundary
-                    if env.tick < w.0.div_ceil(50) * 50 {
-                        let moved = a
-                            .iter()
-                            .enumerate()
-                            .any(|(c, v)| c != action::GRIPPER && *v != 0.0);
-                        w.1 |= moved;
-                    }
+                if let Some(w) = windows.last_mut().filter(|w| env.tick < w.1) {
+                    w.2 |= ex.stage() != Stage::Clear;
+                    w.3 = a
+                        .iter()
+                        .enumerate()
+                        .any(|(c, v)| c != action::GRIPPER && *v != 0.0);
                 }
                 env.step(&a).unwrap();
             }
             (env.status, windows)
         };
-        for task in ["close-drawer-and-cabinet", "start-cooking"] {
+        let mut long = 0;
+        for task in ["close-drawer-and-cabinet", "start-cooking", "heat-object"] {
             let (s0, w0) = run(task, 0, 0);
             let (s1, w1) = run(task, 50, 0);
             assert_eq!(s0, Status::Success, "{task}");
             assert_eq!(s1, Status::Success, "{task}: synchronised stage switches");
             assert!(!w1.is_empty(), "{task}: no stage switch off a boundary");
-            assert!(w1.iter().all(|&(_, moved)| !moved), "{task}: {w1:?}");
-            assert!(w0.iter().any(|&(_, moved)| moved), "{task}: {w0:?}");
+            for &(t0, t1, left, moved) in &w1 {
+                assert!(!left, "{task}: {w1:?}");
+                if t1 - t0 >= 25 && t1 % 50 == 0 {
+                    long += 1;
+                    assert!(!moved, "{task}: {w1:?}");
+                }
+            }
+            assert!(w0.iter().any(|&(_, _, left, _)| left), "{task}: {w0:?}");
         }
+        assert!(long > 0, "no stage switch left a long wait");
     }
 
     #[test]
