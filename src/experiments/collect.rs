@@ -68,7 +68,8 @@ pub struct CollectConfig {
     pub sync_stances: bool,
     /// Chunk-synchronised stage switches (`ExpertConfig::subgoal_sync_period` = `chunk_len`):
     /// when a composite's next subgoal begins, the expert frees the hand and holds still until
-    /// the next chunk boundary. false leaves the demonstrations and the serialised config unchanged.
+    /// the next chunk boundary. false leaves the demonstrations and the serialised config
+    /// unchanged.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub sync_subgoals: bool,
     /// Of a subgoal's equivalent articulations (any knob of the stove), the expert acts on the
