@@ -97,6 +97,34 @@ pub fn to_toml<T: Serialize>(cfg: &T) -> Result<String> {
     toml::to_string_pretty(cfg).context("serialising the configuration")
 }
 
+/// One line `{prefix}key: {label} A, this run B` for each top-level key on which two
+/// serialised configurations differ (`missing` for a key one of them leaves out).
+pub fn key_differences(
+    recorded: &serde_json::Value,
+    now: &serde_json::Value,
+    prefix: &str,
+    label: &str,
+    missing: &str,
+) -> Vec<String> {
+    let empty = serde_json::Map::new();
+    let (a, b) = (
+        recorded.as_object().unwrap_or(&empty),
+        now.as_object().unwrap_or(&empty),
+    );
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let show = |v: Option<&serde_json::Value>| v.map_or(missing.to_string(), |v| v.to_string());
+    keys.into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| {
+            format!(
+                "{prefix}{k}: {label} {}, this run {}",
+                show(a.get(k)),
+                show(b.get(k))
+            )
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

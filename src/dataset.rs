@@ -32,6 +32,12 @@ pub struct Manifest {
     /// for rollouts: the hash of the policy checkpoint that was rolled out
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy: Option<String>,
+    /// for expert demonstrations: the recipe that decides which trajectories come out (the
+    /// `[collect]` settings but the quota, and the seed; `experiments::collect::recipe`), so a
+    /// collection under another one is not appended to the folder; absent in datasets written
+    /// before it was recorded
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub collect: Option<serde_json::Value>,
 }
 
 /// `kind` of the manifest [`claim_for_append`] writes into a new folder before its first
@@ -39,8 +45,12 @@ pub struct Manifest {
 pub const PROVISIONAL_KIND: &str = "collection in progress";
 
 impl Manifest {
-    /// The manifest a collection writes before its first trajectory: only the `[env]`.
-    pub fn provisional(env: &crate::kitchen::env::EnvConfig) -> Result<Self> {
+    /// The manifest a collection writes before its first trajectory: only the `[env]` and
+    /// the collection's recipe.
+    pub fn provisional(
+        env: &crate::kitchen::env::EnvConfig,
+        collect: Option<serde_json::Value>,
+    ) -> Result<Self> {
         Ok(Self {
             version: DATASET_VERSION,
             command: String::new(),
@@ -50,6 +60,7 @@ impl Manifest {
             settings_hash: String::new(),
             env: Some(serde_json::to_value(env)?),
             policy: None,
+            collect,
         })
     }
 
@@ -188,12 +199,18 @@ pub fn holds_trajectories(dir: &Path) -> bool {
     })
 }
 
-/// Make `dir` ready for trajectories recorded under `env`. A folder with a manifest must
-/// record the same `[env]`, or the folder would mix observations of two kinds. A folder with
-/// trajectories but no manifest is refused, since nothing says what its observations hold. A
-/// new or empty folder gets a provisional manifest with `env`, so a collection interrupted
-/// before it writes its own still says what it recorded.
-pub fn claim_for_append(dir: &Path, env: &crate::kitchen::env::EnvConfig) -> Result<()> {
+/// Make `dir` ready for trajectories recorded under `env` (and, for expert demonstrations, made
+/// by the recipe `collect`). A folder with a manifest must record the same `[env]`, or the
+/// folder would mix observations of two kinds, and the same recipe where both say one, or it
+/// would mix two kinds of demonstrations. A folder with trajectories but no manifest is
+/// refused, since nothing says what its observations hold. A new or empty folder gets a
+/// provisional manifest with `env` and `collect`, so a collection interrupted before it writes
+/// its own still says what it recorded.
+pub fn claim_for_append(
+    dir: &Path,
+    env: &crate::kitchen::env::EnvConfig,
+    collect: Option<&serde_json::Value>,
+) -> Result<()> {
     if !dir.join("manifest.json").exists() {
         if holds_trajectories(dir) {
             anyhow::bail!(
@@ -201,15 +218,26 @@ pub fn claim_for_append(dir: &Path, env: &crate::kitchen::env::EnvConfig) -> Res
                 dir.display()
             );
         }
-        return write_manifest(dir, &Manifest::provisional(env)?);
+        return write_manifest(dir, &Manifest::provisional(env, collect.cloned())?);
     }
-    let d = read_manifest(dir)?.env_differences(env)?;
+    let m = read_manifest(dir)?;
+    let d = m.env_differences(env)?;
     if !d.is_empty() {
         anyhow::bail!(
             "{} was recorded under another environment ({}): collect into a new folder, or pass the dataset's values with --set",
             dir.display(),
             d.join("; ")
         );
+    }
+    if let (Some(recorded), Some(now)) = (&m.collect, collect) {
+        let d = crate::config::key_differences(recorded, now, "", "dataset", "-");
+        if !d.is_empty() {
+            anyhow::bail!(
+                "{} holds demonstrations of another recipe ({}): collect into a new folder, or pass the dataset's values",
+                dir.display(),
+                d.join("; ")
+            );
+        }
     }
     Ok(())
 }
@@ -278,11 +306,11 @@ mod tests {
         let env = EnvConfig::default();
         // a new folder is claimed: a provisional manifest records the [env] before any
         // trajectory is written
-        claim_for_append(&dir, &env).unwrap();
+        claim_for_append(&dir, &env, None).unwrap();
         let provisional = read_manifest(&dir).unwrap();
         assert!(provisional.is_provisional() && provisional.counts.is_empty());
         assert_eq!(provisional.env, Some(serde_json::to_value(&env).unwrap()));
-        claim_for_append(&dir, &env).unwrap();
+        claim_for_append(&dir, &env, None).unwrap();
         let manifest = |env: Option<serde_json::Value>| Manifest {
             version: DATASET_VERSION,
             command: "test".into(),
@@ -292,6 +320,7 @@ mod tests {
             settings_hash: String::new(),
             env,
             policy: None,
+            collect: None,
         };
         let off = EnvConfig {
             articulation_panel_probes: false,
@@ -302,8 +331,8 @@ mod tests {
             read_manifest(&dir).unwrap().env,
             manifest(Some(serde_json::to_value(&off).unwrap())).env
         );
-        claim_for_append(&dir, &off).unwrap();
-        let e = claim_for_append(&dir, &env).unwrap_err().to_string();
+        claim_for_append(&dir, &off, None).unwrap();
+        let e = claim_for_append(&dir, &env, None).unwrap_err().to_string();
         assert!(
             e.contains("env.articulation_panel_probes: dataset false, this run true")
                 && e.contains("--set"),
@@ -313,15 +342,15 @@ mod tests {
         write_manifest(&dir, &manifest(None)).unwrap();
         let text = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
         assert!(!text.contains("\"env\""), "{text}");
-        let e = claim_for_append(&dir, &env).unwrap_err().to_string();
+        let e = claim_for_append(&dir, &env, None).unwrap_err().to_string();
         assert!(e.contains("records no [env]"), "{e}");
         // trajectories without any manifest: nothing says what they hold
         std::fs::remove_file(dir.join("manifest.json")).unwrap();
-        claim_for_append(&dir, &env).unwrap();
+        claim_for_append(&dir, &env, None).unwrap();
         std::fs::remove_file(dir.join("manifest.json")).unwrap();
         append(&dir, "open-drawer", &[traj(1)]).unwrap();
         assert!(holds_trajectories(&dir));
-        let e = claim_for_append(&dir, &env).unwrap_err().to_string();
+        let e = claim_for_append(&dir, &env, None).unwrap_err().to_string();
         assert!(
             e.contains("no manifest.json") && e.contains("new folder"),
             "{e}"

@@ -748,7 +748,8 @@ fn run(cli: Cli) -> Result<()> {
                 ..Default::default()
             };
             let settings = checkvla::settings::Settings::load(config.as_deref(), &sets)?;
-            let report = collect(&out, &tasks, parse_seed(&seed)?, &cfg, &settings.env)?;
+            let seed = parse_seed(&seed)?;
+            let report = collect(&out, &tasks, seed, &cfg, &settings.env)?;
             let manifest = checkvla::dataset::Manifest {
                 version: checkvla::dataset::DATASET_VERSION,
                 command: std::env::args().collect::<Vec<_>>().join(" "),
@@ -758,6 +759,7 @@ fn run(cli: Cli) -> Result<()> {
                 settings_hash: settings.hash(),
                 env: Some(serde_json::to_value(&settings.env)?),
                 policy: None,
+                collect: Some(checkvla::experiments::collect::recipe(&cfg, seed)?),
             };
             checkvla::dataset::write_manifest(&out, &manifest)?;
             for (t, n) in &report.kept {

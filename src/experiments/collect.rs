@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use checkvla_obs::{Trajectory, TrajectoryLabel};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -304,7 +304,7 @@ pub fn collect(
         }
     }
     crate::kitchen::expert::check_stance_jitter(cfg.stance_jitter_m)?;
-    crate::dataset::claim_for_append(dir, env_cfg)?;
+    crate::dataset::claim_for_append(dir, env_cfg, Some(&recipe(cfg, seed)?))?;
     let cache = WorldCache::default();
     let quota = Quota {
         label: "collect",
@@ -319,6 +319,21 @@ pub fn collect(
         |a| seed.wrapping_mul(1_000_003).wrapping_add(a),
         |task, kitchen, es| Ok(demonstrate(cache.get(kitchen)?, task, es, cfg, env_cfg)?.0),
     )
+}
+
+/// What decides which demonstrations a collection makes: `cfg` but the quota
+/// (`demos_per_task`, `max_attempts_factor`: a larger one extends the same list), and the
+/// seed. Recorded in the dataset's manifest; a collection with another recipe is refused
+/// the folder.
+pub fn recipe(cfg: &CollectConfig, seed: u64) -> Result<serde_json::Value> {
+    let mut v = serde_json::to_value(cfg)?;
+    let m = v
+        .as_object_mut()
+        .context("the [collect] settings serialise to an object")?;
+    m.remove("demos_per_task");
+    m.remove("max_attempts_factor");
+    m.insert("seed".into(), seed.into());
+    Ok(v)
 }
 
 /// How many trajectories per task a collection keeps, and from how many training kitchens and
@@ -416,6 +431,47 @@ fn fill_task(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_folder_of_demonstrations_is_refused_to_a_collection_with_another_recipe() {
+        let dir = std::env::temp_dir().join(format!("checkvla-recipe-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let env = EnvConfig::default();
+        let base = CollectConfig::default();
+        let a = recipe(&base, 1).unwrap();
+        crate::dataset::claim_for_append(&dir, &env, Some(&a)).unwrap();
+        assert_eq!(
+            crate::dataset::read_manifest(&dir).unwrap().collect,
+            Some(a.clone())
+        );
+        // the quota is not part of the recipe: a larger one extends the same list
+        let more = CollectConfig {
+            demos_per_task: base.demos_per_task * 2,
+            max_attempts_factor: base.max_attempts_factor + 1,
+            ..base.clone()
+        };
+        assert_eq!(recipe(&more, 1).unwrap(), a);
+        crate::dataset::claim_for_append(&dir, &env, Some(&a)).unwrap();
+        // another seed, or synchronised stage switches, make other demonstrations
+        let e = crate::dataset::claim_for_append(&dir, &env, Some(&recipe(&base, 2).unwrap()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("seed: dataset 1, this run 2") && e.contains("new folder"),
+            "{e}"
+        );
+        let synced = CollectConfig {
+            sync_subgoals: true,
+            ..base.clone()
+        };
+        let e = crate::dataset::claim_for_append(&dir, &env, Some(&recipe(&synced, 1).unwrap()))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("sync_subgoals: dataset -, this run true"), "{e}");
+        // a caller with no recipe (not a demonstration collection) is not held to one
+        crate::dataset::claim_for_append(&dir, &env, None).unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn recovery_pushes_mark_three_off_label_ticks_and_rate_zero_changes_nothing() {

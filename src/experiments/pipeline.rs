@@ -822,6 +822,7 @@ pub fn pipeline(
                 settings_hash: settings.hash(),
                 env: Some(serde_json::to_value(&settings.env)?),
                 policy: None,
+                collect: Some(super::collect::recipe(&preset.collect, seed)?),
             },
         )?;
     }
@@ -1066,6 +1067,7 @@ pub fn cached_rollouts(
                 settings_hash: settings.hash(),
                 env: Some(serde_json::to_value(&settings.env)?),
                 policy: Some(hash.clone()),
+                collect: None,
             },
         )?;
     }

@@ -212,26 +212,13 @@ impl EnvConfig {
     /// One line `env.key: {label} A, this run B` for each key on which `recorded` and this
     /// run's configuration differ ("unset" for an optional key left out).
     pub fn differences(&self, recorded: &EnvConfig, label: &str) -> Result<Vec<String>> {
-        let table = |e: &EnvConfig| -> Result<serde_json::Map<String, serde_json::Value>> {
-            match serde_json::to_value(e)? {
-                serde_json::Value::Object(m) => Ok(m),
-                _ => bail!("EnvConfig serialises to a table"),
-            }
-        };
-        let (a, b) = (table(recorded)?, table(self)?);
-        let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-        let show = |v: Option<&serde_json::Value>| v.map_or("unset".to_string(), |v| v.to_string());
-        Ok(keys
-            .into_iter()
-            .filter(|k| a.get(*k) != b.get(*k))
-            .map(|k| {
-                format!(
-                    "env.{k}: {label} {}, this run {}",
-                    show(a.get(k)),
-                    show(b.get(k))
-                )
-            })
-            .collect())
+        Ok(crate::config::key_differences(
+            &serde_json::to_value(recorded)?,
+            &serde_json::to_value(self)?,
+            "env.",
+            label,
+            "unset",
+        ))
     }
 
     /// Checks the fields a bad value of would panic or silently misbehave.
