@@ -230,7 +230,7 @@ pub fn claim_for_append(
         );
     }
     if let (Some(recorded), Some(now)) = (&m.collect, collect) {
-        let d = crate::config::key_differences(recorded, now, "", "dataset", "-");
+        let d = crate::config::key_differences(recorded, now, "", "dataset", "default");
         if !d.is_empty() {
             anyhow::bail!(
                 "{} holds demonstrations of another recipe ({}): collect into a new folder, or pass the dataset's values",

@@ -467,7 +467,10 @@ mod tests {
         let e = crate::dataset::claim_for_append(&dir, &env, Some(&recipe(&synced, 1).unwrap()))
             .unwrap_err()
             .to_string();
-        assert!(e.contains("sync_subgoals: dataset -, this run true"), "{e}");
+        assert!(
+            e.contains("sync_subgoals: dataset default, this run true"),
+            "{e}"
+        );
         // a caller with no recipe (not a demonstration collection) is not held to one
         crate::dataset::claim_for_append(&dir, &env, None).unwrap();
         let _ = std::fs::remove_dir_all(&dir);
