@@ -35,6 +35,16 @@ fn the_smoke_pipeline_writes_assets_that_load_and_run() {
     // every kept episode from the state the policy left it in, and the shipped policy is the
     // first one fine-tuned
     assert!(dir.join("work/policy-round0/round.json").exists());
+    // the demonstrations' recipe is in their manifest and in the round's key, so a later run
+    // on other demonstrations with the same counts does not reuse the policy
+    let recipe = checkvla::experiments::collect::recipe(&preset.collect, 3).unwrap();
+    let demos = checkvla::dataset::read_manifest(&dir.join("work/demos")).unwrap();
+    assert_eq!(demos.collect.as_ref(), Some(&recipe));
+    let key: pipeline::RoundKey = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("work/policy-round0/round.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(key.recipe, Some(recipe));
     // the second training phase starts from round 0's policy, the handover round from it, and
     // its loss curve shows both phases
     let (round0, round0_hash) =

@@ -540,6 +540,10 @@ pub struct RoundKey {
     /// the key of round 0's second phase (`[anneal]`), which starts from round 0's policy
     #[serde(default)]
     pub anneal: bool,
+    /// the expert demonstrations' recipe (`collect::recipe`): counts alone do not tell two
+    /// collections apart (a key written before it was recorded matches no run)
+    #[serde(default)]
+    pub recipe: Option<serde_json::Value>,
 }
 
 /// The policy of `key`'s round: reused from `dir` when the key stored there matches, else
@@ -839,6 +843,7 @@ pub fn pipeline(
         handover: Vec::new(),
         init: None,
         anneal: false,
+        recipe: Some(super::collect::recipe(&preset.collect, seed)?),
     };
     let annealing = preset.anneal.steps > 0;
     let round_dir = |r: usize| {
