@@ -437,7 +437,7 @@ impl Expert {
         }
         let cur = env.task_state.current();
         let prev = self.subgoal;
-        if cur != self.subgoal {
+        if cur != prev {
             let q = self.cfg.subgoal_sync_period;
             self.subgoal = cur;
             self.begin_subgoal();
