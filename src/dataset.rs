@@ -229,6 +229,12 @@ pub fn claim_for_append(
             d.join("; ")
         );
     }
+    if m.collect.is_none() && collect.is_some() && holds_trajectories(dir) {
+        eprintln!(
+            "warning: {} records no collection recipe (written before recipes were recorded), so nothing checks that its demonstrations were collected with this run's settings; new ones are added as if they were",
+            dir.display()
+        );
+    }
     if let (Some(recorded), Some(now)) = (&m.collect, collect) {
         let d = crate::config::key_differences(recorded, now, "", "dataset", "default");
         if !d.is_empty() {

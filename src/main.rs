@@ -213,7 +213,7 @@ enum Command {
         /// TOML config file (its [env] section sets the episodes' initial-state jitter)
         #[arg(long)]
         config: Option<PathBuf>,
-        /// override one config key, e.g. --set env.init_torso_max_m=0.3 (repeatable)
+        /// override one config key, e.g. --set env.init_base_jitter_m=0.06 (repeatable)
         #[arg(long = "set")]
         sets: Vec<String>,
     },
