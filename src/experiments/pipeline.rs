@@ -807,6 +807,7 @@ pub fn pipeline(
     let tasks = preset.task_defs()?;
     let names: Vec<&str> = tasks.iter().map(|t| t.name).collect();
     let demos_dir: PathBuf = work.join("demos");
+    let recipe = super::collect::recipe(&preset.collect, seed)?;
     let creport = collect(&demos_dir, &tasks, seed, &preset.collect, &settings.env)
         .context("collecting demonstrations")?;
     // collect left a provisional manifest in a folder it started: say what the folder holds
@@ -826,7 +827,7 @@ pub fn pipeline(
                 settings_hash: settings.hash(),
                 env: Some(serde_json::to_value(&settings.env)?),
                 policy: None,
-                collect: Some(super::collect::recipe(&preset.collect, seed)?),
+                collect: Some(recipe.clone()),
             },
         )?;
     }
@@ -843,7 +844,7 @@ pub fn pipeline(
         handover: Vec::new(),
         init: None,
         anneal: false,
-        recipe: Some(super::collect::recipe(&preset.collect, seed)?),
+        recipe: Some(recipe),
     };
     let annealing = preset.anneal.steps > 0;
     let round_dir = |r: usize| {
